@@ -1,0 +1,111 @@
+"""The safety projection: one functional entry point, batched, backend-selectable.
+
+Given proposed actions ``action`` [B, n] and linearized constraints ``G a <= h``
+(``G`` [B, K, n], ``h`` [B, K]), ``project`` returns the closest action in the
+safe set (the paper's Eq. (3), "hard") or the closest action under an exact L1
+penalty on the constraint violation (the paper's Eq. (4), "soft"):
+
+- hard: argmin_a ||a - action||^2            s.t. G a <= h,       low <= a <= high
+- soft: argmin_{a, eps} ||a - action||^2 + rho * sum(eps)
+                                             s.t. G a <= h + eps, eps >= 0,
+                                                  low <= a <= high
+
+The soft problem is always feasible; it equals the hard one whenever the hard one
+is feasible and ``rho`` exceeds the largest Lagrange multiplier (exact penalty).
+A hard instance that is infeasible, or that the solver fails on, returns its
+unprojected action clipped to the box and is flagged in ``infeasible``; the call
+never raises for a bad instance.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from safe_torchrl.safety.solvers import SOLVER_NAMES, get_solver
+
+
+class Projection(NamedTuple):
+    """Result of :func:`project`: the safe action [B, n], the slack [B, K] (zeros
+    for hard) and a per-instance infeasible flag [B] (always False for soft)."""
+
+    action: Tensor
+    slack: Tensor
+    infeasible: Tensor
+
+
+def _as_bound(bound, name: str, batch: int, n: int, like: Tensor) -> Tensor | None:
+    if bound is None:
+        return None
+    bound = torch.as_tensor(bound, dtype=like.dtype, device=like.device)
+    if bound.ndim == 0:
+        bound = bound.expand(n)
+    if bound.shape not in ((n,), (batch, n)):
+        raise ValueError(
+            f"project: `{name}` has shape {tuple(bound.shape)}; expected ({n},) or ({batch}, {n}) "
+            "to match `action` [B, n], or a scalar, or None for unbounded."
+        )
+    return bound.expand(batch, n)
+
+
+def project(
+    action: Tensor,
+    G: Tensor,
+    h: Tensor,
+    *,
+    soft: bool,
+    rho: float = 1000.0,
+    low=None,
+    high=None,
+    solver: str = "cvxpylayers",
+) -> Projection:
+    """Project ``action`` onto the linearized safe set ``G a <= h`` (see module doc).
+
+    Args:
+        action: proposed actions [B, n].
+        G: constraint rows [B, K, n].
+        h: constraint bounds [B, K].
+        soft: solve the slack-penalized problem instead of the hard one.
+        rho: L1 penalty weight of the soft problem (> 0); ignored when hard.
+        low, high: action box, shape [n], [B, n] or scalar; None = unbounded.
+        solver: backend name, one of ``SOLVER_NAMES``.
+
+    Returns:
+        :class:`Projection` ``(action, slack, infeasible)``, differentiable with
+        respect to ``action``, ``G`` and ``h``.
+
+    Example:
+        >>> a = torch.tensor([[1.0, 0.0]])
+        >>> G = torch.tensor([[[1.0, 0.0]]]); h = torch.tensor([[0.5]])
+        >>> project(a, G, h, soft=False).action  # doctest: +SKIP
+        tensor([[0.5000, 0.0000]])
+    """
+    if solver not in SOLVER_NAMES:
+        raise ValueError(f"project: unknown solver {solver!r}; choose one of {sorted(SOLVER_NAMES)}.")
+    if not rho > 0:
+        raise ValueError(f"project: rho must be > 0 (the soft problem's L1 penalty weight), got {rho}.")
+    if action.ndim != 2:
+        raise ValueError(f"project: `action` must be [B, n], got shape {tuple(action.shape)}.")
+    batch, n = action.shape
+    if G.ndim != 3 or G.shape[0] != batch or G.shape[2] != n:
+        raise ValueError(f"project: `G` must be [B={batch}, K, n={n}], got shape {tuple(G.shape)}.")
+    k = G.shape[1]
+    if h.shape != (batch, k):
+        raise ValueError(f"project: `h` must be [B={batch}, K={k}], got shape {tuple(h.shape)}.")
+    low = _as_bound(low, "low", batch, n, action)
+    high = _as_bound(high, "high", batch, n, action)
+    if low is not None and high is not None and bool((low > high).any()):
+        raise ValueError("project: the box is empty somewhere (low > high); check `low` and `high`.")
+    if batch == 0:
+        return Projection(action.clone(), action.new_zeros(0, k), torch.zeros(0, dtype=torch.bool, device=action.device))
+    return get_solver(solver)(action, G, h, soft=soft, rho=float(rho), low=low, high=high)
+
+
+def clip_to_box(action: Tensor, low: Tensor | None, high: Tensor | None) -> Tensor:
+    """``action`` clipped into the box (a no-op side where the bound is None)."""
+    if low is not None:
+        action = torch.maximum(action, low)
+    if high is not None:
+        action = torch.minimum(action, high)
+    return action
