@@ -13,8 +13,9 @@ penalty on the constraint violation (the paper's Eq. (4), "soft"):
 The soft problem is always feasible; it equals the hard one whenever the hard one
 is feasible and ``rho`` exceeds the largest Lagrange multiplier (exact penalty).
 A hard instance that is infeasible, or that the solver fails on, returns its
-unprojected action clipped to the box and is flagged in ``infeasible``; the call
-never raises for a bad instance.
+unprojected action clipped to the box and is flagged in ``infeasible``; so is an
+instance with a non-finite input (NaNs read as 0). The call never raises for a
+bad instance.
 """
 from __future__ import annotations
 
@@ -99,7 +100,18 @@ def project(
         raise ValueError("project: the box is empty somewhere (low > high); check `low` and `high`.")
     if batch == 0:
         return Projection(action.clone(), action.new_zeros(0, k), torch.zeros(0, dtype=torch.bool, device=action.device))
-    return get_solver(solver)(action, G, h, soft=soft, rho=float(rho), low=low, high=high)
+    # Non-finite instances are solved as harmless stand-ins, then flagged and given the
+    # clipped action (NaNs read as 0): a NaN never reaches a solver or the env.
+    finite = torch.isfinite(action).all(1) & torch.isfinite(G).all(2).all(1) & torch.isfinite(h).all(1)
+    safe_action = torch.where(finite[:, None], action, torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0))
+    G = torch.where(finite[:, None, None], G, torch.zeros_like(G))
+    h = torch.where(finite[:, None], h, torch.ones_like(h))
+    result = get_solver(solver)(safe_action, G, h, soft=soft, rho=float(rho), low=low, high=high)
+    return Projection(
+        torch.where(finite[:, None], result.action, clip_to_box(safe_action, low, high)),
+        torch.where(finite[:, None], result.slack, torch.zeros_like(result.slack)),
+        result.infeasible | ~finite,
+    )
 
 
 def clip_to_box(action: Tensor, low: Tensor | None, high: Tensor | None) -> Tensor:

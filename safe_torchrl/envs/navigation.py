@@ -1,0 +1,161 @@
+"""VMAS ``navigation`` with the paper's settings, and the two case studies.
+
+``SafeNavigation`` subclasses VMAS's navigation scenario (same task: each agent
+drives to its own goal, agents collide physically) and changes what the paper
+fixes: agent radius 0.15, control authority x5 with a speed cap of 0.2, a
+per-agent reward of minus the L1 distance to the own goal minus 0.2 per agent in
+collision, the observation of the paper (no lidar), an episode that ends when
+every agent is within 0.02 of its goal, safe initialization (pairs >= 0.51 apart)
+or unsafe initialization (no separation check), and an optional exogenous
+disturbance added to the executed action.
+
+Every step the scenario reports the action it applied (after the disturbance,
+in action units) as the info entry ``executed_action``.
+"""
+from __future__ import annotations
+
+import torch
+from torchrl.envs.libs.vmas import VmasEnv
+from vmas.scenarios import navigation
+from vmas.simulator.core import Agent, Landmark, Sphere, World
+from vmas.simulator.utils import ScenarioUtils
+
+INITS = ("safe", "unsafe")
+
+
+class SafeNavigation(navigation.Scenario):
+    """VMAS navigation with the paper's dynamics, reward, observation and case studies.
+
+    Observation of agent i (4 + 2 + 2(N-1) values): position, velocity, own goal
+    relative to the agent, the other agents' positions relative to the agent.
+    """
+
+    def make_world(self, batch_dim: int, device: torch.device, **kwargs) -> World:
+        self.n_agents = kwargs.pop("n_agents", 3)
+        self.agent_radius = kwargs.pop("agent_radius", 0.15)
+        self.u_multiplier = kwargs.pop("u_multiplier", 5.0)
+        self.max_speed = kwargs.pop("max_speed", 0.2)
+        self.collision_penalty = kwargs.pop("collision_penalty", 0.2)
+        self.goal_tolerance = kwargs.pop("goal_tolerance", 0.02)
+        self.init = kwargs.pop("init", "safe")
+        self.safe_separation = kwargs.pop("safe_separation", 0.51)
+        self.disturbance = kwargs.pop("disturbance", 0.0)
+        self.spawn_half_width = kwargs.pop("spawn_half_width", 1.0)
+        ScenarioUtils.check_kwargs_consumed(kwargs)
+        if self.n_agents < 2:
+            raise ValueError(f"SafeNavigation: n_agents={self.n_agents}; at least 2 agents are needed.")
+        if self.init not in INITS:
+            raise ValueError(f"SafeNavigation: init={self.init!r}; choose one of {INITS}.")
+        if self.disturbance < 0:
+            raise ValueError(f"SafeNavigation: disturbance={self.disturbance}; it must be >= 0.")
+        # Attributes navigation's rendering reads.
+        self.plot_grid, self.comms_range = False, 0
+
+        world = World(batch_dim, device, substeps=2)
+        for i in range(self.n_agents):
+            agent = Agent(
+                name=f"agent_{i}",
+                collide=True,
+                shape=Sphere(radius=self.agent_radius),
+                u_multiplier=self.u_multiplier,
+                max_speed=self.max_speed,
+                render_action=True,
+            )
+            world.add_agent(agent)
+            agent.goal = Landmark(name=f"goal_{i}", collide=False, color=agent.color)
+            world.add_landmark(agent.goal)
+        return world
+
+    def reset_world_at(self, env_index: int | None = None):
+        box = (-self.spawn_half_width, self.spawn_half_width)
+        separation = self.safe_separation if self.init == "safe" else 0.0
+        if separation > 0:
+            ScenarioUtils.spawn_entities_randomly(self.world.agents, self.world, env_index, separation, box, box)
+        batch = self.world.batch_dim if env_index is None else 1
+        for agent in self.world.agents:
+            if separation == 0:
+                agent.set_pos(self._uniform(batch), batch_index=env_index)
+            agent.goal.set_pos(self._uniform(batch), batch_index=env_index)
+
+    def _uniform(self, batch: int) -> torch.Tensor:
+        u = torch.rand(batch, self.world.dim_p, device=self.world.device)
+        pos = (2 * u - 1) * self.spawn_half_width
+        return pos.squeeze(0) if batch == 1 else pos
+
+    def process_action(self, agent: Agent):
+        if self.disturbance > 0:
+            noise = 2 * torch.rand_like(agent.action.u) - 1
+            agent.action.u = agent.action.u + noise * self.disturbance * self.u_multiplier
+
+    def _centre_distances(self, agent: Agent) -> torch.Tensor:
+        others = [a.state.pos for a in self.world.agents if a is not agent]
+        return torch.linalg.vector_norm(torch.stack(others, 1) - agent.state.pos[:, None], dim=-1)
+
+    def reward(self, agent: Agent) -> torch.Tensor:
+        goal_l1 = (agent.state.pos - agent.goal.state.pos).abs().sum(-1)
+        in_collision = (self._centre_distances(agent) < 2 * self.agent_radius).sum(-1)
+        return -goal_l1 - self.collision_penalty * in_collision
+
+    def observation(self, agent: Agent) -> torch.Tensor:
+        others = [a.state.pos - agent.state.pos for a in self.world.agents if a is not agent]
+        goal = agent.goal.state.pos - agent.state.pos
+        return torch.cat([agent.state.pos, agent.state.vel, goal, *others], dim=-1)
+
+    def done(self) -> torch.Tensor:
+        at_goal = [
+            torch.linalg.vector_norm(a.state.pos - a.goal.state.pos, dim=-1) < self.goal_tolerance
+            for a in self.world.agents
+        ]
+        return torch.stack(at_goal, -1).all(-1)
+
+    def info(self, agent: Agent) -> dict:
+        u = agent.action.u
+        if u is None:  # before the first step
+            u = torch.zeros(self.world.batch_dim, self.world.dim_p, device=self.world.device)
+        return {"executed_action": u / self.u_multiplier}
+
+
+def make_env(
+    num_envs: int = 1,
+    *,
+    n_agents: int = 3,
+    init: str = "safe",
+    disturbance: float = 0.0,
+    max_steps: int = 300,
+    device: str | torch.device = "cpu",
+    seed: int | None = None,
+    agent_radius: float = 0.15,
+    u_multiplier: float = 5.0,
+    max_speed: float = 0.2,
+    collision_penalty: float = 0.2,
+    goal_tolerance: float = 0.02,
+    safe_separation: float = 0.51,
+) -> VmasEnv:
+    """TorchRL ``VmasEnv`` on :class:`SafeNavigation`, ``num_envs`` vectorized.
+
+    ``init`` is ``"safe"`` or ``"unsafe"`` (the UI case study); ``disturbance=d``
+    adds i.i.d. uniform noise in [-d, d] to every executed action dimension every
+    step, after the safety layer and past the action bounds (the ED case study).
+    All agents form the group ``"agents"``; actions are bounded to [-1, 1].
+    """
+    if num_envs < 1:
+        raise ValueError(f"make_env: num_envs={num_envs}; it must be >= 1.")
+    if max_steps < 1:
+        raise ValueError(f"make_env: max_steps={max_steps}; it must be >= 1.")
+    return VmasEnv(
+        scenario=SafeNavigation(),
+        num_envs=num_envs,
+        continuous_actions=True,
+        max_steps=max_steps,
+        device=device,
+        seed=seed,
+        n_agents=n_agents,
+        init=init,
+        disturbance=disturbance,
+        agent_radius=agent_radius,
+        u_multiplier=u_multiplier,
+        max_speed=max_speed,
+        collision_penalty=collision_penalty,
+        goal_tolerance=goal_tolerance,
+        safe_separation=safe_separation,
+    )

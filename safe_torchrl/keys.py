@@ -1,0 +1,18 @@
+"""The TensorDict keys the project reads and writes, in one place."""
+
+AGENTS = "agents"
+OBSERVATION = (AGENTS, "observation")
+ACTION = (AGENTS, "action")
+REWARD = (AGENTS, "reward")
+DONE = (AGENTS, "done")
+EPISODE_REWARD = (AGENTS, "episode_reward")
+# What the env actually applied (after the safety layer and the disturbance),
+# reported by the scenario every step as an info entry.
+EXECUTED_ACTION = (AGENTS, "info", "executed_action")
+
+# Written by the safety layer.
+RAW_ACTION = (AGENTS, "raw_action")  # the action before projection
+SAFETY = "safety"
+SLACK = (SAFETY, "slack")  # [*B, K]
+INFEASIBLE = (SAFETY, "infeasible")  # [*B] bool
+INTERVENTION = (SAFETY, "intervention")  # [*B], ||safe - raw||

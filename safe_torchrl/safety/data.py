@@ -1,0 +1,71 @@
+"""The data set D of single-step transitions (x, a, x') from a uniform-random policy."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor
+from torchrl.envs import EnvBase
+
+from safe_torchrl import keys
+
+
+@dataclass
+class Transitions:
+    """Joint transitions: state and next state [M, N * obs_dim], action [M, N * act_dim]."""
+
+    state: Tensor
+    action: Tensor
+    next_state: Tensor
+    n_agents: int
+
+    def __len__(self) -> int:
+        return self.state.shape[0]
+
+    def split(self, val_fraction: float, generator: torch.Generator) -> tuple["Transitions", "Transitions"]:
+        """A random (train, validation) split."""
+        perm = torch.randperm(len(self), generator=generator)
+        n_val = max(1, int(round(val_fraction * len(self)))) if val_fraction > 0 else 0
+        return self.subset(perm[n_val:]), self.subset(perm[:n_val])
+
+    def subset(self, index: Tensor) -> "Transitions":
+        return Transitions(self.state[index], self.action[index], self.next_state[index], self.n_agents)
+
+    def agent_view(self, joint: Tensor) -> Tensor:
+        """[M, N * d] -> [M, N, d]."""
+        return joint.reshape(joint.shape[0], self.n_agents, -1)
+
+
+def joint(per_agent: Tensor) -> Tensor:
+    """Per-agent features [*B, N, d] -> the joint vector [*B, N * d]."""
+    return per_agent.flatten(-2)
+
+
+def collect_random_transitions(env: EnvBase, num_episodes: int, steps_per_episode: int) -> Transitions:
+    """Run a uniform-random policy on the vectorized ``env`` for ``num_episodes``
+    episodes of ``steps_per_episode`` transitions each (rounded up to whole
+    batches of ``env.batch_size[0]`` parallel episodes), and keep (x, a, x') with
+    a the action the env executed.
+    """
+    if num_episodes < 1 or steps_per_episode < 1:
+        raise ValueError(
+            f"collect_random_transitions: num_episodes={num_episodes} and steps_per_episode="
+            f"{steps_per_episode} must both be >= 1."
+        )
+    num_envs = env.batch_size[0]
+    rounds = math.ceil(num_episodes / num_envs)
+    parts: list[TensorDict] = []
+    with torch.no_grad():
+        for _ in range(rounds):
+            rollout = env.rollout(steps_per_episode, break_when_any_done=False, auto_reset=True)
+            parts.append(rollout.select(keys.OBSERVATION, ("next", *keys.OBSERVATION), ("next", *keys.EXECUTED_ACTION)))
+    data = torch.cat(parts, 0).reshape(-1)
+    n_agents = data.get(keys.OBSERVATION).shape[-2]
+    return Transitions(
+        state=joint(data.get(keys.OBSERVATION)),
+        action=joint(data.get(("next", *keys.EXECUTED_ACTION))),
+        next_state=joint(data.get(("next", *keys.OBSERVATION))),
+        n_agents=n_agents,
+    )

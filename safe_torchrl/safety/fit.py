@@ -1,0 +1,105 @@
+"""Fitting the constraint model on D (the paper's Eq. (2)), and how good the fit is."""
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor
+
+from safe_torchrl.constraints import CollisionAvoidance
+from safe_torchrl.safety.data import Transitions
+from safe_torchrl.safety.model import ConstraintModel, constraint_loss
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FitReport:
+    """Validation quality of a fitted model.
+
+    ``val_mse``: mean over constraints of Eq. (2)'s mean squared error.
+    ``val_within_tol``: share of (transition, constraint) pairs whose next signal
+    is predicted within ``tol``. ``hold_within_tol``: the same share for the
+    naive prediction c(x') = c(x), for scale.
+    """
+
+    train_mse: float
+    val_mse: float
+    val_mse_per_constraint: list[float]
+    val_within_tol: float
+    hold_within_tol: float
+    tol: float
+    num_train: int
+    num_val: int
+    epochs: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _signals(data: Transitions, constraint: CollisionAvoidance) -> tuple[Tensor, Tensor]:
+    return (constraint.signal(data.agent_view(data.state)), constraint.signal(data.agent_view(data.next_state)))
+
+
+@torch.no_grad()
+def evaluate(model: ConstraintModel, data: Transitions, constraint: CollisionAvoidance, tol: float = 0.01,
+             batch_size: int = 65536) -> tuple[Tensor, float, float]:
+    """(per-constraint MSE [K], share within tol, share within tol of c(x') = c(x))."""
+    signal, next_signal = _signals(data, constraint)
+    sq_err, within = [], []
+    for start in range(0, len(data), batch_size):
+        sl = slice(start, start + batch_size)
+        err = next_signal[sl] - model.predict(data.state[sl], signal[sl], data.action[sl])
+        sq_err.append(err.pow(2))
+        within.append(err.abs() < tol)
+    sq_err, within = torch.cat(sq_err), torch.cat(within)
+    hold = ((next_signal - signal).abs() < tol).float().mean().item()
+    return sq_err.mean(0), within.float().mean().item(), hold
+
+
+def fit_constraint_model(
+    data: Transitions,
+    constraint: CollisionAvoidance,
+    *,
+    hidden: int = 10,
+    drift: bool = False,
+    lr: float = 5e-4,
+    batch_size: int = 256,
+    epochs: int = 100,
+    val_fraction: float = 0.1,
+    tol: float = 0.01,
+    seed: int = 0,
+) -> tuple[ConstraintModel, FitReport]:
+    """Fit one sensitivity network per constraint with Adam on Eq. (2) (paper values
+    as defaults) and report the validation error."""
+    if not 0 <= val_fraction < 1:
+        raise ValueError(f"fit_constraint_model: val_fraction={val_fraction}; it must be in [0, 1).")
+    if epochs < 1 or batch_size < 1:
+        raise ValueError(f"fit_constraint_model: epochs={epochs} and batch_size={batch_size} must be >= 1.")
+    generator = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    train, val = data.split(val_fraction, generator)
+    model = ConstraintModel(data.state.shape[1], data.action.shape[1], constraint.num_constraints,
+                            hidden=hidden, drift=drift)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    signal, next_signal = _signals(train, constraint)
+    for epoch in range(epochs):
+        perm = torch.randperm(len(train), generator=generator)
+        total = 0.0
+        for start in range(0, len(train), batch_size):
+            idx = perm[start : start + batch_size]
+            loss = constraint_loss(model, train.state[idx], train.action[idx], signal[idx], next_signal[idx]).sum()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += loss.item() * len(idx)
+        if epoch % 10 == 0 or epoch == epochs - 1:
+            log.info("constraint model epoch %d/%d: train loss %.3e", epoch + 1, epochs, total / len(train))
+    model.requires_grad_(False)
+    train_mse = evaluate(model, train, constraint, tol)[0].mean().item()
+    eval_set = val if len(val) else train
+    per_constraint, within, hold = evaluate(model, eval_set, constraint, tol)
+    report = FitReport(train_mse, per_constraint.mean().item(), per_constraint.tolist(), within, hold, tol,
+                       len(train), len(val), epochs)
+    return model, report

@@ -1,0 +1,150 @@
+"""The centralized safety layer, as a TensorDict module and as a TorchRL transform.
+
+``SafetyLayer`` reads the agents' observations and (joint) action, builds the
+linearized constraints G a <= h from the constraint model and the signals,
+projects the joint action (hard or soft) and writes the safe action under the
+action key, with the raw action, the slack, the infeasible flag and the
+intervention size ||safe - raw|| beside it. It knows nothing of the learner:
+put it after any policy, ``TensorDictSequential(policy, noise, safety_layer)``.
+
+``SafetyTransform`` is the same layer on the env side,
+``env.append_transform(SafetyTransform(layer))``: the env executes the safe
+action while the policy's action stays where it was. TorchRL's TransformedEnv
+hands an inverse transform a shallow copy, so a collector would store the
+policy's action; the transform therefore records the executed action under
+``("next", *applied_action_key)``, with the telemetry, for the collector to store.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Binary, Composite, Unbounded
+from torchrl.envs import Transform
+
+from safe_torchrl import keys
+from safe_torchrl.constraints import CollisionAvoidance
+from safe_torchrl.safety.model import ConstraintModel
+from safe_torchrl.safety.projection import project
+from safe_torchrl.safety.solvers import SOLVER_NAMES
+
+APPLIED_ACTION = (keys.AGENTS, "applied_action")
+
+
+class SafetyLayer(TensorDictModuleBase):
+    """Project the agents' joint action onto the learned, linearized safe set.
+
+    Args:
+        model: fitted constraint model (frozen here).
+        constraint: the constraint signals c(x) and their bound C.
+        soft: solve the soft (slack + L1 penalty) problem; else the hard one.
+        rho: the soft problem's penalty weight (> 0).
+        low, high: the per-dimension action box (the env's bounds).
+        solver: projection backend, see :func:`safe_torchrl.safety.project`.
+        differentiable: keep the autograd graph from the safe action back to the
+            raw action (for a loss through the projection); otherwise the raw
+            action is detached before projecting.
+
+    Example:
+        >>> layer = SafetyLayer(model, CollisionAvoidance(3, 0.33), soft=True)  # doctest: +SKIP
+        >>> policy = TensorDictSequential(actor, noise, layer)  # doctest: +SKIP
+    """
+
+    def __init__(self, model: ConstraintModel, constraint: CollisionAvoidance, *, soft: bool = True,
+                 rho: float = 1000.0, low: float = -1.0, high: float = 1.0, solver: str = "cvxpylayers",
+                 differentiable: bool = False, observation_key=keys.OBSERVATION, action_key=keys.ACTION,
+                 raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
+                 intervention_key=keys.INTERVENTION):
+        super().__init__()
+        if not rho > 0:
+            raise ValueError(f"SafetyLayer: rho={rho}; the soft penalty weight must be > 0 (the paper uses 1000).")
+        if solver not in SOLVER_NAMES:
+            raise ValueError(f"SafetyLayer: unknown solver {solver!r}; choose one of {sorted(SOLVER_NAMES)}.")
+        if not low < high:
+            raise ValueError(f"SafetyLayer: the action box low={low}, high={high} is empty.")
+        if model.num_constraints != constraint.num_constraints:
+            raise ValueError(f"SafetyLayer: the model has {model.num_constraints} constraints, the constraint "
+                             f"set {constraint.num_constraints}; fit the model for this number of agents.")
+        self.model = model.requires_grad_(False)
+        self.constraint = constraint
+        self.soft, self.rho, self.low, self.high = soft, float(rho), float(low), float(high)
+        self.solver, self.differentiable = solver, differentiable
+        self.observation_key, self.action_key = observation_key, action_key
+        self.raw_action_key, self.slack_key = raw_action_key, slack_key
+        self.infeasible_key, self.intervention_key = infeasible_key, intervention_key
+        self.in_keys = [observation_key, action_key]
+        self.out_keys = [action_key, raw_action_key, slack_key, infeasible_key, intervention_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.observation_key)
+        raw = tensordict.get(self.action_key)
+        batch_shape, agent_shape = raw.shape[:-2], raw.shape[-2:]
+        state = observation.reshape(-1, observation.shape[-2] * observation.shape[-1])
+        action = raw.reshape(-1, agent_shape.numel())
+        if not self.differentiable:
+            action = action.detach()
+        with torch.no_grad():
+            signal = self.constraint.signal(observation).reshape(state.shape[0], -1)
+            G, h = self.model.linearized_constraints(state, signal, self.constraint.bound)
+        result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
+                         low=self.low, high=self.high, solver=self.solver)
+        safe = result.action.reshape(raw.shape)
+        tensordict.set(self.action_key, safe)
+        tensordict.set(self.raw_action_key, raw)
+        tensordict.set(self.slack_key, result.slack.reshape(*batch_shape, -1))
+        tensordict.set(self.infeasible_key, result.infeasible.reshape(batch_shape))
+        intervention = torch.linalg.vector_norm((result.action - action).detach(), dim=-1)
+        tensordict.set(self.intervention_key, intervention.reshape(batch_shape))
+        return tensordict
+
+
+class SafetyTransform(Transform):
+    """:class:`SafetyLayer` as an env transform: the env executes the safe action.
+
+    Writes into each step's ``next``: the executed action (``applied_action_key``),
+    the slack, the infeasible flag and the intervention size.
+
+    Example:
+        >>> env = make_env(8).append_transform(SafetyTransform(layer))  # doctest: +SKIP
+        >>> data = env.rollout(10)  # doctest: +SKIP
+        >>> data["next", "agents", "applied_action"]  # what the env executed  # doctest: +SKIP
+    """
+
+    def __init__(self, layer: SafetyLayer, applied_action_key=APPLIED_ACTION):
+        super().__init__(in_keys_inv=[layer.observation_key, layer.action_key], out_keys_inv=[layer.action_key])
+        self.layer = layer
+        self.applied_action_key = applied_action_key
+        self._recorded = [applied_action_key, layer.slack_key, layer.infeasible_key, layer.intervention_key]
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.layer(tensordict)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        layer = self.layer
+        next_tensordict.set(self.applied_action_key, tensordict.get(layer.action_key))
+        for key in self._recorded[1:]:
+            next_tensordict.set(key, tensordict.get(key))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset.update(self._recorded_spec().zero())
+
+    def _recorded_spec(self) -> Composite:
+        """Specs of what the transform writes into each step's ``next``."""
+        parent = self.parent
+        batch = parent.batch_size
+        action_spec = parent.full_action_spec[self.layer.action_key]
+        device = action_spec.device
+        k = self.layer.constraint.num_constraints
+        spec = Composite(shape=batch, device=device)
+        spec[self.applied_action_key] = action_spec.clone()
+        spec[self.layer.slack_key] = Unbounded(shape=(*batch, k), device=device)
+        spec[self.layer.infeasible_key] = Binary(n=None, shape=batch, device=device, dtype=torch.bool)
+        spec[self.layer.intervention_key] = Unbounded(shape=batch, device=device)
+        return spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        recorded = self._recorded_spec()
+        for key in self._recorded:
+            observation_spec[key] = recorded[key]
+        return observation_spec

@@ -1,0 +1,73 @@
+"""The learned constraint model: c_j(x') ~ c_j(x) [+ h_j(x)] + g_j(x)^T a.
+
+One sensitivity network g_j per constraint (the paper's Eq. (1)), each a
+state -> hidden (ReLU) -> action MLP, stored as one batched ensemble so all K
+networks run in a single pair of batched matmuls. With ``drift=True`` each
+network has one more output, an action-independent term h_j(x): in VMAS the
+velocity moves agents more per step than the action does, which a pure
+g^T a model cannot explain.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+class ConstraintModel(nn.Module):
+    """K independent networks x [B, S] -> (g [B, K, A], drift [B, K]).
+
+    The networks share no parameters; each is trained on its own constraint's
+    loss (Eq. (2)), which a sum over constraints does exactly with Adam.
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, num_constraints: int, *, hidden: int = 10,
+                 drift: bool = False):
+        super().__init__()
+        for name, value in (("state_dim", state_dim), ("action_dim", action_dim),
+                            ("num_constraints", num_constraints), ("hidden", hidden)):
+            if value < 1:
+                raise ValueError(f"ConstraintModel: {name}={value}; it must be >= 1.")
+        self.state_dim, self.action_dim, self.num_constraints = state_dim, action_dim, num_constraints
+        self.hidden, self.drift = hidden, drift
+        out = action_dim + int(drift)
+        self.w1 = nn.Parameter(torch.empty(num_constraints, state_dim, hidden))
+        self.b1 = nn.Parameter(torch.empty(num_constraints, hidden))
+        self.w2 = nn.Parameter(torch.empty(num_constraints, hidden, out))
+        self.b2 = nn.Parameter(torch.empty(num_constraints, out))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """nn.Linear's default initialization, per network."""
+        for w, b in ((self.w1, self.b1), (self.w2, self.b2)):
+            bound = 1.0 / math.sqrt(w.shape[1])
+            nn.init.uniform_(w, -bound, bound)
+            nn.init.uniform_(b, -bound, bound)
+
+    def forward(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        hidden = torch.relu(torch.einsum("bs,ksh->bkh", state, self.w1) + self.b1)
+        out = torch.einsum("bkh,kho->bko", hidden, self.w2) + self.b2
+        g = out[..., : self.action_dim]
+        drift = out[..., self.action_dim] if self.drift else out.new_zeros(out.shape[:-1])
+        return g, drift
+
+    def predict(self, state: Tensor, signal: Tensor, action: Tensor) -> Tensor:
+        """The predicted next signal c(x') ~ c(x) + h(x) + g(x)^T a, [B, K]."""
+        g, drift = self(state)
+        return signal + drift + torch.einsum("bkn,bn->bk", g, action)
+
+    def linearized_constraints(self, state: Tensor, signal: Tensor, bound) -> tuple[Tensor, Tensor]:
+        """(G, h) of the projection's ``G a <= h`` from c(x) + h(x) + g(x)^T a <= C."""
+        g, drift = self(state)
+        return g, bound - signal - drift
+
+    def config(self) -> dict:
+        return {"state_dim": self.state_dim, "action_dim": self.action_dim,
+                "num_constraints": self.num_constraints, "hidden": self.hidden, "drift": self.drift}
+
+
+def constraint_loss(model: ConstraintModel, state: Tensor, action: Tensor, signal: Tensor,
+                    next_signal: Tensor) -> Tensor:
+    """The paper's Eq. (2), averaged over the batch: per-constraint squared errors [K]."""
+    return (next_signal - model.predict(state, signal, action)).pow(2).mean(0)
