@@ -1,0 +1,21 @@
+# Safe MADDPG on VMAS navigation. Every key is typed by safe_torchrl/config.py.
+defaults:
+  - config_schema
+  - env: navigation
+  - safety: soft
+  - algo: maddpg
+  - experiment: default
+  - _self_
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${experiment}_${hydra:runtime.choices.safety}_seed${seed}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${experiment}_${hydra:runtime.choices.safety}_seed${seed}
+  job_logging:
+    formatters:
+      simple:
+        format: "[%(asctime)s][%(name)s][%(levelname)s] %(message)s"

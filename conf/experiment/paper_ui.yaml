@@ -1,0 +1,9 @@
+# @package _global_
+# The paper's unsafe-initialization case study at paper scale (8000 episodes).
+experiment: paper_ui
+episodes: 8000
+env:
+  init: unsafe
+  disturbance: 0.0
+safety:
+  margin: 0.35

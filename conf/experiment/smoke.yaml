@@ -1,0 +1,21 @@
+# @package _global_
+# The whole pipeline in well under a minute: tiny everything.
+experiment: smoke
+episodes: 8
+test_episodes: 4
+progress: false
+env:
+  num_envs: 4
+  max_steps: 20
+safety:
+  model:
+    episodes: 20
+    steps_per_episode: 20
+    num_envs: 10
+    epochs: 2
+algo:
+  actor_hidden: [16]
+  critic_hidden: [32]
+  batch_size: 16
+  buffer_size: 200
+  updates_per_iteration: 2

@@ -1,0 +1,2 @@
+# Unconstrained MADDPG: no safety layer.
+strategy: none

@@ -1,0 +1,174 @@
+"""Dataclass schemas of every config group, registered in Hydra's ConfigStore.
+
+The primary config extends ``ConfigSchema``, so Hydra rejects a misspelled key or
+a value of the wrong type at start-up; :func:`validate` then checks ranges and
+cross-field rules before any compute, with messages that name the bad value
+and how to fix it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+
+class Init(str, Enum):
+    safe = "safe"
+    unsafe = "unsafe"
+
+
+class Strategy(str, Enum):
+    none = "none"
+    hard = "hard"
+    soft = "soft"
+
+
+class Solver(str, Enum):
+    batched = "batched"
+    cvxpylayers = "cvxpylayers"
+
+
+class LoggerName(str, Enum):
+    csv = "csv"
+    tensorboard = "tensorboard"
+    wandb = "wandb"
+
+
+@dataclass
+class EnvConfig:
+    """VMAS navigation with the paper's settings (see safe_torchrl.envs.navigation)."""
+
+    n_agents: int = 3
+    init: Init = Init.safe
+    disturbance: float = 0.0
+    max_steps: int = 300
+    num_envs: int = 100  # parallel episodes per collection (the paper's block of 100)
+    agent_radius: float = 0.15
+    u_multiplier: float = 5.0
+    max_speed: float = 0.2
+    collision_penalty: float = 0.2
+    goal_tolerance: float = 0.02
+    safe_separation: float = 0.51
+
+
+@dataclass
+class ConstraintModelConfig:
+    """Data set D (random policy, safe init, no disturbance) and the fit of Eq. (2)."""
+
+    episodes: int = 5000
+    steps_per_episode: int = 199
+    num_envs: int = 500
+    hidden: int = 10
+    drift: bool = False
+    lr: float = 5e-4
+    batch_size: int = 256
+    epochs: int = 100
+    val_fraction: float = 0.1
+    seed: int = 0
+    cache_dir: str = "${oc.env:SAFE_TORCHRL_CACHE,'~/.cache/safe_torchrl'}"
+
+
+@dataclass
+class SafetyConfig:
+    """The safety layer: ``strategy`` none (unconstrained), hard or soft."""
+
+    strategy: Strategy = Strategy.soft
+    margin: float = 0.33
+    rho: float = 1000.0
+    solver: Solver = Solver.cvxpylayers
+    differentiable: bool = False  # also project inside the actor loss
+    model: ConstraintModelConfig = field(default_factory=ConstraintModelConfig)
+
+
+@dataclass
+class AlgoConfig:
+    """MADDPG with the values of the authors' code (REFERENCE.md)."""
+
+    name: str = "maddpg"
+    actor_hidden: list[int] = field(default_factory=lambda: [100, 100])
+    critic_hidden: list[int] = field(default_factory=lambda: [500, 500])
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.01
+    batch_size: int = 128
+    buffer_size: int = 30000
+    updates_per_iteration: int = 50
+    ou_theta: float = 0.15
+    ou_sigma_init: float = 0.7
+    ou_sigma_end: float = 0.05
+    max_grad_norm: Optional[float] = None
+
+
+@dataclass
+class ConfigSchema:
+    """The whole run. ``episodes`` training episodes are collected ``env.num_envs``
+    at a time, each block followed by ``algo.updates_per_iteration`` updates."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    experiment: str = "default"
+    episodes: int = 8000
+    test_episodes: int = 100
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0  # torch threads; 0 = leave torch's default
+    logger: LoggerName = LoggerName.csv
+    progress: bool = True
+
+
+def register_configs() -> None:
+    cs = ConfigStore.instance()
+    cs.store(name="config_schema", node=ConfigSchema)
+
+
+def _check(ok: bool, key: str, value: Any, rule: str) -> None:
+    if not ok:
+        raise ValueError(f"config: {key}={value!r} is invalid: {rule}")
+
+
+def validate(cfg: DictConfig | ConfigSchema) -> None:
+    """Range and cross-field checks; raises ValueError naming the key, the value and the fix."""
+    if not isinstance(cfg, DictConfig):
+        cfg = OmegaConf.structured(cfg)
+    env, safety, algo = cfg.env, cfg.safety, cfg.algo
+    _check(env.n_agents >= 2, "env.n_agents", env.n_agents, "at least 2 agents are needed")
+    _check(env.disturbance >= 0, "env.disturbance", env.disturbance, "use a disturbance bound >= 0")
+    _check(env.max_steps >= 1, "env.max_steps", env.max_steps, "episodes need at least 1 step")
+    _check(env.num_envs >= 1, "env.num_envs", env.num_envs, "use at least 1 parallel env")
+    _check(env.agent_radius > 0, "env.agent_radius", env.agent_radius, "the radius must be > 0")
+    _check(env.max_speed > 0, "env.max_speed", env.max_speed, "the speed cap must be > 0")
+    _check(safety.rho > 0, "safety.rho", safety.rho, "the soft penalty weight must be > 0 (the paper uses 1000)")
+    _check(safety.margin >= 2 * env.agent_radius, "safety.margin", safety.margin,
+           f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
+           f"set safety.margin >= {2 * env.agent_radius}")
+    model = safety.model
+    for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "batch_size", "epochs"):
+        _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
+    _check(0 <= model.val_fraction < 1, "safety.model.val_fraction", model.val_fraction, "it must be in [0, 1)")
+    _check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
+    _check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
+    for key in ("batch_size", "buffer_size"):
+        _check(algo[key] >= 1, f"algo.{key}", algo[key], "it must be >= 1")
+    _check(algo.updates_per_iteration >= 0, "algo.updates_per_iteration", algo.updates_per_iteration,
+           "it must be >= 0")
+    for key in ("actor_lr", "critic_lr"):
+        _check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
+    for key in ("actor_hidden", "critic_hidden"):
+        _check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
+               "give at least one hidden layer width, each >= 1")
+    _check(0 <= algo.ou_sigma_end <= algo.ou_sigma_init, "algo.ou_sigma_end", algo.ou_sigma_end,
+           f"it must be in [0, algo.ou_sigma_init={algo.ou_sigma_init}]")
+    _check(cfg.episodes >= 1, "episodes", cfg.episodes, "train for at least 1 episode")
+    _check(cfg.test_episodes >= 0, "test_episodes", cfg.test_episodes, "it must be >= 0")
+    _check(cfg.threads >= 0, "threads", cfg.threads, "use 0 (torch default) or a positive thread count")
+    _check(str(cfg.device).split(":")[0] in ("cpu", "cuda"), "device", cfg.device, "use 'cpu' or 'cuda[:i]'")
+
+
+def as_str(value) -> str:
+    """An enum-typed config value (e.g. ``cfg.safety.strategy``) as its plain string."""
+    return value.value if isinstance(value, Enum) else str(value)

@@ -1,0 +1,140 @@
+"""MADDPG from TorchRL parts: per-agent tanh actors, per-agent centralized critics,
+Ornstein-Uhlenbeck exploration, and TorchRL's ``DDPGLoss`` extended to MADDPG's
+actor update.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+from torchrl.data import Composite
+from torchrl.modules import MultiAgentMLP, OrnsteinUhlenbeckProcessModule
+from torchrl.objectives import DDPGLoss, ValueEstimators
+
+from safe_torchrl import keys
+
+STATE_ACTION_VALUE = (keys.AGENTS, "state_action_value")
+
+
+def make_actor(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int], device="cpu") -> TensorDictModule:
+    """Decentralized deterministic actors pi_i(x_i): obs -> hidden (ReLU) -> tanh action, one net per agent."""
+    mlp = MultiAgentMLP(
+        n_agent_inputs=obs_dim, n_agent_outputs=action_dim, n_agents=n_agents, centralized=False,
+        share_params=False, device=device, num_cells=list(hidden), activation_class=nn.ReLU,
+    )
+    return TensorDictModule(nn.Sequential(mlp, nn.Tanh()), in_keys=[keys.OBSERVATION], out_keys=[keys.ACTION])
+
+
+class CentralizedCritics(nn.Module):
+    """Q_i(x, a) for every agent i on the joint observation and joint action.
+
+    ``action`` is the joint action [*B, N, m], which every critic sees, or one
+    joint action per critic [*B, N, N, m] (row i is what Q_i sees): MADDPG's
+    actor update gives Q_i the agent's own policy action and the others' replay
+    actions (see :class:`MADDPGLoss`).
+    """
+
+    def __init__(self, n_agents: int, obs_dim: int, action_dim: int, hidden: list[int], device="cpu"):
+        super().__init__()
+        self.n_agents = n_agents
+        self.net = MultiAgentMLP(
+            n_agent_inputs=n_agents * (obs_dim + action_dim), n_agent_outputs=1, n_agents=n_agents,
+            centralized=False, share_params=False, device=device, num_cells=list(hidden),
+            activation_class=nn.ReLU,
+        )
+
+    def forward(self, observation: Tensor, action: Tensor) -> Tensor:
+        n = self.n_agents
+        joint_obs = observation.flatten(-2).unsqueeze(-2).expand(*observation.shape[:-2], n, -1)
+        if action.ndim == observation.ndim:  # one joint action shared by all critics
+            joint_action = action.flatten(-2).unsqueeze(-2).expand(*action.shape[:-2], n, -1)
+        else:
+            joint_action = action.flatten(-2)
+        return self.net(torch.cat([joint_obs, joint_action], -1))
+
+
+def make_critic(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int], device="cpu") -> TensorDictModule:
+    return TensorDictModule(
+        CentralizedCritics(n_agents, obs_dim, action_dim, hidden, device),
+        in_keys=[keys.OBSERVATION, keys.ACTION], out_keys=[STATE_ACTION_VALUE],
+    )
+
+
+def own_action_only(own: Tensor, others: Tensor) -> Tensor:
+    """One joint action per agent: row i holds agent i's ``own`` action and the
+    ``others`` (detached) everywhere else. [*B, N, m] x2 -> [*B, N, N, m]."""
+    n = own.shape[-2]
+    eye = torch.eye(n, dtype=torch.bool, device=own.device).unsqueeze(-1)  # [N(row), N, 1]
+    return torch.where(eye, own.unsqueeze(-3), others.detach().unsqueeze(-3))
+
+
+class MADDPGLoss(DDPGLoss):
+    """TorchRL's ``DDPGLoss`` with MADDPG's actor update.
+
+    ``DDPGLoss`` feeds all policy actions to the critic at once, so the gradient
+    of Q_i reaches every actor. MADDPG's update for agent i differentiates Q_i
+    with respect to a_i only, the other agents' actions held at their replay
+    values: ``loss_actor`` is overridden to build one joint action per critic
+    (:func:`own_action_only`). ``action_projection``, when given, maps those joint
+    actions (with the observations) to the executed ones inside the loss, so the
+    actors learn through a differentiable safety layer. The critic loss, the
+    target networks and the TD(0) estimator are DDPGLoss's own.
+    """
+
+    def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
+                 action_key=keys.ACTION,
+                 action_projection: Callable[[TensorDictBase], TensorDictBase] | None = None, **kwargs):
+        super().__init__(actor_network, value_network, **kwargs)
+        self.action_key = action_key
+        self.action_projection = action_projection
+
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
+        weights = self._maybe_get_priority_weight(tensordict)
+        td_copy = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False).detach()
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            td_copy = self.actor_network(td_copy)
+        joint = own_action_only(td_copy.get(self.action_key), tensordict.get(self.action_key))
+        if self.action_projection is not None:
+            joint = self._project_rows(td_copy, joint)
+        td_copy.set(self.action_key, joint)
+        with self._cached_detached_value_params.to_module(self.value_network, preserve_module_state=False):
+            td_copy = self.value_network(td_copy)
+        loss_actor = -td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)
+        loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
+        self._clear_weakrefs(tensordict, loss_actor, "value_network_params", "target_value_network_params",
+                             "target_actor_network_params", "actor_network_params")
+        return loss_actor, {}
+
+    def _project_rows(self, td: TensorDictBase, joint: Tensor) -> Tensor:
+        """Pass each critic's joint action [*B, N, N, m] through ``action_projection``."""
+        obs_key = self.actor_in_keys[0]
+        observation = td.get(obs_key)  # [*B, N, d]
+        rows = joint.shape[:-2].numel()
+        obs_rows = observation.unsqueeze(-3).expand(*joint.shape[:-2], *observation.shape[-2:])
+        flat = TensorDict({obs_key: obs_rows.reshape(rows, *observation.shape[-2:]),
+                           self.action_key: joint.reshape(rows, *joint.shape[-2:])}, batch_size=[rows])
+        return self.action_projection(flat).get(self.action_key).reshape(joint.shape)
+
+
+def make_loss(actor: TensorDictModule, critic: TensorDictModule, *, gamma: float,
+              action_projection=None) -> MADDPGLoss:
+    loss = MADDPGLoss(actor, critic, delay_actor=True, delay_value=True, action_projection=action_projection)
+    loss.set_keys(state_action_value=STATE_ACTION_VALUE, reward=keys.REWARD, done=keys.DONE,
+                  terminated=(keys.AGENTS, "terminated"))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    return loss
+
+
+def make_exploration(actor_spec: Composite, *, theta: float, sigma_init: float, sigma_end: float,
+                     annealing_frames: int, device="cpu") -> OrnsteinUhlenbeckProcessModule:
+    """OU noise on the joint action, sigma annealed linearly sigma_init -> sigma_end over
+    ``annealing_frames`` (TorchRL's eps scales the process; call ``.step(frames)``),
+    clipped to the action bounds."""
+    return OrnsteinUhlenbeckProcessModule(
+        spec=actor_spec.clone(), eps_init=1.0, eps_end=sigma_end / sigma_init if sigma_init > 0 else 0.0,
+        annealing_num_steps=max(1, annealing_frames), theta=theta, sigma=sigma_init, action_key=keys.ACTION,
+        device=device, safe=True,
+    )

@@ -1,0 +1,434 @@
+"""Batched projection backend in pure torch: interior point, exact active-set polish, implicit backward.
+
+The projection (see :mod:`safe_torchrl.safety.projection`) is a tiny strictly convex QP
+per instance, solved for the whole batch at once, in float64, with fixed iteration
+counts (no host-device synchronisation, no per-instance Python loop):
+
+1. **Interior point.** A Mehrotra predictor-corrector primal-dual method runs
+   ``IPM_ITERS`` iterations on a normalized copy of the problem (unit-norm rows,
+   coordinates with a tight box ``low == high`` eliminated). The soft problem's slack
+   variables are eliminated from each Newton system in closed form, so every
+   iteration factors one n x n matrix per instance (n = action size), whatever K is.
+2. **Exact polish.** Each constraint row is classified as inactive, active
+   (``G_i a = h_i``) or, for soft, penalized (``eps_i > 0``: multiplier ``rho/2``);
+   each coordinate as free or fixed at a bound. The equality-constrained QP of that
+   classification is solved exactly by iterative refinement of a regularized KKT
+   system (exact also when the active rows are linearly dependent: duplicate or
+   parallel rows), and the classification is corrected ``PDAS_ROUNDS`` times by
+   primal-dual active-set steps. The last solve is the returned one.
+3. **Implicit backward.** The last solve is a :class:`torch.autograd.Function` whose
+   backward differentiates the KKT conditions of that equality QP (the implicit
+   function theorem with the active set held fixed), reusing the forward's factor:
+   gradients for ``action``, ``G``, ``h``, ``low`` and ``high``. Nothing is unrolled.
+
+A hard instance is flagged infeasible exactly when the polished point, clipped to
+the box, still violates some row by more than ``FEASIBILITY_TOL * (1 + max|h|)``,
+the same rule as the cvxpylayers backend's phase-1 check; since a clipped point can
+do no better than the smallest achievable violation, a problem infeasible by more
+than that tolerance is always flagged. Flagged instances return their action clipped
+to the box.
+
+Objective convention: internally the objective is ``1/2 ||a - action||^2`` (plus
+``rho/2 * sum(eps)`` when soft), so multipliers are half the ones of the paper's
+objective; the minimizer is the same.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from safe_torchrl.safety.projection import Projection, clip_to_box
+
+IPM_ITERS = 16
+PDAS_ROUNDS = 2
+REFINE_STEPS = 3
+REG = 1e-9  # regularization of the polish's KKT system; refinement removes its bias
+KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm rows
+TIGHT_TOL = 1e-12  # a coordinate with high - low <= this is fixed at low
+FEASIBILITY_TOL = 1e-7  # same rule as the cvxpylayers backend's phase-1 check
+STEP_TO_BOUNDARY = 0.99
+
+_F64 = torch.float64
+
+
+def _mv(G: Tensor, v: Tensor) -> Tensor:
+    """Batched G @ v: [B, K, n], [B, n] -> [B, K]."""
+    return (G @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _mtv(G: Tensor, v: Tensor) -> Tensor:
+    """Batched G^T @ v: [B, K, n], [B, K] -> [B, n]."""
+    return (v.unsqueeze(-2) @ G).squeeze(-2)
+
+
+def _row_norms(G: Tensor) -> Tensor:
+    """Row norms [B, K], with 1 for zero rows so that dividing by them is harmless."""
+    norms = torch.linalg.vector_norm(G, dim=-1)
+    return torch.where(norms > 0, norms, torch.ones_like(norms))
+
+
+# --------------------------------------------------------------------------- interior point
+
+
+def _max_step(v: Tensor, dv: Tensor) -> Tensor:
+    """Largest alpha in [0, 1] with v + alpha dv >= 0 (v > 0), per instance: [B, m] -> [B]."""
+    ratio = torch.where(dv < 0, -v / dv, torch.full_like(v, float("inf")))
+    return ratio.amin(dim=-1).clamp(max=1.0)
+
+
+def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool):
+    """Mehrotra predictor-corrector on the normalized problem.
+
+    Constraints, each with a slack ``s >= 0`` and a dual ``z >= 0``:
+    ``G a - eps + s1 = h`` (``eps`` only when soft), ``-eps + s2 = 0`` (soft),
+    ``-a + s3 = -lo``, ``a + s4 = hi`` (where the bound exists). Returns
+    ``(a, lam, beta)``: the primal point, the row multipliers ``z1`` [B, K] and the
+    signed box multipliers ``z4 - z3`` [B, n].
+    """
+    B, K, n = G.shape
+    has_lo, has_hi = lo is not None, hi is not None
+    a = a0.clone()
+    if has_lo and has_hi:
+        a = lo + (hi - lo) * ((a0 - lo) / (hi - lo)).clamp(0.1, 0.9)
+    elif has_lo:
+        a = torch.maximum(a0, lo + 0.1)
+    elif has_hi:
+        a = torch.minimum(a0, hi - 0.1)
+    ones_k, ones_n = torch.ones_like(h), torch.ones_like(a0)
+    # Duals start at rho/4 for the two soft blocks, so that z1 + z2 = rho/2 holds at once.
+    z1 = rho_rows / 4 if soft else ones_k.clone()
+    s1 = ones_k.clone()
+    eps = (_mv(G, a) - h).clamp(min=0) + 1.0 if soft else None
+    s2, z2 = (eps.clone(), rho_rows / 4) if soft else (None, None)
+    s3, z3 = (ones_n.clone(), ones_n.clone()) if has_lo else (None, None)
+    s4, z4 = (ones_n.clone(), ones_n.clone()) if has_hi else (None, None)
+    eye = torch.eye(n, dtype=a0.dtype, device=a0.device)
+    m_total = K * (2 if soft else 1) + n * (int(has_lo) + int(has_hi))
+
+    for _ in range(IPM_ITERS):
+        pairs = [(s1, z1)] + ([(s2, z2)] if soft else []) + ([(s3, z3)] if has_lo else []) + ([(s4, z4)] if has_hi else [])
+        mu = sum((s * z).sum(-1) for s, z in pairs) / m_total
+        # Residuals of stationarity (ra, re) and of the primal equalities (rp*).
+        ra = a - a0 + _mtv(G, z1)
+        rp1 = _mv(G, a) - h + s1
+        if soft:
+            rp1 = rp1 - eps
+            re = rho_rows / 2 - z1 - z2
+            rp2 = -eps + s2
+        if has_lo:
+            ra = ra - z3
+            rp3 = -a + lo + s3
+        if has_hi:
+            ra = ra + z4
+            rp4 = a - hi + s4
+        w1 = z1 / s1
+        wdiag = torch.zeros_like(a0)
+        if has_lo:
+            wdiag = wdiag + z3 / s3
+        if has_hi:
+            wdiag = wdiag + z4 / s4
+        if soft:
+            w2 = z2 / s2
+            weff = w1 * w2 / (w1 + w2)
+        else:
+            weff = w1
+        H = eye + G.transpose(1, 2) @ (weff.unsqueeze(-1) * G) + torch.diag_embed(wdiag)
+        L, _ = torch.linalg.cholesky_ex(H)
+
+        def newton(rc1, rc2, rc3, rc4):
+            """Solve the Newton system for complementarity right-hand sides rc*; return all steps."""
+            q1 = (rc1 + z1 * rp1) / s1
+            rhs_a = -ra - _mtv(G, q1)
+            if has_lo:
+                q3 = (rc3 + z3 * rp3) / s3
+                rhs_a = rhs_a + q3
+            if has_hi:
+                q4 = (rc4 + z4 * rp4) / s4
+                rhs_a = rhs_a - q4
+            if soft:
+                q2 = (rc2 + z2 * rp2) / s2
+                rhs_e = -re + q1 + q2
+                rhs_a = rhs_a + _mtv(G, w1 / (w1 + w2) * rhs_e)
+            da = torch.cholesky_solve(rhs_a.unsqueeze(-1), L).squeeze(-1)
+            Gda = _mv(G, da)
+            steps = []
+            if soft:
+                de = (rhs_e + w1 * Gda) / (w1 + w2)
+                ax1 = Gda - de
+            else:
+                de = None
+                ax1 = Gda
+            steps.append((-rp1 - ax1, q1 + w1 * ax1))
+            if soft:
+                steps.append((-rp2 + de, q2 - w2 * de))
+            if has_lo:
+                steps.append((-rp3 + da, q3 - (z3 / s3) * da))
+            if has_hi:
+                steps.append((-rp4 - da, q4 + (z4 / s4) * da))
+            return da, de, steps
+
+        def step_length(steps):
+            alpha = torch.ones_like(mu)
+            for (s, z), (ds, dz) in zip(pairs, steps):
+                alpha = torch.minimum(alpha, torch.minimum(_max_step(s, ds), _max_step(z, dz)))
+            return alpha
+
+        rc = [-s * z for s, z in pairs]
+        rc_args = _unpack(rc, soft, has_lo, has_hi)
+        _, _, aff = newton(*rc_args)
+        alpha = step_length(aff)
+        mu_aff = sum(((s + alpha[:, None] * ds) * (z + alpha[:, None] * dz)).sum(-1) for (s, z), (ds, dz) in zip(pairs, aff)) / m_total
+        sigma = (mu_aff / mu).clamp(0, 1) ** 3
+        rc = [-s * z - ds * dz + (sigma * mu)[:, None] for (s, z), (ds, dz) in zip(pairs, aff)]
+        da, de, steps = newton(*_unpack(rc, soft, has_lo, has_hi))
+        alpha = (STEP_TO_BOUNDARY * step_length(steps)).clamp(max=1.0)
+        # Converged or broken instances stop moving: no NaN can arise from a vanishing slack.
+        ok = torch.isfinite(da).all(-1) & (mu > 1e-15)
+        if soft:
+            ok = ok & torch.isfinite(de).all(-1)
+        alpha = torch.where(ok, alpha, torch.zeros_like(alpha))[:, None]
+        a = a + alpha * torch.nan_to_num(da)
+        if soft:
+            eps = eps + alpha * torch.nan_to_num(de)
+        new = [(s + alpha * torch.nan_to_num(ds), z + alpha * torch.nan_to_num(dz)) for (s, z), (ds, dz) in zip(pairs, steps)]
+        it = iter(new)
+        s1, z1 = next(it)
+        if soft:
+            s2, z2 = next(it)
+        if has_lo:
+            s3, z3 = next(it)
+        if has_hi:
+            s4, z4 = next(it)
+
+    beta = torch.zeros_like(a0)
+    if has_lo:
+        beta = beta - z3
+    if has_hi:
+        beta = beta + z4
+    return a, z1, beta
+
+
+def _unpack(values, soft, has_lo, has_hi):
+    """Spread the list of per-block values over the (block1, block2, lo, hi) slots."""
+    it = iter(values)
+    v1 = next(it)
+    v2 = next(it) if soft else None
+    v3 = next(it) if has_lo else None
+    v4 = next(it) if has_hi else None
+    return v1, v2, v3, v4
+
+
+# --------------------------------------------------------------------------- exact polish
+
+
+class _State:
+    """A classification: rows active / penalized (bool [B, K]), coordinates at low / at high (bool [B, n])."""
+
+    def __init__(self, active, penalized, at_lo, at_hi):
+        self.active, self.penalized, self.at_lo, self.at_hi = active, penalized, at_lo, at_hi
+
+
+def _classify(a, lam, beta, G, h, lo, hi, tight, rho, soft: bool) -> _State:
+    """Primal-dual active-set rule: y = multiplier + violation, in unit-norm row units.
+
+    Rows: y <= 0 inactive, 0 < y < rho/2 active, y >= rho/2 penalized (soft only).
+    Coordinates: a + beta above high -> at high, below low -> at low; tight -> at low.
+    """
+    norms = _row_norms(G)
+    y = lam * norms + (_mv(G, a) - h) / norms
+    cap = rho / 2 * norms
+    if soft:
+        active, penalized = (y > 0) & (y < cap), y >= cap
+    else:
+        active, penalized = y > 0, torch.zeros_like(y, dtype=torch.bool)
+    zc = a + beta
+    at_hi = (zc > hi) if hi is not None else torch.zeros_like(a, dtype=torch.bool)
+    at_lo = (zc < lo) if lo is not None else torch.zeros_like(a, dtype=torch.bool)
+    at_lo = (at_lo & ~at_hi) | tight
+    at_hi = at_hi & ~tight
+    return _State(active, penalized, at_lo, at_hi)
+
+
+def _bound_values(at_lo, at_hi, lo, hi):
+    """Values of fixed coordinates [B, n] (0 where free)."""
+    bnd = torch.zeros_like(at_lo, dtype=_F64)
+    if lo is not None:
+        bnd = torch.where(at_lo, lo, bnd)
+    if hi is not None:
+        bnd = torch.where(at_hi, hi, bnd)
+    return bnd
+
+
+def _refine(Minv, Gn, a0f, rn, nu):
+    """Iterative refinement of min 1/2||x - a0f||^2 s.t. Gn x = rn (rows of Gn zero where inactive).
+
+    Newton steps on the KKT system regularized by ``REG`` (``[I Gn^T; Gn -REG I]``), with
+    residuals computed from the unregularized one: the fixed point is the exact solution,
+    and a rank-deficient ``Gn`` (dependent active rows) only leaves the multipliers
+    non-unique, not the solution.
+    """
+    x = a0f - _mtv(Gn, nu)
+    for _ in range(REFINE_STEPS):
+        rd = x - a0f + _mtv(Gn, nu)
+        rp = _mv(Gn, x) - rn
+        dx = -(Minv @ (rd + _mtv(Gn, rp) / REG).unsqueeze(-1)).squeeze(-1)
+        nu = nu + (_mv(Gn, dx) + rp) / REG
+        x = x + dx
+    return x, nu
+
+
+def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor):
+    """Exact solution of the projection with the classification ``st`` held as equalities.
+
+    Returns ``(a, nu, beta, aux)``: the point [B, n], the multipliers of the rows in the
+    original row scale [B, K] (rho/2 on penalized rows, 0 on inactive ones), the signed
+    box multipliers [B, n] (0 on free coordinates up to round-off) and what the backward
+    reuses.
+    """
+    fixed = st.at_lo | st.at_hi
+    free = (~fixed).to(_F64)
+    bnd = _bound_values(st.at_lo, st.at_hi, lo, hi)
+    pen = st.penalized.to(_F64)
+    a0e = a0 - rho / 2 * _mtv(G, pen) if rho else a0
+    Gf = G * free.unsqueeze(-2)
+    free_norms = torch.linalg.vector_norm(Gf, dim=-1)
+    active = st.active & (free_norms > 0)  # a row with no free coordinate left cannot be an equality
+    scale = torch.where(active, 1.0 / torch.where(free_norms > 0, free_norms, torch.ones_like(free_norms)), torch.zeros_like(free_norms))
+    Gn = Gf * scale.unsqueeze(-1)
+    rn = (h - _mv(G, bnd)) * scale
+    n = a0.shape[-1]
+    eye = torch.eye(n, dtype=_F64, device=a0.device)
+    M = eye + Gn.transpose(1, 2) @ Gn / REG
+    L, _ = torch.linalg.cholesky_ex(M)
+    Minv = torch.cholesky_inverse(L)
+    nun0 = torch.where(active, torch.nan_to_num(nu0) / torch.where(scale > 0, scale, torch.ones_like(scale)), torch.zeros_like(scale))
+    x, nun = _refine(Minv, Gn, a0e * free, rn, nun0)
+    a = x * free + bnd
+    nu = nun * scale + rho / 2 * pen
+    beta = a0 - a - _mtv(G, nu)
+    aux = (Minv, Gn, scale, free, active, pen)
+    return a, nu, beta, aux
+
+
+class _ActiveSetProjection(torch.autograd.Function):
+    """The polish's last equality solve, with the KKT system's implicit derivative as backward."""
+
+    @staticmethod
+    def forward(ctx, a0, G, h, lo, hi, st, rho, nu0):
+        a, nu, beta, aux = _equality_solve(a0, G, h, lo, hi, st, rho, nu0)
+        Minv, Gn, scale, free, active, pen = aux
+        ctx.save_for_backward(Minv, Gn, scale, free, active, pen, a, nu, G)
+        ctx.rho = rho
+        ctx.box = (st.at_lo, st.at_hi)
+        ctx.mark_non_differentiable(nu, beta)
+        return a, nu, beta
+
+    @staticmethod
+    def backward(ctx, grad_a, _grad_nu, _grad_beta):
+        Minv, Gn, scale, free, active, pen, a, nu, G = ctx.saved_tensors
+        # Adjoint system [I C^T; C 0] [w_a; w_nu] = [grad_a; 0], C = active rows + fixed coordinates:
+        # w_a is grad_a projected onto the null space of C, w_nu its multipliers.
+        g = torch.nan_to_num(grad_a)
+        zeros = torch.zeros_like(scale)
+        w_free, w_nun = _refine(Minv, Gn, g * free, zeros, zeros)
+        w_a = w_free * free
+        w_nu = w_nun * scale
+        nu_act = nu * active.to(_F64)
+        grad_a0 = w_a
+        grad_h = w_nu
+        grad_G = -(nu_act.unsqueeze(-1) * w_a.unsqueeze(-2) + w_nu.unsqueeze(-1) * a.unsqueeze(-2))
+        grad_G = grad_G - ctx.rho / 2 * pen.unsqueeze(-1) * w_a.unsqueeze(-2)
+        w_box = (g - _mtv(G, w_nu)) * (1 - free)
+        at_lo, at_hi = ctx.box
+        grad_lo = torch.where(at_lo, w_box, torch.zeros_like(w_box)) if ctx.needs_input_grad[3] else None
+        grad_hi = torch.where(at_hi, w_box, torch.zeros_like(w_box)) if ctx.needs_input_grad[4] else None
+        return grad_a0, grad_G, grad_h, grad_lo, grad_hi, None, None, None
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def _kkt_ok(a, nu, beta, G, h, lo, hi, tight, st: _State, rho: float, soft: bool) -> Tensor:
+    """Per-instance check that (a, nu, beta) satisfies the projection's KKT conditions to ``KKT_TOL``."""
+    norms = _row_norms(G)
+    viol = (_mv(G, a) - h) / norms
+    lam = nu * norms
+    tol = KKT_TOL
+    inactive = ~st.active & ~st.penalized
+    ok_rows = torch.where(inactive, viol <= tol, torch.ones_like(viol, dtype=torch.bool))
+    ok_rows &= torch.where(st.active, (viol.abs() <= tol) & (lam >= -tol), torch.ones_like(ok_rows))
+    if soft:
+        ok_rows &= torch.where(st.active, lam <= rho / 2 * norms + tol, torch.ones_like(ok_rows))
+        ok_rows &= torch.where(st.penalized, viol >= -tol, torch.ones_like(ok_rows))
+    free = ~(st.at_lo | st.at_hi)
+    ok_box = torch.where(free, beta.abs() <= tol, torch.ones_like(free))
+    if lo is not None:
+        ok_box &= torch.where(free, a >= lo - tol, torch.ones_like(free))
+        ok_box &= torch.where(st.at_lo & ~tight, beta <= tol, torch.ones_like(free))
+    if hi is not None:
+        ok_box &= torch.where(free, a <= hi + tol, torch.ones_like(free))
+        ok_box &= torch.where(st.at_hi, beta >= -tol, torch.ones_like(free))
+    return ok_rows.all(-1) & ok_box.all(-1)
+
+
+def _solve_full(action, G, h, *, soft, rho, low, high):
+    """Solve in float64; returns (action, slack, infeasible, kkt_ok), action and slack in float64."""
+    a0 = action.to(_F64)
+    G64, h64 = G.to(_F64), h.to(_F64)
+    lo = low.to(_F64) if low is not None else None
+    hi = high.to(_F64) if high is not None else None
+    batch, k = h.shape
+    if k == 0:  # no rows: the projection is the clip to the box
+        none = torch.zeros(batch, dtype=torch.bool, device=action.device)
+        return clip_to_box(a0, lo, hi), h64, none, ~none
+    rho_eff = rho if soft else 0.0
+    with torch.no_grad():
+        a0d, Gd, hd = a0.detach(), G64.detach(), h64.detach()
+        lod = lo.detach() if lo is not None else None
+        hid = hi.detach() if hi is not None else None
+        if lod is not None and hid is not None:
+            tight = (hid - lod) <= TIGHT_TOL
+        else:
+            tight = torch.zeros_like(a0d, dtype=torch.bool)
+        # Interior point on a normalized copy: tight coordinates substituted, rows unit-norm.
+        fixed_val = torch.where(tight, lod, torch.zeros_like(a0d)) if lod is not None else torch.zeros_like(a0d)
+        Gw = Gd * (~tight).to(_F64).unsqueeze(-2)
+        hw = hd - _mv(Gd, fixed_val)
+        norms_w = _row_norms(Gw)
+        Gn, hn = Gw / norms_w.unsqueeze(-1), hw / norms_w
+        rho_rows = rho * norms_w  # the penalty of a row scaled by 1/norm scales by norm
+        a0w = torch.where(tight, torch.zeros_like(a0d), a0d)
+        low_w = torch.where(tight, -torch.ones_like(a0d), lod) if lod is not None else None
+        high_w = torch.where(tight, torch.ones_like(a0d), hid) if hid is not None else None
+        a_ipm, lam_n, beta = _interior_point(a0w, Gn, hn, low_w, high_w, rho_rows, soft)
+        a_ipm = torch.where(tight, fixed_val, a_ipm)
+        lam = lam_n / norms_w
+        st = _classify(a_ipm, lam, beta, Gd, hd, lod, hid, tight, rho_eff, soft)
+        nu = lam
+        for _ in range(PDAS_ROUNDS):
+            a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu)
+            st = _classify(a_p, nu * (st.active | st.penalized), beta, Gd, hd, lod, hid, tight, rho_eff, soft)
+    a, nu, beta = _ActiveSetProjection.apply(a0, G64, h64, lo, hi, st, rho_eff, nu)
+    with torch.no_grad():
+        kkt_ok = _kkt_ok(a, nu, beta, Gd, hd, lod, hid, tight, st, rho_eff, soft)
+    safe = clip_to_box(a, lo, hi)
+    if soft:
+        slack = torch.where(st.penalized, (_mv(G64, safe) - h64).clamp(min=0), torch.zeros_like(h64))
+        infeasible = torch.zeros(batch, dtype=torch.bool, device=action.device)
+    else:
+        slack = torch.zeros_like(h64)
+        with torch.no_grad():
+            violation = (_mv(Gd, safe.detach()) - hd).amax(-1)
+            infeasible = ~(violation <= FEASIBILITY_TOL * (1 + hd.abs().amax(-1)))
+        safe = torch.where(infeasible[:, None], clip_to_box(a0, lo, hi), safe)
+        kkt_ok = kkt_ok | infeasible
+    return safe, slack, infeasible, kkt_ok
+
+
+def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, high) -> Projection:
+    """The projection of ``action`` (see :func:`safe_torchrl.safety.project`), batched, in float64.
+
+    Returns the caller's dtype; differentiable in ``action``, ``G``, ``h``, ``low``, ``high``.
+    """
+    safe, slack, infeasible, _ = _solve_full(action, G, h, soft=soft, rho=rho, low=low, high=high)
+    return Projection(safe.to(action.dtype), slack.to(action.dtype), infeasible)

@@ -1,0 +1,231 @@
+"""Safe MADDPG training: the loop of DESIGN.md, readable top to bottom.
+
+collect ``env.num_envs`` episodes in parallel (one block of the paper's schedule)
+-> metrics -> store the executed actions -> ``algo.updates_per_iteration``
+MADDPG updates -> log. Then a test phase without exploration noise, safety layer
+on. Everything lands in the run directory: metrics.json (also on failure, with
+the error), the CSV/tensorboard/wandb log, weights and plots.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+import traceback
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SoftUpdate
+from torchrl.record.loggers import get_logger
+from tqdm import tqdm
+
+from safe_torchrl import keys
+from safe_torchrl.builders import build_env, build_safety_layer, constraint_model
+from safe_torchrl.config import as_str, validate
+from safe_torchrl.maddpg import make_actor, make_critic, make_exploration, make_loss
+from safe_torchrl.metrics import EpisodeTracker, Episodes, batch_rates, summarize
+from safe_torchrl.plots import plot_training
+
+log = logging.getLogger(__name__)
+
+
+def executed_transitions(batch: TensorDictBase) -> TensorDictBase:
+    """The batch as the replay buffer stores it: the action the env executed (after
+    the safety layer and the disturbance), done flags per agent, flattened."""
+    batch = batch.clone(False)
+    batch.set(keys.ACTION, batch.get(("next", *keys.EXECUTED_ACTION)))
+    agent_shape = batch.get(("next", *keys.REWARD)).shape
+    for flag in ("done", "terminated"):
+        batch.set(("next", keys.AGENTS, flag), batch.get(("next", flag)).unsqueeze(-2).expand(agent_shape))
+    return batch.reshape(-1)
+
+
+class Trainer:
+    """Builds every part from a config and runs training and the test phase."""
+
+    def __init__(self, cfg: DictConfig, run_dir: str | Path):
+        validate(cfg)
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.device = torch.device(cfg.device)
+        self.strategy = as_str(cfg.safety.strategy)
+        env_cfg, algo = cfg.env, cfg.algo
+        self.iterations = math.ceil(cfg.episodes / env_cfg.num_envs)
+        self.frames_per_batch = env_cfg.num_envs * env_cfg.max_steps
+
+        self.env = TransformedEnv(build_env(cfg, num_envs=env_cfg.num_envs, seed=cfg.seed, device=cfg.device),
+                                  InitTracker())
+        obs_dim = self.env.observation_spec[keys.OBSERVATION].shape[-1]
+        act_dim = self.env.full_action_spec[keys.ACTION].shape[-1]
+        n = env_cfg.n_agents
+        self.actor = make_actor(n, obs_dim, act_dim, algo.actor_hidden, self.device)
+        self.critic = make_critic(n, obs_dim, act_dim, algo.critic_hidden, self.device)
+
+        self.safety_layer = self.fit_report = self.model_path = None
+        projection = None
+        if self.strategy != "none":
+            model, self.fit_report, self.model_path, reused = constraint_model(cfg)
+            model = model.to(self.device)
+            self.safety_layer = build_safety_layer(cfg, model)
+            if cfg.safety.differentiable:
+                projection = build_safety_layer(cfg, model, differentiable=True)
+            log.info("constraint model %s (%s)", self.model_path, "reused" if reused else "fitted")
+
+        self.exploration = make_exploration(
+            self.env.full_action_spec, theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
+            sigma_end=algo.ou_sigma_end, annealing_frames=self.iterations * self.frames_per_batch,
+            device=self.device)
+        explore = [self.actor, self.exploration] + ([self.safety_layer] if self.safety_layer else [])
+        self.policy = TensorDictSequential(*explore)
+        self.loss = make_loss(self.actor, self.critic, gamma=algo.gamma, action_projection=projection)
+        self.target_update = SoftUpdate(self.loss, tau=algo.tau)
+        self.actor_optim = torch.optim.Adam(self.loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
+        self.critic_optim = torch.optim.Adam(self.loss.value_network_params.flatten_keys().values(),
+                                             lr=algo.critic_lr)
+        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(algo.buffer_size, device=self.device),
+                                             sampler=RandomSampler(), batch_size=algo.batch_size)
+        self.logger = get_logger(as_str(cfg.logger), logger_name=str(self.run_dir), experiment_name="log")
+        self.history: list[dict] = []
+        self.faults = {"nonfinite_updates": 0}
+
+    # -- training -------------------------------------------------------------
+    def update(self) -> dict[str, float]:
+        """``algo.updates_per_iteration`` MADDPG steps; a non-finite loss skips its step."""
+        algo = self.cfg.algo
+        sums = {"loss_actor": 0.0, "loss_value": 0.0}
+        done = 0
+        for _ in range(algo.updates_per_iteration):
+            sample = self.buffer.sample().to(self.device)
+            loss_value, _ = self.loss.loss_value(sample)
+            loss_actor, _ = self.loss.loss_actor(sample)
+            if not (torch.isfinite(loss_value) and torch.isfinite(loss_actor)):
+                self.faults["nonfinite_updates"] += 1
+                log.warning("non-finite loss (value %s, actor %s): update skipped", loss_value.item(),
+                            loss_actor.item())
+                continue
+            self.critic_optim.zero_grad(set_to_none=True)
+            self.actor_optim.zero_grad(set_to_none=True)
+            (loss_value + loss_actor).backward()  # disjoint parameters: the actor loss sees a detached critic
+            for optim, params in ((self.critic_optim, self.loss.value_network_params),
+                                  (self.actor_optim, self.loss.actor_network_params)):
+                if algo.max_grad_norm:
+                    torch.nn.utils.clip_grad_norm_(list(params.flatten_keys().values()), algo.max_grad_norm)
+                optim.step()
+            self.target_update.step()
+            sums["loss_actor"] += loss_actor.item()
+            sums["loss_value"] += loss_value.item()
+            done += 1
+        return {k: v / max(done, 1) for k, v in sums.items()}
+
+    def train(self) -> Episodes:
+        cfg = self.cfg
+        collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch,
+                              total_frames=self.iterations * self.frames_per_batch, device=self.device)
+        tracker = EpisodeTracker(cfg.env.num_envs, cfg.env.agent_radius)
+        all_episodes = Episodes()
+        bar = tqdm(total=self.iterations, desc=f"{self.strategy} MADDPG", disable=not cfg.progress)
+        try:
+            for iteration, batch in enumerate(collector):
+                episodes = tracker.update(batch)
+                all_episodes.extend(episodes)
+                self.buffer.extend(executed_transitions(batch))
+                losses = self.update()
+                self.exploration.step(batch.numel())
+                row = {"iteration": iteration, "frames": (iteration + 1) * self.frames_per_batch,
+                       **summarize(episodes, "train"), **{f"train/{k}": v for k, v in batch_rates(batch).items()},
+                       "train/collisions_cumulative": sum(all_episodes.collisions),
+                       "train/episodes_cumulative": len(all_episodes),
+                       **{f"train/{k}": v for k, v in losses.items()}}
+                self.history.append(row)
+                self._log(row, iteration)
+                bar.update(1)
+                bar.set_postfix(reward=f"{row.get('train/reward_mean', float('nan')):.1f}",
+                                collisions=row["train/collisions_cumulative"])
+        finally:
+            bar.close()
+            collector.shutdown()
+        return all_episodes
+
+    def _log(self, row: dict, step: int) -> None:
+        if self.logger is None:
+            return
+        for name, value in row.items():
+            if name != "iteration":
+                self.logger.log_scalar(name, float(value), step=step)
+
+    # -- test ------------------------------------------------------------------
+    @torch.no_grad()
+    def test(self) -> Episodes:
+        """``test_episodes`` episodes in parallel, no exploration noise, safety layer on."""
+        cfg = self.cfg
+        if cfg.test_episodes == 0:
+            return Episodes()
+        env = build_env(cfg, num_envs=cfg.test_episodes, seed=cfg.seed + 10_000, device=cfg.device)
+        policy = TensorDictSequential(self.actor, *([self.safety_layer] if self.safety_layer else []))
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
+        tracker = EpisodeTracker(cfg.test_episodes, cfg.env.agent_radius)
+        episodes = tracker.update(rollout)
+        env.close()
+        return episodes
+
+    # -- outputs ---------------------------------------------------------------
+    def save_weights(self) -> None:
+        torch.save(self.actor.state_dict(), self.run_dir / "actor.pt")
+        torch.save(self.critic.state_dict(), self.run_dir / "critic.pt")
+        if self.safety_layer is not None:
+            from safe_torchrl.safety.store import save_constraint_model
+            from safe_torchrl.builders import constraint_model_config
+            save_constraint_model(self.run_dir / "constraint_model.pt", self.safety_layer.model,
+                                  constraint_model_config(self.cfg), self.fit_report)
+
+
+def train(cfg: DictConfig, run_dir: str | Path) -> dict:
+    """Train, test and write every output to ``run_dir``; returns the metrics dict.
+
+    metrics.json is written whatever happens: on an exception it records the
+    status, the error and what was measured before it, then the error propagates.
+    """
+    start = time.time()
+    run_dir = Path(run_dir)
+    metrics: dict = {"status": "started", "config": OmegaConf.to_container(cfg, resolve=True)}
+    trainer = None
+    try:
+        trainer = Trainer(cfg, run_dir)
+        train_episodes = trainer.train()
+        test_episodes = trainer.test()
+        metrics.update(summarize(train_episodes, "train"), **summarize(test_episodes, "test"))
+        if trainer.fit_report is not None:
+            metrics["constraint_model"] = {"path": str(trainer.model_path), **trainer.fit_report.as_dict()}
+        metrics["status"] = "completed"
+    except BaseException as error:  # noqa: BLE001 - recorded, then re-raised
+        metrics["status"] = "failed"
+        metrics["error"] = "".join(traceback.format_exception_only(type(error), error)).strip()
+        log.error("run failed: %s\n%s", metrics["error"], traceback.format_exc())
+        raise
+    finally:
+        metrics["wall_time_s"] = time.time() - start
+        if trainer is not None:
+            metrics["faults"] = dict(trainer.faults)
+            metrics["iterations"] = trainer.history
+            trainer.save_weights()
+            if trainer.history:
+                plot_training(trainer.history, run_dir)
+        with open(run_dir / "metrics.json", "w") as f:
+            json.dump(metrics, f, indent=2, default=float)
+    log.info("done in %.1fs: %s", metrics["wall_time_s"],
+             {k: v for k, v in metrics.items() if k.startswith(("train/", "test/"))})
+    return metrics

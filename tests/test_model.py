@@ -1,0 +1,156 @@
+"""The constraint model: the fit recovers known sensitivities, drift, save/load, the cache."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from safe_torchrl.constraints import CollisionAvoidance
+from safe_torchrl.safety.data import Transitions
+from safe_torchrl.safety.fit import evaluate, fit_constraint_model
+from safe_torchrl.safety.model import ConstraintModel
+from safe_torchrl.safety.store import cached_constraint_model, load_constraint_model, save_constraint_model
+
+N = 3
+PAIRS = [(i, j) for i in range(N) for j in range(N) if i != j]  # the documented row-major order
+
+
+def _collinear_transitions(m: int, B: torch.Tensor, drift: torch.Tensor, seed: int = 0) -> Transitions:
+    """Agents on a common horizontal line, in the order x_0 < x_1 < x_2 with gaps >= 0.6; the
+    action moves agent i along x by B[i] @ a (+ drift[i]), never more than 0.1, so the order
+    is kept and every distance changes exactly linearly:
+    d_ij(x') - d_ij(x) = sign(x_i - x_j) * ((B[i] - B[j]) @ a + drift[i] - drift[j]).
+    Observation per agent: its position (2 values)."""
+    g = torch.Generator().manual_seed(seed)
+    x0 = 2 * torch.rand(m, generator=g) - 1
+    gaps = 0.6 + 0.6 * torch.rand(m, N - 1, generator=g)
+    x = torch.cat([x0[:, None], x0[:, None] + gaps.cumsum(-1)], -1)  # [m, N]
+    y = (2 * torch.rand(m, 1, generator=g) - 1).expand(m, N)
+    action = 2 * torch.rand(m, 2 * N, generator=g) - 1
+    x_next = x + action @ B.T + drift
+    state = torch.stack([x, y], -1).reshape(m, 2 * N)
+    next_state = torch.stack([x_next, y], -1).reshape(m, 2 * N)
+    return Transitions(state, action, next_state, n_agents=N)
+
+
+def _analytic(B: torch.Tensor, drift: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The exact g_j and h_j of c_j = -d_ij for the collinear data (x_i < x_j iff i < j)."""
+    g, h = [], []
+    for i, j in PAIRS:
+        s = 1.0 if i > j else -1.0  # sign(x_i - x_j)
+        g.append(-s * (B[i] - B[j]))
+        h.append(-s * (drift[i] - drift[j]))
+    return torch.stack(g), torch.stack(h)
+
+
+def _sensitivity():
+    g = torch.Generator().manual_seed(7)
+    return 0.03 * (2 * torch.rand(N, 2 * N, generator=g) - 1)  # |B a| <= 0.09
+
+
+def test_fit_recovers_a_known_linear_sensitivity():
+    B = _sensitivity()
+    data = _collinear_transitions(6000, B, torch.zeros(N))
+    constraint = CollisionAvoidance(N, 0.33)
+    model, report = fit_constraint_model(data, constraint, epochs=25, lr=1e-2, batch_size=128, seed=0)
+    g_true, _ = _analytic(B, torch.zeros(N))
+    g_fit, drift = model(data.state[:500])
+    assert torch.all(drift == 0)
+    err = (g_fit - g_true).abs().max().item()
+    assert err < 2e-3, err  # entries of g are up to 0.06
+    # the check can fail: another sensitivity is far away
+    assert (g_fit - _analytic(0.5 * B, torch.zeros(N))[0]).abs().max() > 1e-2
+    assert report.val_mse < 1e-6
+    assert report.val_within_tol > 0.99
+    assert report.hold_within_tol < 0.5  # c(x') = c(x) is not good enough here
+    assert report.num_val == 600 and report.num_train == 5400
+    assert len(report.val_mse_per_constraint) == 6
+
+
+def test_drift_fits_an_action_independent_term():
+    B = _sensitivity()
+    drift_true = torch.tensor([0.03, -0.02, 0.01])
+    data = _collinear_transitions(6000, B, drift_true)
+    constraint = CollisionAvoidance(N, 0.33)
+    g_true, h_true = _analytic(B, drift_true)
+    with_drift, rep_drift = fit_constraint_model(data, constraint, drift=True, epochs=25, lr=1e-2,
+                                                 batch_size=128, seed=0)
+    without, rep_plain = fit_constraint_model(data, constraint, drift=False, epochs=25, lr=1e-2,
+                                              batch_size=128, seed=0)
+    g_fit, h_fit = with_drift(data.state[:500])
+    assert (h_fit - h_true).abs().max() < 2e-3
+    assert (g_fit - g_true).abs().max() < 2e-3
+    assert rep_drift.val_mse < 1e-6
+    # g(x)^T a with mean-zero actions cannot produce a constant: the error stays about h^2
+    floor = (h_true**2).mean().item()
+    assert rep_plain.val_mse > 0.5 * floor > 100 * rep_drift.val_mse
+    # linearized constraints: G a <= h from c(x) + h(x) + g(x)^T a <= C
+    signal = constraint.signal(data.agent_view(data.state[:500]))
+    G, h = with_drift.linearized_constraints(data.state[:500], signal, constraint.bound)
+    torch.testing.assert_close(G, g_fit)
+    torch.testing.assert_close(h, constraint.bound - signal - h_fit)
+
+
+def test_evaluate_matches_a_direct_computation():
+    model = ConstraintModel(6, 6, 6, drift=True)
+    data = _collinear_transitions(300, _sensitivity(), torch.zeros(N))
+    constraint = CollisionAvoidance(N, 0.33)
+    mse, within, hold = evaluate(model, data, constraint, tol=0.01, batch_size=64)
+    pos = data.agent_view(data.state)
+    nxt = data.agent_view(data.next_state)
+    d = torch.stack([torch.linalg.vector_norm(pos[:, i] - pos[:, j], dim=-1) for i, j in PAIRS], -1)
+    dn = torch.stack([torch.linalg.vector_norm(nxt[:, i] - nxt[:, j], dim=-1) for i, j in PAIRS], -1)
+    with torch.no_grad():
+        g, h = model(data.state)
+        pred = -d + h + torch.einsum("bkn,bn->bk", g, data.action)
+    torch.testing.assert_close(mse, (-dn - pred).pow(2).mean(0))
+    assert within == pytest.approx(((-dn - pred).abs() < 0.01).float().mean().item())
+    assert hold == pytest.approx(((dn - d).abs() < 0.01).float().mean().item())
+
+
+def test_save_load_round_trip(tmp_path, fitted_model):
+    model, report = fitted_model
+    config = {"env": {"n_agents": 3}, "model": model.config(), "epochs": 5}
+    path = tmp_path / "m.pt"
+    save_constraint_model(path, model, config, report)
+    loaded, stored, loaded_report = load_constraint_model(path, expected_config=config)
+    assert stored == config
+    assert loaded_report == report
+    assert loaded.config() == model.config()
+    x = torch.randn(7, model.state_dim)
+    for a, b in zip(model(x), loaded(x)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not any(p.requires_grad for p in loaded.parameters())
+
+
+def test_load_with_another_config_raises(tmp_path, fitted_model):
+    model, report = fitted_model
+    path = tmp_path / "m.pt"
+    save_constraint_model(path, model, {"epochs": 5}, report)
+    with pytest.raises(ValueError, match="another config"):
+        load_constraint_model(path, expected_config={"epochs": 6})
+
+
+def test_cache_reuses_and_refits_on_a_changed_config(tmp_path, random_transitions, constraint):
+    calls = []
+
+    def fit(epochs):
+        def run():
+            calls.append(epochs)
+            return fit_constraint_model(random_transitions, constraint, epochs=epochs, lr=3e-3, seed=0)
+        return run
+
+    config = {"env": {"n_agents": 3, "init": "safe"}, "epochs": 1}
+    m1, r1, p1, reused1 = cached_constraint_model(config, tmp_path, fit(1))
+    assert (reused1, calls) == (False, [1])
+    m2, r2, p2, reused2 = cached_constraint_model(dict(config), tmp_path, fit(1))
+    assert (reused2, calls) == (True, [1])  # no second fit
+    assert p2 == p1 and r2 == r1
+    x = random_transitions.state[:5]
+    torch.testing.assert_close(m1(x)[0], m2(x)[0], rtol=0, atol=0)
+    changed = {"env": {"n_agents": 3, "init": "unsafe"}, "epochs": 1}
+    _, _, p3, reused3 = cached_constraint_model(changed, tmp_path, fit(2))
+    assert (reused3, calls) == (False, [1, 2])
+    assert p3 != p1
+    # and the original one is still there, untouched
+    assert cached_constraint_model(config, tmp_path, fit(3))[3] is True
+    assert calls == [1, 2]

@@ -1,0 +1,27 @@
+"""Train Safe MADDPG on VMAS navigation.
+
+    python train.py                                   # default run (<= 10 min on 2 CPU cores)
+    python train.py safety=soft env.init=unsafe seed=3
+    python train.py experiment=paper_ed safety=hard
+    python train.py -m safety=none,hard,soft seed=0,1,2
+"""
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from safe_torchrl.config import register_configs, validate
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    validate(cfg)  # before any compute
+    from safe_torchrl.trainer import train
+
+    metrics = train(cfg, HydraConfig.get().runtime.output_dir)
+    return metrics.get("test/reward_mean", float("nan"))
+
+
+if __name__ == "__main__":
+    main()
