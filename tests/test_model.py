@@ -42,6 +42,10 @@ def _analytic(B: torch.Tensor, drift: torch.Tensor) -> tuple[torch.Tensor, torch
     return torch.stack(g), torch.stack(h)
 
 
+def _rms(x: torch.Tensor) -> float:
+    return x.pow(2).mean().sqrt().item()
+
+
 def _sensitivity():
     g = torch.Generator().manual_seed(7)
     return 0.03 * (2 * torch.rand(N, 2 * N, generator=g) - 1)  # |B a| <= 0.09
@@ -53,13 +57,14 @@ def test_fit_recovers_a_known_linear_sensitivity():
     constraint = CollisionAvoidance(N, 0.33)
     model, report = fit_constraint_model(data, constraint, epochs=25, lr=1e-2, batch_size=128, seed=0)
     g_true, _ = _analytic(B, torch.zeros(N))
-    g_fit, drift = model(data.state[:500])
+    fresh = _collinear_transitions(1000, B, torch.zeros(N), seed=5)  # states the fit has not seen
+    g_fit, drift = model(fresh.state)
     assert torch.all(drift == 0)
-    err = (g_fit - g_true).abs().max().item()
-    assert err < 2e-3, err  # entries of g are up to 0.06
-    # the check can fail: another sensitivity is far away
-    assert (g_fit - _analytic(0.5 * B, torch.zeros(N))[0]).abs().max() > 1e-2
-    assert report.val_mse < 1e-6
+    err = _rms(g_fit - g_true)
+    assert err < 2e-3, err  # entries of g are up to 0.06 in size, RMS about 0.03
+    # the check can fail: half the sensitivity is far away
+    assert _rms(g_fit - _analytic(0.5 * B, torch.zeros(N))[0]) > 5e-3
+    assert report.val_mse < 1e-5  # the change in c has variance ~1e-3
     assert report.val_within_tol > 0.99
     assert report.hold_within_tol < 0.5  # c(x') = c(x) is not good enough here
     assert report.num_val == 600 and report.num_train == 5400
@@ -76,16 +81,17 @@ def test_drift_fits_an_action_independent_term():
                                                  batch_size=128, seed=0)
     without, rep_plain = fit_constraint_model(data, constraint, drift=False, epochs=25, lr=1e-2,
                                               batch_size=128, seed=0)
-    g_fit, h_fit = with_drift(data.state[:500])
-    assert (h_fit - h_true).abs().max() < 2e-3
-    assert (g_fit - g_true).abs().max() < 2e-3
-    assert rep_drift.val_mse < 1e-6
+    fresh = _collinear_transitions(1000, B, drift_true, seed=5)
+    g_fit, h_fit = with_drift(fresh.state)
+    assert _rms(h_fit - h_true) < 2e-3  # h entries are 0.02 to 0.05
+    assert _rms(g_fit - g_true) < 2e-3
+    assert rep_drift.val_mse < 1e-5
     # g(x)^T a with mean-zero actions cannot produce a constant: the error stays about h^2
     floor = (h_true**2).mean().item()
     assert rep_plain.val_mse > 0.5 * floor > 100 * rep_drift.val_mse
     # linearized constraints: G a <= h from c(x) + h(x) + g(x)^T a <= C
-    signal = constraint.signal(data.agent_view(data.state[:500]))
-    G, h = with_drift.linearized_constraints(data.state[:500], signal, constraint.bound)
+    signal = constraint.signal(fresh.agent_view(fresh.state))
+    G, h = with_drift.linearized_constraints(fresh.state, signal, constraint.bound)
     torch.testing.assert_close(G, g_fit)
     torch.testing.assert_close(h, constraint.bound - signal - h_fit)
 

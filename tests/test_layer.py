@@ -1,0 +1,188 @@
+"""SafetyLayer and SafetyTransform in real VmasEnv rollouts and a real TorchRL Collector."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.envs.utils import check_env_specs
+
+from conftest import MARGIN, N_AGENTS, SOLVERS
+from safe_torchrl import keys
+from safe_torchrl.constraints import CollisionAvoidance
+from safe_torchrl.envs import make_env
+from safe_torchrl.safety import project
+from safe_torchrl.safety.layer import APPLIED_ACTION, SafetyLayer, SafetyTransform
+from safe_torchrl.safety.model import ConstraintModel
+
+K = N_AGENTS * (N_AGENTS - 1)
+PAIRS = [(i, j) for i in range(N_AGENTS) for j in range(N_AGENTS) if i != j]
+
+
+def make_actor(seed: int = 0) -> TensorDictModule:
+    """A deterministic per-agent policy obs (10) -> action (2) in (-1, 1), strong enough to
+    push the constraints."""
+    torch.manual_seed(seed)
+    net = nn.Sequential(nn.Linear(10, 2), nn.Tanh())
+    with torch.no_grad():
+        net[0].weight.mul_(4.0)
+    return TensorDictModule(net, in_keys=[keys.OBSERVATION], out_keys=[keys.ACTION])
+
+
+def known_g() -> torch.Tensor:
+    g = torch.Generator().manual_seed(42)
+    return 0.5 * torch.randn(K, 2 * N_AGENTS, generator=g)
+
+
+def constant_model(g: torch.Tensor) -> ConstraintModel:
+    """A constraint model whose sensitivity is the constant ``g`` [K, n] for every state."""
+    model = ConstraintModel(10 * N_AGENTS, 2 * N_AGENTS, K, drift=False)
+    with torch.no_grad():
+        model.w2.zero_()
+        model.b2.copy_(g)
+    return model
+
+
+def expected_G_h(observation: torch.Tensor, g: torch.Tensor, margin: float = MARGIN):
+    """G and h of G a <= h for the constant model, computed from the positions directly:
+    -d_ij + g_ij^T a <= -margin  <=>  g_ij^T a <= d_ij - margin."""
+    pos = observation.reshape(-1, N_AGENTS, 10)[..., :2]
+    d = torch.stack([torch.linalg.vector_norm(pos[:, i] - pos[:, j], dim=-1) for i, j in PAIRS], -1)
+    return g.expand(pos.shape[0], K, 2 * N_AGENTS), d - margin
+
+
+def flat(x: torch.Tensor) -> torch.Tensor:
+    """[*B, N, 2] -> [prod(B), 2N]."""
+    return x.reshape(-1, 2 * N_AGENTS)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("soft", [True, False])
+def test_layer_in_a_rollout_equals_project(solver, soft, constraint):
+    g = known_g()
+    layer = SafetyLayer(constant_model(g), constraint, soft=soft, solver=solver)
+    actor = make_actor()
+    env = make_env(4, seed=0)
+    rollout = env.rollout(12, TensorDictSequential(actor, layer))
+    E, T = 4, 12
+    safe, raw = rollout.get(keys.ACTION), rollout.get(keys.RAW_ACTION)
+    obs = rollout.get(keys.OBSERVATION)
+    assert safe.shape == raw.shape == (E, T, N_AGENTS, 2)
+    assert rollout.get(keys.SLACK).shape == (E, T, K)
+    assert rollout.get(keys.INFEASIBLE).shape == (E, T) and rollout.get(keys.INFEASIBLE).dtype == torch.bool
+    assert rollout.get(keys.INTERVENTION).shape == (E, T)
+    # the raw action is the actor's, untouched
+    torch.testing.assert_close(raw, actor(rollout.select(keys.OBSERVATION).clone()).get(keys.ACTION))
+    assert bool((safe.abs() <= 1).all())
+    # the env executed the safe action
+    torch.testing.assert_close(rollout.get(("next", *keys.EXECUTED_ACTION)), safe)
+    # the safe action is project() of the raw action on G, h built from the positions
+    G, h = expected_G_h(obs, g)
+    ref = project(flat(raw), G, h, soft=soft, rho=1000.0, low=-1.0, high=1.0, solver=solver)
+    torch.testing.assert_close(flat(safe), ref.action, atol=1e-5, rtol=0)
+    torch.testing.assert_close(rollout.get(keys.SLACK).reshape(-1, K), ref.slack, atol=1e-5, rtol=0)
+    assert torch.equal(rollout.get(keys.INFEASIBLE).reshape(-1), ref.infeasible)
+    intervention = torch.linalg.vector_norm(flat(safe) - flat(raw), dim=-1)
+    torch.testing.assert_close(rollout.get(keys.INTERVENTION).reshape(-1), intervention, atol=1e-5, rtol=0)
+    assert intervention.max() > 1e-2  # the layer really acted on this rollout
+    env.close()
+
+
+def test_soft_layer_intervenes_when_agents_start_close(fitted_model, constraint):
+    model, _ = fitted_model
+    layer = SafetyLayer(model, constraint, soft=True)
+    env = make_env(48, init="unsafe", seed=5)
+    td = make_actor(1)(env.reset())
+    raw = flat(td.get(keys.ACTION)).clone()
+    state = td.get(keys.OBSERVATION).reshape(48, -1)
+    pos = td.get(keys.OBSERVATION)[..., :2]
+    d = torch.stack([torch.linalg.vector_norm(pos[:, i] - pos[:, j], dim=-1) for i, j in PAIRS], -1)
+    with torch.no_grad():
+        g, _ = model(state)
+    violated = (torch.einsum("bkn,bn->bk", g, raw) > d - MARGIN).any(-1)  # predicted next distance < margin
+    assert (d.min(-1).values < MARGIN).any()  # unsafe init put some agents close
+    assert violated.any() and not violated.all()
+    out = layer(td)
+    intervention = out.get(keys.INTERVENTION)
+    assert bool((intervention[violated] > 1e-4).all())
+    assert bool((intervention[~violated] < 1e-4).all())  # a safe action is left alone
+    safe = flat(out.get(keys.ACTION))
+    slack = out.get(keys.SLACK)
+    # the soft constraint holds with its slack, and slack is used only where the box forces it
+    assert bool((torch.einsum("bkn,bn->bk", g, safe) <= d - MARGIN + slack + 1e-4).all())
+    assert not out.get(keys.INFEASIBLE).any()
+    env.close()
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_transform_records_the_executed_action(solver, constraint):
+    g = known_g()
+    layer = SafetyLayer(constant_model(g), constraint, soft=True, solver=solver)
+    env = make_env(4, seed=1).append_transform(SafetyTransform(layer))
+    check_env_specs(env)
+    actor = make_actor()
+    rollout = env.rollout(10, actor)
+    applied = rollout.get(("next", *APPLIED_ACTION))
+    executed = rollout.get(("next", *keys.EXECUTED_ACTION))
+    torch.testing.assert_close(applied, executed)
+    policy_action = rollout.get(keys.ACTION)  # what the policy wrote: kept as the policy's action
+    torch.testing.assert_close(policy_action, actor(rollout.select(keys.OBSERVATION).clone()).get(keys.ACTION))
+    G, h = expected_G_h(rollout.get(keys.OBSERVATION), g)
+    ref = project(flat(policy_action), G, h, soft=True, rho=1000.0, low=-1.0, high=1.0, solver=solver)
+    torch.testing.assert_close(flat(applied), ref.action, atol=1e-5, rtol=0)
+    torch.testing.assert_close(rollout.get(("next", *keys.SLACK)).reshape(-1, K), ref.slack, atol=1e-5, rtol=0)
+    assert rollout.get(("next", *keys.INTERVENTION)).max() > 1e-2
+    assert rollout.get(("next", *keys.INFEASIBLE)).shape == (4, 10)
+    env.close()
+
+
+def _one_batch(env, policy, frames: int):
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames)
+    try:
+        return next(iter(collector))
+    finally:
+        collector.shutdown()
+
+
+def test_collector_with_the_module_stores_the_applied_action(constraint):
+    g = known_g()
+    layer = SafetyLayer(constant_model(g), constraint, soft=True)
+    env = make_env(4, seed=2)
+    batch = _one_batch(env, TensorDictSequential(make_actor(), layer), frames=32)
+    assert batch.batch_size == (4, 8)
+    stored = batch.get(keys.ACTION)
+    torch.testing.assert_close(stored, batch.get(("next", *keys.EXECUTED_ACTION)))  # stored = applied
+    raw = batch.get(keys.RAW_ACTION)
+    G, h = expected_G_h(batch.get(keys.OBSERVATION), g)
+    ref = project(flat(raw), G, h, soft=True, rho=1000.0, low=-1.0, high=1.0)
+    torch.testing.assert_close(flat(stored), ref.action, atol=1e-5, rtol=0)
+    assert (stored - raw).abs().max() > 1e-2
+    assert batch.get(keys.SLACK).shape == (4, 8, K)
+
+
+def test_collector_with_the_transform_stores_the_applied_action(constraint):
+    g = known_g()
+    layer = SafetyLayer(constant_model(g), constraint, soft=True)
+    env = make_env(4, seed=3).append_transform(SafetyTransform(layer))
+    batch = _one_batch(env, make_actor(), frames=32)
+    assert batch.batch_size == (4, 8)
+    applied = batch.get(("next", *APPLIED_ACTION))
+    torch.testing.assert_close(applied, batch.get(("next", *keys.EXECUTED_ACTION)))
+    G, h = expected_G_h(batch.get(keys.OBSERVATION), g)
+    ref = project(flat(batch.get(keys.ACTION)), G, h, soft=True, rho=1000.0, low=-1.0, high=1.0)
+    torch.testing.assert_close(flat(applied), ref.action, atol=1e-5, rtol=0)
+    assert (applied - batch.get(keys.ACTION)).abs().max() > 1e-2
+
+
+@pytest.mark.parametrize("rho", [0.0, -5.0])
+def test_bad_rho_names_the_value(rho, constraint):
+    with pytest.raises(ValueError, match=rf"rho={rho}"):
+        SafetyLayer(constant_model(known_g()), constraint, rho=rho)
+
+
+def test_bad_solver_and_mismatch(constraint):
+    with pytest.raises(ValueError, match="'osqp'"):
+        SafetyLayer(constant_model(known_g()), constraint, solver="osqp")
+    with pytest.raises(ValueError, match="12"):
+        SafetyLayer(constant_model(known_g()), CollisionAvoidance(4, MARGIN))
