@@ -271,8 +271,12 @@ def test_bad_inputs_raise(solver):
         project(action, G, h[:, :3], soft=True, solver=solver)
     with pytest.raises(ValueError, match=r"\(5,\)"):
         project(action, G, h, soft=True, low=-torch.ones(5, dtype=torch.float64), solver=solver)
-    with pytest.raises(ValueError, match="low"):
+    with pytest.raises(ValueError, match=r"low=1\.0 > high=-1\.0"):
         project(action, G, h, soft=True, low=1.0, high=-1.0, solver=solver)
+    high = torch.ones(6, dtype=torch.float64)
+    high[4] = -1.5
+    with pytest.raises(ValueError, match=r"low=-1\.0 > high=-1\.5 \(instance 0, dimension 4\)"):
+        project(action, G, h, soft=True, low=-1.0, high=high, solver=solver)
 
 
 def test_non_finite_instance_is_flagged_others_solved(solver):

@@ -97,7 +97,9 @@ def project(
     low = _as_bound(low, "low", batch, n, action)
     high = _as_bound(high, "high", batch, n, action)
     if low is not None and high is not None and bool((low > high).any()):
-        raise ValueError("project: the box is empty somewhere (low > high); check `low` and `high`.")
+        b, i = (low > high).nonzero()[0].tolist()
+        raise ValueError(f"project: the box is empty: low={low[b, i].item()} > high={high[b, i].item()} "
+                         f"(instance {b}, dimension {i}); check `low` and `high`.")
     if batch == 0:
         return Projection(action.clone(), action.new_zeros(0, k), torch.zeros(0, dtype=torch.bool, device=action.device))
     # Non-finite instances are solved as harmless stand-ins, then flagged and given the
