@@ -116,7 +116,7 @@ class ConfigSchema:
     test_episodes: int = 100
     seed: int = 0
     device: str = "cpu"
-    threads: int = 0  # torch threads; 0 = leave torch's default
+    threads: int = 1  # torch threads (0 = torch's default); 1 measured fastest here, see docs/BENCHMARKS.md
     logger: LoggerName = LoggerName.csv
     progress: bool = True
 

@@ -201,6 +201,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict:
     """
     start = time.time()
     run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
     metrics: dict = {"status": "started", "config": OmegaConf.to_container(cfg, resolve=True)}
     trainer = None
     try:

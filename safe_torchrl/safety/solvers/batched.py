@@ -39,8 +39,8 @@ from torch import Tensor
 
 from safe_torchrl.safety.projection import Projection, clip_to_box
 
-IPM_ITERS = 16
-PDAS_ROUNDS = 2
+IPM_ITERS = 20
+PDAS_ROUNDS = 3
 REFINE_STEPS = 3
 REG = 1e-9  # regularization of the polish's KKT system; refinement removes its bias
 KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm rows
@@ -67,26 +67,80 @@ def _row_norms(G: Tensor) -> Tensor:
     return torch.where(norms > 0, norms, torch.ones_like(norms))
 
 
+# --------------------------------------------------------------------------- small dense algebra
+
+SMALL_N = 8  # up to this action size, Cholesky runs as vectorized torch ops (faster than per-matrix LAPACK)
+GRAM_CACHE_ELEMENTS = 1 << 22  # outer products G_k G_k^T are cached when B*K*n*n is at most this
+
+
+class _Gram:
+    """``G^T diag(w) G`` for many ``w``: cached outer products when small, bmm otherwise."""
+
+    def __init__(self, G: Tensor):
+        B, K, n = G.shape
+        self.G, self.shape = G, (B, n, n)
+        self.outer = None
+        if B * K * n * n <= GRAM_CACHE_ELEMENTS:
+            self.outer = (G.unsqueeze(-1) * G.unsqueeze(-2)).reshape(B, K, n * n)
+
+    def __call__(self, w: Tensor) -> Tensor:
+        if self.outer is not None:
+            return (w.unsqueeze(-2) @ self.outer).reshape(self.shape)
+        return self.G.transpose(1, 2) @ (w.unsqueeze(-1) * self.G)
+
+
+def _cholesky(H: Tensor) -> Tensor:
+    """Lower Cholesky factor of SPD matrices [B, n, n] (no error raised; no sync)."""
+    n = H.shape[-1]
+    if n > SMALL_N:
+        return torch.linalg.cholesky_ex(H)[0]
+    L = torch.zeros_like(H)
+    for j in range(n):
+        v = H[:, j:, j] - (L[:, j:, :j] * L[:, j : j + 1, :j]).sum(-1)
+        d = v[:, :1].clamp(min=1e-300).sqrt()
+        L[:, j:, j] = v / d
+    return L
+
+
+def _cho_solve(L: Tensor, b: Tensor) -> Tensor:
+    """Solve (L L^T) x = b for b [B, n] or [B, n, m]."""
+    vec = b.ndim == 2
+    if vec:
+        b = b.unsqueeze(-1)
+    n = L.shape[-1]
+    if n > SMALL_N:
+        x = torch.cholesky_solve(b, L)
+    else:
+        y = torch.zeros_like(b)
+        for j in range(n):
+            y[:, j] = (b[:, j] - (L[:, j, :j].unsqueeze(-1) * y[:, :j]).sum(1)) / L[:, j, j : j + 1]
+        x = torch.zeros_like(b)
+        for j in reversed(range(n)):
+            x[:, j] = (y[:, j] - (L[:, j + 1 :, j].unsqueeze(-1) * x[:, j + 1 :]).sum(1)) / L[:, j, j : j + 1]
+    return x.squeeze(-1) if vec else x
+
+
 # --------------------------------------------------------------------------- interior point
 
 
-def _max_step(v: Tensor, dv: Tensor) -> Tensor:
-    """Largest alpha in [0, 1] with v + alpha dv >= 0 (v > 0), per instance: [B, m] -> [B]."""
-    ratio = torch.where(dv < 0, -v / dv, torch.full_like(v, float("inf")))
-    return ratio.amin(dim=-1).clamp(max=1.0)
-
-
 def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool):
-    """Mehrotra predictor-corrector on the normalized problem.
+    """Mehrotra predictor-corrector on the normalized problem, all constraints stacked.
 
-    Constraints, each with a slack ``s >= 0`` and a dual ``z >= 0``:
-    ``G a - eps + s1 = h`` (``eps`` only when soft), ``-eps + s2 = 0`` (soft),
-    ``-a + s3 = -lo``, ``a + s4 = hi`` (where the bound exists). Returns
-    ``(a, lam, beta)``: the primal point, the row multipliers ``z1`` [B, K] and the
-    signed box multipliers ``z4 - z3`` [B, n].
+    Constraints ``A x + s = b``, ``s >= 0``, duals ``z >= 0``, in blocks:
+    ``G a - eps + s = h`` (``eps`` only when soft), ``-eps + s = 0`` (soft),
+    ``-a + s = -lo``, ``a + s = hi`` (where the bound exists). The soft ``eps`` are
+    eliminated from each Newton system in closed form (their block is diagonal), so
+    one n x n SPD matrix is factored per iteration. Returns ``(a, lam, beta)``: the
+    point, the row multipliers [B, K] and the signed box multipliers [B, n].
     """
     B, K, n = G.shape
     has_lo, has_hi = lo is not None, hi is not None
+    gram = _Gram(G)
+    # Block offsets in the stacked constraint vector.
+    o2 = K
+    o3 = o2 + (K if soft else 0)
+    o4 = o3 + (n if has_lo else 0)
+    m = o4 + (n if has_hi else 0)
     a = a0.clone()
     if has_lo and has_hi:
         a = lo + (hi - lo) * ((a0 - lo) / (hi - lo)).clamp(0.1, 0.9)
@@ -94,128 +148,86 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool):
         a = torch.maximum(a0, lo + 0.1)
     elif has_hi:
         a = torch.minimum(a0, hi - 0.1)
-    ones_k, ones_n = torch.ones_like(h), torch.ones_like(a0)
-    # Duals start at rho/4 for the two soft blocks, so that z1 + z2 = rho/2 holds at once.
-    z1 = rho_rows / 4 if soft else ones_k.clone()
-    s1 = ones_k.clone()
-    eps = (_mv(G, a) - h).clamp(min=0) + 1.0 if soft else None
-    s2, z2 = (eps.clone(), rho_rows / 4) if soft else (None, None)
-    s3, z3 = (ones_n.clone(), ones_n.clone()) if has_lo else (None, None)
-    s4, z4 = (ones_n.clone(), ones_n.clone()) if has_hi else (None, None)
-    eye = torch.eye(n, dtype=a0.dtype, device=a0.device)
-    m_total = K * (2 if soft else 1) + n * (int(has_lo) + int(has_hi))
+    Ga = _mv(G, a)
+    parts_b = [h] + ([torch.zeros_like(h)] if soft else []) + ([-lo] if has_lo else []) + ([hi] if has_hi else [])
+    b = torch.cat(parts_b, -1)
+    s = torch.ones(B, m, dtype=a0.dtype, device=a0.device)
+    z = torch.ones_like(s)
+    if soft:
+        eps = (Ga - h).clamp(min=0) + 1.0
+        s[:, o2:o3] = eps
+        # Duals of the two soft blocks start at rho/4 each, so that z1 + z2 = rho/2 holds at once.
+        z[:, :o2] = rho_rows / 4
+        z[:, o2:o3] = rho_rows / 4
+    half_rho = rho_rows / 2
 
+    def A_x(Gx, x, e):
+        parts = [Gx - e if soft else Gx] + ([-e] if soft else []) + ([-x] if has_lo else []) + ([x] if has_hi else [])
+        return torch.cat(parts, -1)
+
+    def box_part(y):
+        """The box blocks' contribution to A^T y for the a-variables."""
+        out = torch.zeros_like(a0)
+        if has_lo:
+            out = out - y[:, o3:o4]
+        if has_hi:
+            out = out + y[:, o4:m]
+        return out
+
+    eye = torch.eye(n, dtype=a0.dtype, device=a0.device)
     for _ in range(IPM_ITERS):
-        pairs = [(s1, z1)] + ([(s2, z2)] if soft else []) + ([(s3, z3)] if has_lo else []) + ([(s4, z4)] if has_hi else [])
-        mu = sum((s * z).sum(-1) for s, z in pairs) / m_total
-        # Residuals of stationarity (ra, re) and of the primal equalities (rp*).
-        ra = a - a0 + _mtv(G, z1)
-        rp1 = _mv(G, a) - h + s1
+        mu = (s * z).mean(-1)
+        rp = A_x(Ga, a, eps if soft else None) + s - b
+        W = z / s
+        w1 = W[:, :o2]
         if soft:
-            rp1 = rp1 - eps
-            re = rho_rows / 2 - z1 - z2
-            rp2 = -eps + s2
-        if has_lo:
-            ra = ra - z3
-            rp3 = -a + lo + s3
-        if has_hi:
-            ra = ra + z4
-            rp4 = a - hi + s4
-        w1 = z1 / s1
-        wdiag = torch.zeros_like(a0)
-        if has_lo:
-            wdiag = wdiag + z3 / s3
-        if has_hi:
-            wdiag = wdiag + z4 / s4
-        if soft:
-            w2 = z2 / s2
-            weff = w1 * w2 / (w1 + w2)
+            w2 = W[:, o2:o3]
+            w12 = w1 + w2
+            weff = w1 * w2 / w12
+            re = half_rho - z[:, :o2] - z[:, o2:o3]
         else:
             weff = w1
-        H = eye + G.transpose(1, 2) @ (weff.unsqueeze(-1) * G) + torch.diag_embed(wdiag)
-        L, _ = torch.linalg.cholesky_ex(H)
+        dbox = torch.zeros_like(a0)
+        if has_lo:
+            dbox = dbox + W[:, o3:o4]
+        if has_hi:
+            dbox = dbox + W[:, o4:m]
+        L = _cholesky(eye + gram(weff) + torch.diag_embed(dbox))
+        base_a = a - a0 + box_part(z)
 
-        def newton(rc1, rc2, rc3, rc4):
-            """Solve the Newton system for complementarity right-hand sides rc*; return all steps."""
-            q1 = (rc1 + z1 * rp1) / s1
-            rhs_a = -ra - _mtv(G, q1)
-            if has_lo:
-                q3 = (rc3 + z3 * rp3) / s3
-                rhs_a = rhs_a + q3
-            if has_hi:
-                q4 = (rc4 + z4 * rp4) / s4
-                rhs_a = rhs_a - q4
+        def newton(rc):
+            q = (rc + z * rp) / s
+            y1 = z[:, :o2] + q[:, :o2]
             if soft:
-                q2 = (rc2 + z2 * rp2) / s2
-                rhs_e = -re + q1 + q2
-                rhs_a = rhs_a + _mtv(G, w1 / (w1 + w2) * rhs_e)
-            da = torch.cholesky_solve(rhs_a.unsqueeze(-1), L).squeeze(-1)
+                rhs_e = -re + q[:, :o2] + q[:, o2:o3]
+                y1 = y1 - w1 / w12 * rhs_e
+            da = _cho_solve(L, -(base_a + box_part(q)) - _mtv(G, y1))
             Gda = _mv(G, da)
-            steps = []
-            if soft:
-                de = (rhs_e + w1 * Gda) / (w1 + w2)
-                ax1 = Gda - de
-            else:
-                de = None
-                ax1 = Gda
-            steps.append((-rp1 - ax1, q1 + w1 * ax1))
-            if soft:
-                steps.append((-rp2 + de, q2 - w2 * de))
-            if has_lo:
-                steps.append((-rp3 + da, q3 - (z3 / s3) * da))
-            if has_hi:
-                steps.append((-rp4 - da, q4 + (z4 / s4) * da))
-            return da, de, steps
+            de = (rhs_e + w1 * Gda) / w12 if soft else None
+            ax = A_x(Gda, da, de)
+            return da, de, Gda, -rp - ax, q + W * ax
 
-        def step_length(steps):
-            alpha = torch.ones_like(mu)
-            for (s, z), (ds, dz) in zip(pairs, steps):
-                alpha = torch.minimum(alpha, torch.minimum(_max_step(s, ds), _max_step(z, dz)))
-            return alpha
+        def step_length(ds, dz):
+            v, dv = torch.cat([s, z], -1), torch.cat([ds, dz], -1)
+            ratio = torch.where(dv < 0, -v / dv, torch.full_like(v, float("inf")))
+            return ratio.amin(-1).clamp(max=1.0)
 
-        rc = [-s * z for s, z in pairs]
-        rc_args = _unpack(rc, soft, has_lo, has_hi)
-        _, _, aff = newton(*rc_args)
-        alpha = step_length(aff)
-        mu_aff = sum(((s + alpha[:, None] * ds) * (z + alpha[:, None] * dz)).sum(-1) for (s, z), (ds, dz) in zip(pairs, aff)) / m_total
+        _, _, _, ds, dz = newton(-s * z)
+        alpha = step_length(ds, dz)[:, None]
+        mu_aff = ((s + alpha * ds) * (z + alpha * dz)).mean(-1)
         sigma = (mu_aff / mu).clamp(0, 1) ** 3
-        rc = [-s * z - ds * dz + (sigma * mu)[:, None] for (s, z), (ds, dz) in zip(pairs, aff)]
-        da, de, steps = newton(*_unpack(rc, soft, has_lo, has_hi))
-        alpha = (STEP_TO_BOUNDARY * step_length(steps)).clamp(max=1.0)
+        da, de, Gda, ds, dz = newton(-s * z - ds * dz + (sigma * mu)[:, None])
+        alpha = STEP_TO_BOUNDARY * step_length(ds, dz)
         # Converged or broken instances stop moving: no NaN can arise from a vanishing slack.
-        ok = torch.isfinite(da).all(-1) & (mu > 1e-15)
-        if soft:
-            ok = ok & torch.isfinite(de).all(-1)
-        alpha = torch.where(ok, alpha, torch.zeros_like(alpha))[:, None]
+        good = torch.isfinite(da).all(-1) & torch.isfinite(ds).all(-1) & torch.isfinite(dz).all(-1) & (mu > 1e-15)
+        alpha = torch.where(good, alpha, torch.zeros_like(alpha))[:, None]
         a = a + alpha * torch.nan_to_num(da)
+        Ga = Ga + alpha * torch.nan_to_num(Gda)
         if soft:
             eps = eps + alpha * torch.nan_to_num(de)
-        new = [(s + alpha * torch.nan_to_num(ds), z + alpha * torch.nan_to_num(dz)) for (s, z), (ds, dz) in zip(pairs, steps)]
-        it = iter(new)
-        s1, z1 = next(it)
-        if soft:
-            s2, z2 = next(it)
-        if has_lo:
-            s3, z3 = next(it)
-        if has_hi:
-            s4, z4 = next(it)
-
-    beta = torch.zeros_like(a0)
-    if has_lo:
-        beta = beta - z3
-    if has_hi:
-        beta = beta + z4
-    return a, z1, beta
-
-
-def _unpack(values, soft, has_lo, has_hi):
-    """Spread the list of per-block values over the (block1, block2, lo, hi) slots."""
-    it = iter(values)
-    v1 = next(it)
-    v2 = next(it) if soft else None
-    v3 = next(it) if has_lo else None
-    v4 = next(it) if has_hi else None
-    return v1, v2, v3, v4
+        s = s + alpha * torch.nan_to_num(ds)
+        z = z + alpha * torch.nan_to_num(dz)
+    return a, z[:, :o2], box_part(z)
 
 
 # --------------------------------------------------------------------------- exact polish
@@ -277,7 +289,7 @@ def _refine(Minv, Gn, a0f, rn, nu):
     return x, nu
 
 
-def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor):
+def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor, gram: _Gram | None = None):
     """Exact solution of the projection with the classification ``st`` held as equalities.
 
     Returns ``(a, nu, beta, aux)``: the point [B, n], the multipliers of the rows in the
@@ -298,9 +310,10 @@ def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor):
     rn = (h - _mv(G, bnd)) * scale
     n = a0.shape[-1]
     eye = torch.eye(n, dtype=_F64, device=a0.device)
-    M = eye + Gn.transpose(1, 2) @ Gn / REG
-    L, _ = torch.linalg.cholesky_ex(M)
-    Minv = torch.cholesky_inverse(L)
+    gram = gram if gram is not None else _Gram(G)
+    M = eye + gram(scale * scale) * (free.unsqueeze(-1) * free.unsqueeze(-2)) / REG
+    L = _cholesky(M)
+    Minv = _cho_solve(L, eye.expand_as(M))
     nun0 = torch.where(active, torch.nan_to_num(nu0) / torch.where(scale > 0, scale, torch.ones_like(scale)), torch.zeros_like(scale))
     x, nun = _refine(Minv, Gn, a0e * free, rn, nun0)
     a = x * free + bnd
@@ -314,8 +327,8 @@ class _ActiveSetProjection(torch.autograd.Function):
     """The polish's last equality solve, with the KKT system's implicit derivative as backward."""
 
     @staticmethod
-    def forward(ctx, a0, G, h, lo, hi, st, rho, nu0):
-        a, nu, beta, aux = _equality_solve(a0, G, h, lo, hi, st, rho, nu0)
+    def forward(ctx, a0, G, h, lo, hi, st, rho, nu0, gram):
+        a, nu, beta, aux = _equality_solve(a0, G, h, lo, hi, st, rho, nu0, gram)
         Minv, Gn, scale, free, active, pen = aux
         ctx.save_for_backward(Minv, Gn, scale, free, active, pen, a, nu, G)
         ctx.rho = rho
@@ -342,7 +355,7 @@ class _ActiveSetProjection(torch.autograd.Function):
         at_lo, at_hi = ctx.box
         grad_lo = torch.where(at_lo, w_box, torch.zeros_like(w_box)) if ctx.needs_input_grad[3] else None
         grad_hi = torch.where(at_hi, w_box, torch.zeros_like(w_box)) if ctx.needs_input_grad[4] else None
-        return grad_a0, grad_G, grad_h, grad_lo, grad_hi, None, None, None
+        return grad_a0, grad_G, grad_h, grad_lo, grad_hi, None, None, None, None
 
 
 # --------------------------------------------------------------------------- entry point
@@ -405,10 +418,11 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
         lam = lam_n / norms_w
         st = _classify(a_ipm, lam, beta, Gd, hd, lod, hid, tight, rho_eff, soft)
         nu = lam
+        gram = _Gram(Gd)
         for _ in range(PDAS_ROUNDS):
-            a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu)
+            a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu, gram)
             st = _classify(a_p, nu * (st.active | st.penalized), beta, Gd, hd, lod, hid, tight, rho_eff, soft)
-    a, nu, beta = _ActiveSetProjection.apply(a0, G64, h64, lo, hi, st, rho_eff, nu)
+    a, nu, beta = _ActiveSetProjection.apply(a0, G64, h64, lo, hi, st, rho_eff, nu, gram)
     with torch.no_grad():
         kkt_ok = _kkt_ok(a, nu, beta, Gd, hd, lod, hid, tight, st, rho_eff, soft)
     safe = clip_to_box(a, lo, hi)

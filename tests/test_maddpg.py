@@ -1,0 +1,125 @@
+"""MADDPG parts: the actor update's gradient isolation, critic inputs, exploration."""
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import DDPGLoss
+
+from safe_torchrl import keys
+from safe_torchrl.maddpg import STATE_ACTION_VALUE, make_actor, make_critic, make_loss, own_action_only
+
+N, OBS, ACT, B = 3, 10, 2, 16
+
+
+def _batch(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({
+        keys.OBSERVATION: torch.randn(B, N, OBS, generator=g),
+        keys.ACTION: torch.rand(B, N, ACT, generator=g) * 2 - 1,
+        ("next", *keys.OBSERVATION): torch.randn(B, N, OBS, generator=g),
+        ("next", *keys.REWARD): torch.randn(B, N, 1, generator=g),
+        ("next", *keys.DONE): torch.zeros(B, N, 1, dtype=torch.bool),
+        ("next", keys.AGENTS, "terminated"): torch.zeros(B, N, 1, dtype=torch.bool),
+        ("next", "done"): torch.zeros(B, 1, dtype=torch.bool),
+        ("next", "terminated"): torch.zeros(B, 1, dtype=torch.bool),
+    }, batch_size=[B])
+
+
+def _parts(seed=0):
+    torch.manual_seed(seed)
+    return make_actor(N, OBS, ACT, [8]), make_critic(N, OBS, ACT, [16])
+
+
+def _actor_grads(loss, data):
+    loss_actor, _ = loss.loss_actor(data)
+    params = loss.actor_network_params.flatten_keys()
+    names = list(params.keys())
+    grads = torch.autograd.grad(loss_actor, [params[k] for k in names])
+    return dict(zip(names, grads))
+
+
+def _perturb_agent(loss, agent):
+    with torch.no_grad():
+        for p in loss.actor_network_params.flatten_keys().values():
+            p[agent].add_(torch.randn_like(p[agent]))
+
+
+def test_own_action_only_places_own_action_on_the_diagonal():
+    own, other = torch.randn(4, N, ACT), torch.randn(4, N, ACT)
+    joint = own_action_only(own, other)
+    assert joint.shape == (4, N, N, ACT)
+    for i in range(N):
+        for j in range(N):
+            assert torch.equal(joint[:, i, j], own[:, j] if i == j else other[:, j])
+
+
+def test_row_critic_matches_the_shared_joint_action_critic():
+    """Q_i on row i of the per-critic joint actions equals Q_i on that joint action."""
+    _, critic = _parts()
+    data = _batch()
+    per_critic = own_action_only(torch.randn(B, N, ACT), data.get(keys.ACTION))
+    q_rows = critic(data.clone().set(keys.ACTION, per_critic)).get(STATE_ACTION_VALUE)
+    for i in range(N):
+        q_i = critic(data.clone().set(keys.ACTION, per_critic[:, i])).get(STATE_ACTION_VALUE)[:, i]
+        torch.testing.assert_close(q_rows[:, i], q_i)
+
+
+@pytest.mark.parametrize("agent", range(N))
+def test_maddpg_actor_gradient_flows_through_own_action_only(agent):
+    """The gradient for actor i depends on Q_i's dependence on a_i only: changing the
+    other actors' weights leaves it unchanged (the other actions are replay actions)."""
+    actor, critic = _parts()
+    loss = make_loss(actor, critic, gamma=0.99)
+    data = _batch()
+    before = _actor_grads(loss, data)
+    for other in range(N):
+        if other != agent:
+            _perturb_agent(loss, other)
+    after = _actor_grads(loss, data)
+    for name in before:
+        torch.testing.assert_close(before[name][agent], after[name][agent])
+
+
+def test_plain_ddpg_loss_leaks_gradient_across_agents():
+    """Control: TorchRL's DDPGLoss alone couples the actors, which the override removes."""
+    actor, critic = _parts()
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss.set_keys(state_action_value=STATE_ACTION_VALUE, reward=keys.REWARD, done=keys.DONE,
+                  terminated=(keys.AGENTS, "terminated"))
+    data = _batch()
+    before = _actor_grads(loss, data)
+    _perturb_agent(loss, 1)
+    after = _actor_grads(loss, data)
+    assert any(not torch.allclose(before[k][0], after[k][0]) for k in before)
+
+
+def test_maddpg_actor_gradient_matches_a_per_agent_reference():
+    """d loss / d theta_i equals the gradient of -mean_b Q_i(x, pi_i(x_i), a_-i) / N."""
+    actor, critic = _parts()
+    loss = make_loss(actor, critic, gamma=0.99)
+    data = _batch()
+    grads = _actor_grads(loss, data)
+    params = loss.actor_network_params.flatten_keys()
+    with loss.actor_network_params.to_module(loss.actor_network):
+        policy = loss.actor_network(data.clone()).get(keys.ACTION)
+    for i in range(N):
+        joint = data.get(keys.ACTION).clone()
+        joint[:, i] = policy[:, i]
+        with loss.value_network_params.detach().to_module(loss.value_network):
+            q = loss.value_network(data.clone().set(keys.ACTION, joint)).get(STATE_ACTION_VALUE)[:, i]
+        ref = torch.autograd.grad(-q.mean() / N, list(params.values()), retain_graph=True)
+        for name, g in zip(params.keys(), ref):
+            torch.testing.assert_close(grads[name][i], g[i], rtol=1e-5, atol=1e-7)
+
+
+def test_critic_loss_is_ddpg_td0():
+    """The value loss is TorchRL's TD(0) with the target critic and target actor."""
+    actor, critic = _parts()
+    loss = make_loss(actor, critic, gamma=0.9)
+    data = _batch()
+    loss_value, meta = loss.loss_value(data)
+    with loss.target_actor_network_params.to_module(loss.actor_network):
+        next_td = loss.actor_network(data.get("next").clone())
+    with loss.target_value_network_params.to_module(loss.value_network):
+        next_q = loss.value_network(next_td).get(STATE_ACTION_VALUE)
+    target = data.get(("next", *keys.REWARD)) + 0.9 * next_q
+    torch.testing.assert_close(meta["target_value"], target.squeeze(-1), rtol=1e-5, atol=1e-6)

@@ -1,0 +1,112 @@
+"""The training pipeline end to end on the smoke preset, and its command line."""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from safe_torchrl.config import register_configs, validate
+from safe_torchrl.trainer import train
+
+ROOT = Path(__file__).resolve().parents[1]
+register_configs()
+REQUIRED = ["train/reward_mean", "train/collisions_total", "train/infeasible_episode_fraction",
+            "test/reward_mean", "test/collisions_total", "wall_time_s"]
+
+
+def _cfg(*overrides, cache=None):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["experiment=smoke", *overrides])
+    if cache is not None:
+        cfg.safety.model.cache_dir = str(cache)
+    return cfg
+
+
+@pytest.mark.parametrize("strategy", ["none", "hard", "soft"])
+def test_smoke_run_writes_every_output(strategy, tmp_path):
+    metrics = train(_cfg(f"safety={strategy}", cache=tmp_path / "cache"), tmp_path / "run")
+    run = tmp_path / "run"
+    for name in ["metrics.json", "actor.pt", "critic.pt", "reward.png", "collisions.png"]:
+        assert (run / name).stat().st_size > 0, name
+    assert (run / "constraint_model.pt").exists() == (strategy != "none")
+    assert list((run / "log").rglob("*.csv")), "the CSV logger wrote nothing"
+    stored = json.loads((run / "metrics.json").read_text())
+    assert stored["status"] == "completed"
+    assert stored["config"]["safety"]["strategy"] == strategy
+    for key in REQUIRED:
+        assert math.isfinite(stored[key]), key
+    assert stored["train/episodes"] == 8 and stored["test/episodes"] == 4
+    assert metrics["train/collisions_total"] == stored["train/collisions_total"]
+
+
+def test_soft_layer_intervenes_when_agents_start_close(tmp_path):
+    cfg = _cfg("safety=soft", "env.init=unsafe", "safety.margin=0.6", cache=tmp_path / "cache")
+    metrics = train(cfg, tmp_path / "run")
+    rates = [row["train/intervention_rate"] for row in metrics["iterations"]]
+    assert max(rates) > 0.05, rates
+
+
+def test_constraint_model_is_fitted_once_and_reused(tmp_path):
+    train(_cfg("safety=soft", cache=tmp_path / "cache"), tmp_path / "a")
+    models = list((tmp_path / "cache").glob("constraint_model-*.pt"))
+    train(_cfg("safety=hard", "seed=1", cache=tmp_path / "cache"), tmp_path / "b")
+    assert list((tmp_path / "cache").glob("constraint_model-*.pt")) == models
+    train(_cfg("safety=soft", "safety.model.drift=true", cache=tmp_path / "cache"), tmp_path / "c")
+    assert len(list((tmp_path / "cache").glob("constraint_model-*.pt"))) == 2
+
+
+def test_failed_run_still_writes_metrics(tmp_path):
+    cfg = _cfg("safety=none", cache=tmp_path / "cache")
+    cfg.algo.buffer_size = 0  # passes the schema, fails validation inside train()
+    with pytest.raises(ValueError, match="algo.buffer_size"):
+        train(cfg, tmp_path / "run")
+    stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert stored["status"] == "failed" and "algo.buffer_size" in stored["error"]
+
+
+def _cli(*args, cache, cwd=ROOT, timeout=240):
+    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(cache), "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run([sys.executable, "train.py", *args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("safety.rhoo=3", "rhoo"),
+    ("safety.rho=abc", "rho"),
+    ("safety=medium", "medium"),
+    ("env.init=sideways", "sideways"),
+    ("safety.rho=-1", "safety.rho=-1"),
+    ("safety.margin=0.1", "safety.margin=0.1"),
+    ("env.n_agents=1", "env.n_agents=1"),
+    ("safety.solver=qp", "qp"),
+])
+def test_wrong_override_fails_at_start_up_with_a_clear_message(override, message, tmp_path):
+    out = _cli("experiment=smoke", override, f"hydra.run.dir={tmp_path}/run", cache=tmp_path / "cache")
+    assert out.returncode != 0
+    assert message in out.stderr + out.stdout
+    assert not (tmp_path / "run" / "actor.pt").exists()  # failed before any compute
+
+
+def test_joblib_sweep_runs_two_jobs(tmp_path):
+    out = _cli("-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "experiment=smoke", "safety=none,soft",
+               f"hydra.sweep.dir={tmp_path}/sweep", cache=tmp_path / "cache", timeout=400)
+    assert out.returncode == 0, out.stderr[-3000:]
+    results = sorted((tmp_path / "sweep").rglob("metrics.json"))
+    assert len(results) == 2
+    strategies = sorted(json.loads(p.read_text())["config"]["safety"]["strategy"] for p in results)
+    assert strategies == ["none", "soft"]
+    assert all(json.loads(p.read_text())["status"] == "completed" for p in results)
+
+
+def test_presets_compose_and_validate():
+    for preset, check in [("paper_ui", lambda c: c.env.init == "unsafe" and c.episodes == 8000),
+                          ("paper_ed", lambda c: c.env.disturbance == 1.0 and c.episodes == 8000),
+                          ("default", lambda c: c.episodes <= 8000)]:
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=[f"experiment={preset}"])
+        validate(cfg)
+        assert check(cfg), preset
