@@ -5,6 +5,8 @@
     python train.py experiment=paper_ed safety=hard
     python train.py -m safety=none,hard,soft seed=0,1,2
 """
+import sys
+
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
@@ -16,7 +18,11 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float:
-    validate(cfg)  # before any compute
+    try:
+        validate(cfg)  # before any compute
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
     from safe_torchrl.trainer import train
 
     metrics = train(cfg, HydraConfig.get().runtime.output_dir)

@@ -154,11 +154,13 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool):
     s = torch.ones(B, m, dtype=a0.dtype, device=a0.device)
     z = torch.ones_like(s)
     if soft:
-        eps = (Ga - h).clamp(min=0) + 1.0
+        # z1 + z2 = rho/2 holds from the start, and s * z = 1 on the eps >= 0 block, so the
+        # (possibly huge) penalty does not inflate the starting complementarity gap.
+        z1 = torch.clamp(rho_rows / 4, max=1.0)
+        z[:, :o2] = z1
+        z[:, o2:o3] = rho_rows / 2 - z1
+        eps = 1.0 / z[:, o2:o3]
         s[:, o2:o3] = eps
-        # Duals of the two soft blocks start at rho/4 each, so that z1 + z2 = rho/2 holds at once.
-        z[:, :o2] = rho_rows / 4
-        z[:, o2:o3] = rho_rows / 4
     half_rho = rho_rows / 2
 
     def A_x(Gx, x, e):
