@@ -123,3 +123,28 @@ def test_critic_loss_is_ddpg_td0():
         next_q = loss.value_network(next_td).get(STATE_ACTION_VALUE)
     target = data.get(("next", *keys.REWARD)) + 0.9 * next_q
     torch.testing.assert_close(meta["target_value"], target.squeeze(-1), rtol=1e-5, atol=1e-6)
+
+
+def _projection(margin=2.0):
+    from safe_torchrl.constraints import CollisionAvoidance
+    from safe_torchrl.safety.layer import SafetyLayer
+    from safe_torchrl.safety.model import ConstraintModel
+
+    torch.manual_seed(3)
+    model = ConstraintModel(N * OBS, N * ACT, N * (N - 1), hidden=4)
+    return SafetyLayer(model, CollisionAvoidance(N, margin), soft=True, rho=10.0, differentiable=True)
+
+
+def test_differentiable_projection_reaches_the_actors_and_keeps_isolation():
+    actor, critic = _parts()
+    plain = make_loss(actor, critic, gamma=0.99)
+    actor, critic = _parts()
+    through = make_loss(actor, critic, gamma=0.99, action_projection=_projection())
+    data = _batch()
+    g_plain, g_through = _actor_grads(plain, data), _actor_grads(through, data)
+    assert all(torch.isfinite(g).all() for g in g_through.values())
+    assert any(not torch.allclose(g_plain[k], g_through[k]) for k in g_plain)  # the QP shapes the gradient
+    _perturb_agent(through, 1)
+    after = _actor_grads(through, data)
+    for name in g_through:
+        torch.testing.assert_close(g_through[name][0], after[name][0])

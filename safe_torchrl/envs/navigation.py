@@ -51,7 +51,8 @@ class SafeNavigation(navigation.Scenario):
         # Attributes navigation's rendering reads.
         self.plot_grid, self.comms_range = False, 0
 
-        world = World(batch_dim, device, substeps=2)
+        # One substep of dt 0.1 with drag 0.25 is exactly the particle env's integrator.
+        world = World(batch_dim, device, dt=0.1, substeps=1, drag=0.25)
         for i in range(self.n_agents):
             agent = Agent(
                 name=f"agent_{i}",
