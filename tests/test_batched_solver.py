@@ -99,6 +99,11 @@ def enumerate_reference(a0, G, h, low, high, *, soft: bool, rho: float = RHO, to
     Raises if two classifications that pass the KKT check disagree (a bug here).
     """
     batch, k, n = G.shape
+    # Unit-norm rows (the same problem; a soft row's penalty scales with its norm).
+    row_norm = np.linalg.norm(G, axis=-1)
+    row_norm = np.where(row_norm > 0, row_norm, 1.0)
+    G, h = G / row_norm[..., None], h / row_norm
+    rho = (rho * row_norm)[:, None]  # [B, 1, K]
     row_states = (0, 1, 2) if soft else (0, 1)  # inactive, active, penalized
     combos = [(rows, coords) for rows in itertools.product(row_states, repeat=k)
               for coords in itertools.product((0, 1, 2), repeat=n)]  # free, at low, at high
@@ -112,7 +117,7 @@ def enumerate_reference(a0, G, h, low, high, *, soft: bool, rho: float = RHO, to
     lo, hi = low[:, None], high[:, None]
     bnd = np.where(at_lo, lo, np.where(at_hi, hi, 0.0))
     Gb = G[:, None]
-    a0e = a0[:, None] - rho / 2 * np.einsum("bckn,bck->bcn", np.broadcast_to(Gb, (batch, len(combos), k, n)), np.broadcast_to(pen, (batch, len(combos), k)))
+    a0e = a0[:, None] - np.einsum("bkn,bck->bcn", G, rho / 2 * pen)
     Ga = Gb * act[..., None] * free[:, :, None, :]
     r = (h[:, None] - np.einsum("bkn,bcn->bck", G, bnd)) * act
     pinv = np.linalg.pinv(Ga)  # [B, C, n, K]
@@ -143,3 +148,158 @@ def enumerate_reference(a0, G, h, low, high, *, soft: bool, rho: float = RHO, to
     spread = np.where(ok[..., None], np.abs(a - action[:, None]), 0.0).max(axis=(1, 2))
     assert np.all(spread[found] <= 1e-7), "two KKT points differ: the reference is wrong"
     return action, ~found
+
+
+# --------------------------------------------------------------------------- tests
+
+
+def _t(*arrays):
+    return [torch.tensor(x) for x in arrays]
+
+
+def _batched(a0, G, h, low, high, soft):
+    return project(*_t(a0, G, h), soft=soft, rho=RHO, low=torch.tensor(low), high=torch.tensor(high), solver="batched")
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_matches_exhaustive_reference_on_many_degenerate_problems(soft):
+    """5,000 problems per mode (10,000 in all), degenerate ones included: <= 1e-8, flags exact."""
+    rng = np.random.default_rng(1 if soft else 0)
+    sizes = [(2, 3, 4000), (3, 3, 1000)] if soft else [(2, 3, 3500), (3, 4, 1500)]
+    for n, k, batch in sizes:
+        a0, G, h, low, high, built_infeasible = make_problems(rng, batch, n, k)
+        ref, ref_infeasible = enumerate_reference(a0, G, h, low, high, soft=soft)
+        out = _batched(a0, G, h, low, high, soft)
+        action, infeasible = out.action.numpy(), out.infeasible.numpy()
+        assert np.all(action >= low) and np.all(action <= high), "the box must hold exactly"
+        if soft:
+            assert not ref_infeasible.any() and not infeasible.any()
+            slack = out.slack.numpy()
+            assert np.all(slack >= 0)
+            assert np.all(np.einsum("bkn,bn->bk", G, action) - h <= slack + 1e-9)
+        else:
+            assert np.array_equal(ref_infeasible, built_infeasible)  # the reference agrees with the construction
+            assert np.array_equal(infeasible, ref_infeasible)
+            assert built_infeasible.sum() > batch // 20  # there are infeasible ones to find
+            np.testing.assert_array_equal(action[infeasible], np.clip(a0, low, high)[infeasible])
+            assert np.all(out.slack.numpy() == 0)
+        feasible = ~ref_infeasible
+        err = np.abs(action[feasible] - ref[feasible]).max()
+        assert err <= TOL, f"n={n} K={k} soft={soft}: max abs error {err:.3e}"
+
+
+def _clarabel(a0, G, h, low, high, soft):
+    import cvxpy as cp
+
+    n, k = a0.shape[0], G.shape[0]
+    a = cp.Variable(n)
+    cons = [a >= low, a <= high]
+    if soft:
+        e = cp.Variable(k)
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(a - a0) + RHO * cp.sum(e)), [G @ a <= h + e, e >= 0] + cons)
+    else:
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(a - a0)), [G @ a <= h] + cons)
+    prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, tol_ktratio=1e-10, max_iter=500)
+    return a.value, prob.status in ("infeasible", "infeasible_inaccurate")
+
+
+@pytest.mark.parametrize("soft", [False, True])
+@pytest.mark.parametrize("n,k,batch", [(6, 6, 60), (20, 90, 12)])
+def test_real_sizes_match_clarabel(soft, n, k, batch):
+    """3 and 10 agents' shapes: agree with CLARABEL at tight tolerance (to its accuracy, 1e-6)."""
+    rng = np.random.default_rng(10 * n + soft)
+    a0, G, h, low, high, built_infeasible = make_problems(rng, batch, n, k, degenerate=False, infeasible_share=0.0)
+    # Hard problems here get infeasible instances by a contradicting pair, too.
+    if not soft:
+        g = rng.normal(size=(batch // 4, n))
+        G[: batch // 4, 0], h[: batch // 4, 0] = g, 0.0
+        G[: batch // 4, 1], h[: batch // 4, 1] = -g, -0.1
+        built_infeasible[: batch // 4] = True
+    out = _batched(a0, G, h, low, high, soft)
+    for i in range(batch):
+        ref, ref_infeasible = _clarabel(a0[i], G[i], h[i], low[i], high[i], soft)
+        assert bool(out.infeasible[i]) == ref_infeasible == built_infeasible[i]
+        if not ref_infeasible:
+            assert np.abs(out.action[i].numpy() - ref).max() <= 1e-6
+
+
+def _gradcheck_problem(seed, batch, n, k):
+    """Non-degenerate problems (a mix of active, inactive and box-active) for finite differences."""
+    rng = np.random.default_rng(seed)
+    a0, G, h, low, high, _ = make_problems(rng, batch, n, k, degenerate=False, infeasible_share=0.0)
+    return _t(a0, G, h, low, high)
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_gradients_match_finite_differences(soft):
+    """Implicit-differentiation backward vs central differences, relative 1e-6 (float64)."""
+    a0, G, h, low, high = _gradcheck_problem(5 + soft, 6, 4, 5)
+    if soft:
+        h = h - 0.3  # some rows penalized
+    a0.requires_grad_(), G.requires_grad_(), h.requires_grad_()
+
+    def f(a0, G, h):
+        out = project(a0, G, h, soft=soft, rho=10.0, low=low, high=high, solver="batched")
+        return (out.action, out.slack) if soft else out.action
+
+    assert torch.autograd.gradcheck(f, (a0, G, h), eps=1e-6, atol=1e-7, rtol=1e-6)
+    out = project(a0, G, h, soft=soft, rho=10.0, low=low, high=high, solver="batched")
+    assert out.action.grad_fn is not None
+
+
+def test_gradients_through_the_box_bounds():
+    a0, G, h, low, high = _gradcheck_problem(7, 4, 3, 3)
+    low.requires_grad_(), high.requires_grad_()
+    a0 = a0 * 2
+
+    def f(low, high):
+        return project(a0, G, h, soft=False, low=low, high=high, solver="batched").action
+
+    assert torch.autograd.gradcheck(f, (low, high), eps=1e-6, atol=1e-7, rtol=1e-6)
+
+
+def test_float32_in_float32_out():
+    """float32 inputs are solved in float64 and returned as float32, rounded once."""
+    a0, G, h, low, high, _ = make_problems(np.random.default_rng(3), 256, 6, 6)
+    args32 = [torch.tensor(x, dtype=torch.float32) for x in (a0, G, h, low, high)]
+    out32 = project(*args32[:3], soft=True, low=args32[3], high=args32[4], solver="batched")
+    out64 = project(*(x.double() for x in args32[:3]), soft=True, low=args32[3].double(), high=args32[4].double(),
+                    solver="batched")
+    assert out32.action.dtype == torch.float32 and out32.slack.dtype == torch.float32
+    assert torch.equal(out32.action, out64.action.float())
+    assert (out32.slack.double() - out64.slack).abs().max() <= 1e-6 * (1 + out64.slack.abs().max())
+
+
+def test_no_rows_unbounded_and_one_sided_boxes():
+    a0 = torch.tensor([[2.0, -3.0]], dtype=torch.float64)
+    out = project(a0, torch.zeros(1, 0, 2, dtype=torch.float64), torch.zeros(1, 0, dtype=torch.float64),
+                  soft=False, low=-1.0, high=1.0, solver="batched")
+    assert out.action.tolist() == [[1.0, -1.0]] and out.slack.shape == (1, 0)
+    a0 = torch.tensor([[3.0, 1.0]], dtype=torch.float64)
+    G = torch.tensor([[[1.0, 1.0]]], dtype=torch.float64)
+    h = torch.tensor([[0.0]], dtype=torch.float64)
+    for low, high, expected in ((None, None, [1.0, -1.0]), (-0.5, None, [0.5, -0.5]), (None, 0.5, [0.5, -0.5])):
+        out = project(a0, G, h, soft=False, low=low, high=high, solver="batched")
+        assert torch.allclose(out.action, torch.tensor([expected], dtype=torch.float64), atol=1e-12), (low, high)
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_agrees_with_the_cvxpylayers_backend(soft):
+    """The general reference backend, on a small set, at its accuracy (1e-5); gradients 1e-3."""
+    rng = np.random.default_rng(20 + soft)
+    a0, G, h, low, high, built_infeasible = make_problems(rng, 16, 6, 6, degenerate=False, infeasible_share=0.0)
+    if not soft:
+        G[:3, 0], h[:3, 0] = 1.0, -3.0
+        G[:3, 1], h[:3, 1] = -1.0, -3.0
+    args = _t(a0, G, h)
+    outs = {}
+    for solver in ("batched", "cvxpylayers"):
+        a = args[0].clone().requires_grad_()
+        out = project(a, args[1], args[2], soft=soft, low=-1.0, high=1.0, solver=solver)
+        (out.action * torch.linspace(-1, 1, 6, dtype=torch.float64)).sum().backward()
+        outs[solver] = (out, a.grad)
+    (b, gb), (c, gc) = outs["batched"], outs["cvxpylayers"]
+    assert torch.equal(b.infeasible, c.infeasible)
+    assert int(b.infeasible.sum()) == (0 if soft else 3)
+    assert (b.action - c.action).abs().max() <= 1e-5
+    assert (gb - gc).abs().max() <= 1e-3 * (1 + gc.abs().max())

@@ -39,10 +39,10 @@ from torch import Tensor
 
 from safe_torchrl.safety.projection import Projection, clip_to_box
 
-IPM_ITERS = 20
+IPM_ITERS = 28
 PDAS_ROUNDS = 3
-REFINE_STEPS = 3
-REG = 1e-9  # regularization of the polish's KKT system; refinement removes its bias
+REFINE_STEPS = 5
+REG = 1e-7  # regularization of the polish's KKT system; refinement removes its bias
 KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm rows
 TIGHT_TOL = 1e-12  # a coordinate with high - low <= this is fixed at low
 FEASIBILITY_TOL = 1e-7  # same rule as the cvxpylayers backend's phase-1 check
