@@ -1,0 +1,175 @@
+"""Benchmark of the safety projection: ``python -m safe_torchrl.bench.projection [--quick]``.
+
+Each section measures one thing, prints a markdown table and replaces its own
+``## <title>`` section of ``docs/BENCHMARKS.md`` (other sections are kept). ``main``
+runs the list ``SECTIONS``; a new section is a function ``(args) -> (title, markdown)``
+appended to it.
+
+Section "Projection solvers": per-instance microseconds of ``project`` forward and
+forward+backward for each backend, at several batch sizes, for 3 agents (n=6, K=6)
+and 10 agents (n=20, K=90), hard and soft, on problems shaped like the real ones:
+box [-1, 1], small constraint gradients, a mix of active and inactive rows, hard
+problems feasible.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import re
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from safe_torchrl.safety import project
+
+BENCHMARKS_MD = Path(__file__).resolve().parents[2] / "docs" / "BENCHMARKS.md"
+AGENTS = {3: (6, 6), 10: (20, 90)}  # agents -> (n = 2 * agents, K = agents * (agents - 1))
+BATCHES = (1, 64, 1024, 4096)
+BACKENDS = ("batched", "cvxpylayers")
+
+
+def realistic_problems(batch: int, n: int, k: int, seed: int = 0):
+    """(action, G, h) like the navigation task's: rows of norm ~0.01, about half active.
+
+    A point ``p`` inside the box satisfies every row (so hard problems are feasible);
+    half the rows pass within 1e-3 of it, the others are loose; the proposed action
+    is ``p`` plus noise, so several rows are violated by it.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    p = torch.rand(batch, n, generator=gen, dtype=torch.float64) * 1.6 - 0.8
+    G = 0.0075 * torch.randn(batch, k, n, generator=gen, dtype=torch.float64)
+    near = torch.rand(batch, k, generator=gen, dtype=torch.float64) < 0.5
+    slack = torch.where(near, 1e-3 * torch.rand(batch, k, generator=gen, dtype=torch.float64),
+                        0.02 * torch.rand(batch, k, generator=gen, dtype=torch.float64))
+    h = torch.einsum("bkn,bn->bk", G, p) + slack
+    action = (p + 0.6 * torch.randn(batch, n, generator=gen, dtype=torch.float64)).clamp(-1.3, 1.3)
+    return action, G, h
+
+
+def _time(fn, reps: int, warm_up: bool = True) -> float:
+    """Best wall time of ``reps`` calls (after one warm-up call unless told not), seconds."""
+    if warm_up:
+        fn()
+    best = float("inf")
+    for _ in range(reps):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def measure(backend: str, batch: int, n: int, k: int, soft: bool, reps: int, warm_up: bool = True) -> tuple[float, float]:
+    """Per-instance microseconds (forward, forward+backward) of ``project`` with ``backend``."""
+    action, G, h = realistic_problems(batch, n, k)
+
+    def forward():
+        with torch.no_grad():
+            project(action, G, h, soft=soft, low=-1.0, high=1.0, solver=backend)
+
+    def forward_backward():
+        a = action.clone().requires_grad_()
+        g = G.clone().requires_grad_()
+        out = project(a, g, h, soft=soft, low=-1.0, high=1.0, solver=backend)
+        (out.action.sum() + out.slack.sum()).backward()
+
+    return (_time(forward, reps, warm_up) / batch * 1e6, _time(forward_backward, reps, warm_up) / batch * 1e6)
+
+
+def best_thread_count(quick: bool, reps: int) -> tuple[int, dict]:
+    """Time the batched backend (fwd+bwd, soft) at 1 and 2 torch threads; return the faster.
+
+    Full run: 3 agents at batch 4096 and 10 agents at 1024; --quick: 3 agents at 1024 only.
+    """
+    cases = {3: 1024} if quick else {3: 4096, 10: 1024}
+    timings = {}
+    for threads in (1, 2):
+        if threads > (os.cpu_count() or 1):
+            continue
+        torch.set_num_threads(threads)
+        timings[threads] = {agents: measure("batched", batch, *AGENTS[agents], True, reps, warm_up=not quick)[1]
+                            for agents, batch in cases.items()}
+    best = min(timings, key=lambda t: sum(timings[t].values()))
+    torch.set_num_threads(best)
+    return best, timings
+
+
+def projection_solvers(args) -> tuple[str, str]:
+    """The solver micro-benchmark section."""
+    reps = 1 if args.quick else 3
+    threads, thread_timings = best_thread_count(args.quick, reps)
+    rows = []
+    for agents, (n, k) in AGENTS.items():
+        for soft in (False, True):
+            for batch in BATCHES:
+                cells = {}
+                for backend in BACKENDS:
+                    # cvxpylayers costs ~2-15 ms an instance; --quick keeps it to small batches,
+                    # and skips 10 agents at batch 4096 for both backends.
+                    if args.quick and ((backend == "cvxpylayers" and batch > 64) or (agents == 10 and batch == 4096)):
+                        cells[backend] = None
+                        continue
+                    if backend == "cvxpylayers" and batch >= 1024 and agents == 10:
+                        b_reps = 1
+                    else:
+                        b_reps = reps
+                    warm = not (args.quick and backend == "batched" and batch >= 1024)
+                    cells[backend] = measure(backend, batch, n, k, soft, b_reps, warm_up=warm)
+                    print(f"  {agents} agents {'soft' if soft else 'hard'} batch {batch} {backend}: "
+                          f"{cells[backend][0]:.1f} / {cells[backend][1]:.1f} us", file=sys.stderr, flush=True)
+                rows.append((agents, n, k, soft, batch, cells))
+    lines = [
+        f"Command: `python -m safe_torchrl.bench.projection{' --quick' if args.quick else ''}`  ",
+        f"Date: {datetime.date.today().isoformat()}; machine: {platform.machine()} {platform.processor() or platform.platform()}, "
+        f"os.cpu_count()={os.cpu_count()}, torch {torch.__version__}, torch threads={threads} "
+        "(batched fwd+bwd soft, us/instance, "
+        + ", ".join(f"{t} thread{'s' if t > 1 else ''}: " + " / ".join(f"{a} agents {v:.1f}" for a, v in vals.items())
+                    for t, vals in thread_timings.items())
+        + f"; the faster, {threads}, is used below).  ",
+        f"Repetitions: best of {reps}{' (cvxpylayers at 10 agents and batch >= 1024: 1)' if not args.quick else ''}. "
+        "Problems: box [-1, 1], rows of norm ~0.01, about half of them active; hard ones feasible; rho = 1000.",
+        "",
+        "| agents (n, K) | problem | batch | batched fwd us | batched fwd+bwd us | cvxpylayers fwd us | cvxpylayers fwd+bwd us | speed-up fwd+bwd |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for agents, n, k, soft, batch, cells in rows:
+        b, c = cells["batched"], cells["cvxpylayers"]
+        skipped = "skipped (--quick)"
+        fmt = lambda cell, i: f"{cell[i]:.1f}" if cell else skipped  # noqa: E731
+        ratio = f"{c[1] / b[1]:.1f}x" if b and c else "-"
+        lines.append(f"| {agents} ({n}, {k}) | {'soft' if soft else 'hard'} | {batch} | {fmt(b, 0)} | {fmt(b, 1)} | "
+                     f"{fmt(c, 0)} | {fmt(c, 1)} | {ratio} |")
+    return "Projection solvers", "\n".join(lines)
+
+
+SECTIONS = [projection_solvers]
+
+
+def write_section(title: str, body: str, path: Path = BENCHMARKS_MD) -> None:
+    """Replace (or append) the ``## title`` section of ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = path.read_text() if path.exists() else "# Benchmarks\n"
+    section = f"## {title}\n\n{body}\n"
+    pattern = re.compile(rf"^## {re.escape(title)}\n.*?(?=^## |\Z)", re.S | re.M)
+    if pattern.search(text):
+        text = pattern.sub(lambda _: section + "\n", text).rstrip() + "\n"
+    else:
+        text = text.rstrip() + "\n\n" + section
+    path.write_text(text)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="one repetition, cvxpylayers only up to batch 64 (< 1 min)")
+    args = parser.parse_args(argv)
+    for section in SECTIONS:
+        title, body = section(args)
+        print(f"## {title}\n\n{body}\n")
+        write_section(title, body)
+
+
+if __name__ == "__main__":
+    main()
