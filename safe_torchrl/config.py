@@ -78,7 +78,7 @@ class SafetyConfig:
     strategy: Strategy = Strategy.soft
     margin: float = 0.33
     rho: float = 1000.0
-    solver: Solver = Solver.cvxpylayers
+    solver: Solver = Solver.batched
     differentiable: bool = False  # also project inside the actor loss
     model: ConstraintModelConfig = field(default_factory=ConstraintModelConfig)
 

@@ -145,7 +145,68 @@ def projection_solvers(args) -> tuple[str, str]:
     return "Projection solvers", "\n".join(lines)
 
 
-SECTIONS = [projection_solvers]
+def _collector_fps(num_envs: int, layer, steps: int) -> float:
+    """Frames/s of a TorchRL Collector on navigation with an untrained MADDPG actor (+ layer)."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.collectors import Collector
+
+    from safe_torchrl.envs import make_env
+    from safe_torchrl.maddpg import make_actor
+
+    env = make_env(num_envs, seed=0)
+    actor = make_actor(3, env.observation_spec[("agents", "observation")].shape[-1], 2, [100, 100])
+    policy = TensorDictSequential(actor, *([layer] if layer is not None else []))
+    frames = num_envs * steps
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=3 * frames)
+    times = []
+    start = time.perf_counter()
+    for _ in collector:  # the first batch is a warm-up
+        times.append(time.perf_counter() - start)
+        start = time.perf_counter()
+    collector.shutdown()
+    return frames / min(times[1:])
+
+
+def collector_throughput(args) -> tuple[str, str]:
+    """Safe collection against unconstrained collection, 3 agents, soft layer."""
+    from safe_torchrl.constraints import CollisionAvoidance
+    from safe_torchrl.envs import make_env
+    from safe_torchrl.safety.data import collect_random_transitions
+    from safe_torchrl.safety.fit import fit_constraint_model
+    from safe_torchrl.safety.layer import SafetyLayer
+
+    constraint = CollisionAvoidance(3, 0.33, agent_radius=0.15)
+    data = collect_random_transitions(make_env(100, max_steps=50, seed=1), 100, 50)
+    model, _ = fit_constraint_model(data, constraint, epochs=2)
+    steps = 5 if args.quick else 20
+    rows = []
+    for num_envs in (60, 600):
+        none = _collector_fps(num_envs, None, steps)
+        cells = {}
+        for backend in BACKENDS:
+            layer = SafetyLayer(model, constraint, soft=True, solver=backend)
+            backend_steps = max(2, steps // 4) if backend == "cvxpylayers" else steps
+            cells[backend] = _collector_fps(num_envs, layer, backend_steps)
+            print(f"  collector {num_envs} envs {backend}: {cells[backend]:.0f} frames/s (none {none:.0f})",
+                  file=sys.stderr, flush=True)
+        rows.append((num_envs, none, cells))
+    lines = [
+        f"Command: `python -m safe_torchrl.bench.projection{' --quick' if args.quick else ''}`; "
+        f"torch threads={torch.get_num_threads()}.  ",
+        "TorchRL `Collector` on navigation (3 agents), untrained MADDPG actor, `frames_per_batch` = envs x "
+        f"{steps} steps ({max(2, steps // 4)} for cvxpylayers), best of 2 batches after a warm-up; soft layer "
+        "(rho 1000, margin 0.33) with a constraint model fitted on a small random data set.",
+        "",
+        "| envs | safety=none frames/s | " + " | ".join(f"soft, {b} frames/s | ratio to none" for b in BACKENDS) + " |",
+        "|---|---|" + "---|---|" * len(BACKENDS),
+    ]
+    for num_envs, none, cells in rows:
+        lines.append(f"| {num_envs} | {none:.0f} | " + " | ".join(
+            f"{cells[b]:.0f} | {cells[b] / none:.2f}x" for b in BACKENDS) + " |")
+    return "Collector throughput", "\n".join(lines)
+
+
+SECTIONS = [projection_solvers, collector_throughput]
 
 
 def write_section(title: str, body: str, path: Path = BENCHMARKS_MD) -> None:
@@ -164,8 +225,13 @@ def write_section(title: str, body: str, path: Path = BENCHMARKS_MD) -> None:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one repetition, cvxpylayers only up to batch 64 (< 1 min)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (the solver section measures 1 vs 2)")
+    parser.add_argument("--only", choices=[s.__name__ for s in SECTIONS], help="run one section")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     for section in SECTIONS:
+        if args.only and section.__name__ != args.only:
+            continue
         title, body = section(args)
         print(f"## {title}\n\n{body}\n")
         write_section(title, body)

@@ -51,7 +51,7 @@ class SafetyLayer(TensorDictModuleBase):
     """
 
     def __init__(self, model: ConstraintModel, constraint: CollisionAvoidance, *, soft: bool = True,
-                 rho: float = 1000.0, low: float = -1.0, high: float = 1.0, solver: str = "cvxpylayers",
+                 rho: float = 1000.0, low: float = -1.0, high: float = 1.0, solver: str = "batched",
                  differentiable: bool = False, observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
