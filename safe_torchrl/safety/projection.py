@@ -96,7 +96,10 @@ def project(
         raise ValueError(f"project: `h` must be [B={batch}, K={k}], got shape {tuple(h.shape)}.")
     low = _as_bound(low, "low", batch, n, action)
     high = _as_bound(high, "high", batch, n, action)
-    if low is not None and high is not None and bool((low > high).any()):
+    # The empty-box check reads the bounds on the host, so it runs only for CPU bounds: on
+    # CUDA it would be a host-device synchronisation on every call (there an empty box is
+    # not detected; the backends return some point of the box's clip).
+    if low is not None and high is not None and low.device.type == "cpu" and bool((low > high).any()):
         b, i = (low > high).nonzero()[0].tolist()
         raise ValueError(f"project: the box is empty: low={low[b, i].item()} > high={high[b, i].item()} "
                          f"(instance {b}, dimension {i}); check `low` and `high`.")

@@ -39,9 +39,13 @@ from torch import Tensor
 
 from safe_torchrl.safety.projection import Projection, clip_to_box
 
-IPM_ITERS = 28
+IPM_ITERS = 28  # hard problems
+IPM_ITERS_SOFT = 28
 PDAS_ROUNDS = 3
 REFINE_STEPS = 5
+SOFT_START = 'old'
+SOFT_EPS0 = 0.1
+MU_MIN = 1e-15  # an instance whose complementarity gap is below this stops moving
 REG = 1e-7  # regularization of the polish's KKT system; refinement removes its bias
 KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm rows
 TIGHT_TOL = 1e-12  # a coordinate with high - low <= this is fixed at low
@@ -69,7 +73,8 @@ def _row_norms(G: Tensor) -> Tensor:
 
 # --------------------------------------------------------------------------- small dense algebra
 
-SMALL_N = 8  # up to this action size, Cholesky runs as vectorized torch ops (faster than per-matrix LAPACK)
+SPD_INVERSE = False
+SMALL_N = 8  # up to this action size, SPD systems are solved by an explicit batched inverse (one LAPACK call)
 GRAM_CACHE_ELEMENTS = 1 << 22  # outer products G_k G_k^T are cached when B*K*n*n is at most this
 
 
@@ -80,156 +85,164 @@ class _Gram:
         B, K, n = G.shape
         self.G, self.shape = G, (B, n, n)
         self.outer = None
-        if B * K * n * n <= GRAM_CACHE_ELEMENTS:
+        if n <= SMALL_N and B * K * n * n <= GRAM_CACHE_ELEMENTS:
             self.outer = (G.unsqueeze(-1) * G.unsqueeze(-2)).reshape(B, K, n * n)
 
     def __call__(self, w: Tensor) -> Tensor:
         if self.outer is not None:
-            return (w.unsqueeze(-2) @ self.outer).reshape(self.shape)
+            return (w.unsqueeze(-1) * self.outer).sum(1).reshape(self.shape)
         return self.G.transpose(1, 2) @ (w.unsqueeze(-1) * self.G)
 
 
-def _cholesky(H: Tensor) -> Tensor:
-    """Lower Cholesky factor of SPD matrices [B, n, n] (no error raised; no sync)."""
-    n = H.shape[-1]
-    if n > SMALL_N:
-        return torch.linalg.cholesky_ex(H)[0]
-    L = torch.zeros_like(H)
-    for j in range(n):
-        v = H[:, j:, j] - (L[:, j:, :j] * L[:, j : j + 1, :j]).sum(-1)
-        d = v[:, :1].clamp(min=1e-300).sqrt()
-        L[:, j:, j] = v / d
-    return L
+class _SPD:
+    """A batch of SPD matrices [B, n, n], factored once, solved many times (no error raised; no sync).
 
+    Small ones keep an explicit inverse (one batched LAPACK call; each solve is then one
+    batched matrix-vector product), larger ones a Cholesky factor.
+    """
 
-def _cho_solve(L: Tensor, b: Tensor) -> Tensor:
-    """Solve (L L^T) x = b for b [B, n] or [B, n, m]."""
-    vec = b.ndim == 2
-    if vec:
-        b = b.unsqueeze(-1)
-    n = L.shape[-1]
-    if n > SMALL_N:
-        x = torch.cholesky_solve(b, L)
-    else:
-        y = torch.zeros_like(b)
-        for j in range(n):
-            y[:, j] = (b[:, j] - (L[:, j, :j].unsqueeze(-1) * y[:, :j]).sum(1)) / L[:, j, j : j + 1]
-        x = torch.zeros_like(b)
-        for j in reversed(range(n)):
-            x[:, j] = (y[:, j] - (L[:, j + 1 :, j].unsqueeze(-1) * x[:, j + 1 :]).sum(1)) / L[:, j, j : j + 1]
-    return x.squeeze(-1) if vec else x
+    def __init__(self, M: Tensor):
+        self.small = M.shape[-1] <= SMALL_N and SPD_INVERSE
+        self.F = torch.linalg.inv_ex(M)[0] if self.small else torch.linalg.cholesky_ex(M)[0]
+
+    def solve(self, b: Tensor) -> Tensor:
+        """Solve M x = b for b [B, n]."""
+        if self.small:
+            return (self.F @ b.unsqueeze(-1)).squeeze(-1)
+        return torch.cholesky_solve(b.unsqueeze(-1), self.F).squeeze(-1)
 
 
 # --------------------------------------------------------------------------- interior point
 
 
-def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool):
+def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = None):
     """Mehrotra predictor-corrector on the normalized problem, all constraints stacked.
 
-    Constraints ``A x + s = b``, ``s >= 0``, duals ``z >= 0``, in blocks:
+    Constraints ``C x + s = d``, ``s >= 0``, duals ``z >= 0``, in blocks:
     ``G a - eps + s = h`` (``eps`` only when soft), ``-eps + s = 0`` (soft),
-    ``-a + s = -lo``, ``a + s = hi`` (where the bound exists). The soft ``eps`` are
-    eliminated from each Newton system in closed form (their block is diagonal), so
-    one n x n SPD matrix is factored per iteration. Returns ``(a, lam, beta)``: the
-    point, the row multipliers [B, K] and the signed box multipliers [B, n].
+    ``-a + s = -lo``, ``a + s = hi`` (where the bound exists). Every block but the
+    first starts primal feasible, and a Newton step keeps a linear residual at
+    ``(1 - alpha)`` times itself, so only the first block's residual is carried, and
+    it is updated by that factor. The soft ``eps`` are eliminated from each Newton
+    system in closed form (their block is diagonal), and so is the box (a diagonal
+    term), so one n x n SPD matrix is factored per iteration. Returns
+    ``(a, lam, beta)``: the point, the row multipliers [B, K] and the signed box
+    multipliers [B, n].
     """
     B, K, n = G.shape
+    iters = (IPM_ITERS_SOFT if soft else IPM_ITERS) if iters is None else iters
     has_lo, has_hi = lo is not None, hi is not None
     gram = _Gram(G)
-    # Block offsets in the stacked constraint vector.
     o2 = K
     o3 = o2 + (K if soft else 0)
     o4 = o3 + (n if has_lo else 0)
     m = o4 + (n if has_hi else 0)
-    a = a0.clone()
     if has_lo and has_hi:
         a = lo + (hi - lo) * ((a0 - lo) / (hi - lo)).clamp(0.1, 0.9)
     elif has_lo:
         a = torch.maximum(a0, lo + 0.1)
     elif has_hi:
         a = torch.minimum(a0, hi - 0.1)
+    else:
+        a = a0.clone()
     Ga = _mv(G, a)
-    parts_b = [h] + ([torch.zeros_like(h)] if soft else []) + ([-lo] if has_lo else []) + ([hi] if has_hi else [])
-    b = torch.cat(parts_b, -1)
-    s = torch.ones(B, m, dtype=a0.dtype, device=a0.device)
-    z = torch.ones_like(s)
-    if soft:
-        # z1 + z2 = rho/2 holds from the start, and s * z = 1 on the eps >= 0 block, so the
-        # (possibly huge) penalty does not inflate the starting complementarity gap.
-        z1 = torch.clamp(rho_rows / 4, max=1.0)
-        z[:, :o2] = z1
-        z[:, o2:o3] = rho_rows / 2 - z1
-        eps = 1.0 / z[:, o2:o3]
-        s[:, o2:o3] = eps
     half_rho = rho_rows / 2
+    sz = torch.ones(B, 2 * m, dtype=a0.dtype, device=a0.device)  # [s | z]
+    s, z = sz[:, :m], sz[:, m:]
+    eps = None
+    rp = torch.zeros(B, m, dtype=a0.dtype, device=a0.device)
+    if soft and SOFT_START == "center":
+        viol = Ga - h
+        eps = viol.clamp(min=0) + SOFT_EPS0
+        z[:, :o2] = half_rho / 2
+        z[:, o2:o3] = half_rho / 2
+        s[:, o2:o3] = eps
+        s[:, :o2] = eps - viol
+    else:
+        if soft:
+            # z_r + z_e = rho/2 holds from the start (and stays: that residual is linear), and
+            # s * z = 1 on the eps >= 0 block, so a huge penalty does not inflate the gap.
+            z1 = torch.clamp(rho_rows / 4, max=1.0)
+            z[:, :o2] = z1
+            z[:, o2:o3] = half_rho - z1
+            eps = 1.0 / z[:, o2:o3]
+            s[:, o2:o3] = eps
+        gap = h - Ga + (eps if soft else 0.0)
+        rp[:, :o2] = 1.0 - gap  # the primal residual C x + s - d, with s = 1 off the eps block
+    if has_lo:
+        rp[:, o3:o4] = 1.0 - (a - lo)
+    if has_hi:
+        rp[:, o4:m] = 1.0 - (hi - a)
+    eye_diag = torch.ones(B, n, dtype=a0.dtype, device=a0.device)
 
-    def A_x(Gx, x, e):
-        parts = [Gx - e if soft else Gx] + ([-e] if soft else []) + ([-x] if has_lo else []) + ([x] if has_hi else [])
+    def c_apply(Gd, da, de):
+        """C [da; de] for the a- and eps-parts of a step."""
+        parts = [Gd - de if soft else Gd] + ([-de] if soft else []) + ([-da] if has_lo else []) + ([da] if has_hi else [])
         return torch.cat(parts, -1)
 
-    def box_part(y):
-        """The box blocks' contribution to A^T y for the a-variables."""
-        out = torch.zeros_like(a0)
-        if has_lo:
-            out = out - y[:, o3:o4]
-        if has_hi:
-            out = out + y[:, o4:m]
-        return out
-
-    eye = torch.eye(n, dtype=a0.dtype, device=a0.device)
-    for _ in range(IPM_ITERS):
-        mu = (s * z).mean(-1)
-        rp = A_x(Ga, a, eps if soft else None) + s - b
+    for _ in range(iters):
         W = z / s
+        sz_prod = s * z
+        mu = sz_prod.mean(-1, keepdim=True)
         w1 = W[:, :o2]
         if soft:
             w2 = W[:, o2:o3]
-            w12 = w1 + w2
-            weff = w1 * w2 / w12
-            re = half_rho - z[:, :o2] - z[:, o2:o3]
+            f = w1 / (w1 + w2)
+            weff = w2 * f
         else:
             weff = w1
-        dbox = torch.zeros_like(a0)
+        dbox = eye_diag
         if has_lo:
             dbox = dbox + W[:, o3:o4]
         if has_hi:
             dbox = dbox + W[:, o4:m]
-        L = _cholesky(eye + gram(weff) + torch.diag_embed(dbox))
-        base_a = a - a0 + box_part(z)
+        M = gram(weff)
+        M.diagonal(dim1=-2, dim2=-1).add_(dbox)
+        fac = _SPD(M)
+        d = a0 - a
+        zrp = z * rp
 
         def newton(rc):
-            q = (rc + z * rp) / s
-            y1 = z[:, :o2] + q[:, :o2]
+            q = (rc + zrp) / s
+            y = z + q
+            yr = y[:, :o2]
             if soft:
-                rhs_e = -re + q[:, :o2] + q[:, o2:o3]
-                y1 = y1 - w1 / w12 * rhs_e
-            da = _cho_solve(L, -(base_a + box_part(q)) - _mtv(G, y1))
+                rhs_e = yr + y[:, o2:o3] - half_rho
+                yr = yr - f * rhs_e
+            rhs = d - _mtv(G, yr)
+            if has_lo:
+                rhs = rhs + y[:, o3:o4]
+            if has_hi:
+                rhs = rhs - y[:, o4:m]
+            da = fac.solve(rhs)
             Gda = _mv(G, da)
-            de = (rhs_e + w1 * Gda) / w12 if soft else None
-            ax = A_x(Gda, da, de)
-            return da, de, Gda, -rp - ax, q + W * ax
+            de = (rhs_e + w1 * Gda) / (w1 + w2) if soft else None
+            cdx = c_apply(Gda, da, de)
+            return da, de, Gda, torch.cat([-rp - cdx, q + W * cdx], -1)
 
-        def step_length(ds, dz):
-            v, dv = torch.cat([s, z], -1), torch.cat([ds, dz], -1)
-            ratio = torch.where(dv < 0, -v / dv, torch.full_like(v, float("inf")))
-            return ratio.amin(-1).clamp(max=1.0)
+        def max_step(dsz):
+            worst = (dsz / sz).amin(-1, keepdim=True)
+            return 1.0 / (-worst).clamp(min=1.0)
 
-        _, _, _, ds, dz = newton(-s * z)
-        alpha = step_length(ds, dz)[:, None]
-        mu_aff = ((s + alpha * ds) * (z + alpha * dz)).mean(-1)
+        _, _, _, dsz = newton(-sz_prod)
+        alpha = max_step(dsz)
+        v = torch.addcmul(sz, alpha, dsz)
+        mu_aff = (v[:, :m] * v[:, m:]).mean(-1, keepdim=True)
         sigma = (mu_aff / mu).clamp(0, 1) ** 3
-        da, de, Gda, ds, dz = newton(-s * z - ds * dz + (sigma * mu)[:, None])
-        alpha = STEP_TO_BOUNDARY * step_length(ds, dz)
+        da, de, Gda, dsz2 = newton(sigma * mu - sz_prod - dsz[:, :m] * dsz[:, m:])
+        alpha = STEP_TO_BOUNDARY * max_step(dsz2)
         # Converged or broken instances stop moving: no NaN can arise from a vanishing slack.
-        good = torch.isfinite(da).all(-1) & torch.isfinite(ds).all(-1) & torch.isfinite(dz).all(-1) & (mu > 1e-15)
-        alpha = torch.where(good, alpha, torch.zeros_like(alpha))[:, None]
-        a = a + alpha * torch.nan_to_num(da)
-        Ga = Ga + alpha * torch.nan_to_num(Gda)
-        if soft:
-            eps = eps + alpha * torch.nan_to_num(de)
-        s = s + alpha * torch.nan_to_num(ds)
-        z = z + alpha * torch.nan_to_num(dz)
-    return a, z[:, :o2], box_part(z)
+        alpha = torch.where((mu > MU_MIN) & torch.isfinite(alpha), alpha, torch.zeros_like(alpha))
+        sz.addcmul_(alpha, torch.nan_to_num(dsz2, nan=0.0, posinf=0.0, neginf=0.0))
+        a = torch.addcmul(a, alpha, torch.nan_to_num(da, nan=0.0, posinf=0.0, neginf=0.0))
+        Ga = Ga + alpha * Gda
+        rp = rp * (1 - alpha)
+    box = torch.zeros_like(a0)
+    if has_lo:
+        box = box - z[:, o3:o4]
+    if has_hi:
+        box = box + z[:, o4:m]
+    return a, z[:, :o2], box
 
 
 # --------------------------------------------------------------------------- exact polish
@@ -314,8 +327,10 @@ def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor, gram:
     eye = torch.eye(n, dtype=_F64, device=a0.device)
     gram = gram if gram is not None else _Gram(G)
     M = eye + gram(scale * scale) * (free.unsqueeze(-1) * free.unsqueeze(-2)) / REG
-    L = _cholesky(M)
-    Minv = _cho_solve(L, eye.expand_as(M))
+    if n <= SMALL_N:
+        Minv = torch.linalg.inv_ex(M)[0]
+    else:
+        Minv = torch.cholesky_inverse(torch.linalg.cholesky_ex(M)[0])
     nun0 = torch.where(active, torch.nan_to_num(nu0) / torch.where(scale > 0, scale, torch.ones_like(scale)), torch.zeros_like(scale))
     x, nun = _refine(Minv, Gn, a0e * free, rn, nun0)
     a = x * free + bnd
@@ -386,8 +401,12 @@ def _kkt_ok(a, nu, beta, G, h, lo, hi, tight, st: _State, rho: float, soft: bool
     return ok_rows.all(-1) & ok_box.all(-1)
 
 
-def _solve_full(action, G, h, *, soft, rho, low, high):
-    """Solve in float64; returns (action, slack, infeasible, kkt_ok), action and slack in float64."""
+def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
+    """Solve in float64; returns (action, slack, infeasible, kkt_ok), action and slack in float64.
+
+    ``kkt_ok`` (a diagnostic, computed only when ``check``; else None) says per instance
+    whether the returned point passed the KKT check at ``KKT_TOL``.
+    """
     a0 = action.to(_F64)
     G64, h64 = G.to(_F64), h.to(_F64)
     lo = low.to(_F64) if low is not None else None
@@ -395,7 +414,7 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
     batch, k = h.shape
     if k == 0:  # no rows: the projection is the clip to the box
         none = torch.zeros(batch, dtype=torch.bool, device=action.device)
-        return clip_to_box(a0, lo, hi), h64, none, ~none
+        return clip_to_box(a0, lo, hi), h64, none, (~none if check else None)
     rho_eff = rho if soft else 0.0
     with torch.no_grad():
         a0d, Gd, hd = a0.detach(), G64.detach(), h64.detach()
@@ -425,8 +444,10 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
             a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu, gram)
             st = _classify(a_p, nu * (st.active | st.penalized), beta, Gd, hd, lod, hid, tight, rho_eff, soft)
     a, nu, beta = _ActiveSetProjection.apply(a0, G64, h64, lo, hi, st, rho_eff, nu, gram)
-    with torch.no_grad():
-        kkt_ok = _kkt_ok(a, nu, beta, Gd, hd, lod, hid, tight, st, rho_eff, soft)
+    kkt_ok = None
+    if check:
+        with torch.no_grad():
+            kkt_ok = _kkt_ok(a, nu, beta, Gd, hd, lod, hid, tight, st, rho_eff, soft)
     safe = clip_to_box(a, lo, hi)
     if soft:
         slack = torch.where(st.penalized, (_mv(G64, safe) - h64).clamp(min=0), torch.zeros_like(h64))
@@ -437,7 +458,7 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
             violation = (_mv(Gd, safe.detach()) - hd).amax(-1)
             infeasible = ~(violation <= FEASIBILITY_TOL * (1 + hd.abs().amax(-1)))
         safe = torch.where(infeasible[:, None], clip_to_box(a0, lo, hi), safe)
-        kkt_ok = kkt_ok | infeasible
+        kkt_ok = kkt_ok | infeasible if check else None
     return safe, slack, infeasible, kkt_ok
 
 
