@@ -68,10 +68,45 @@ def table(groups: dict[tuple[str, str], list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def plot_cases(groups: dict[tuple[str, str], list[dict]], out_dir: Path) -> list[Path]:
+    """Per case study: mean episode reward and cumulative collisions over training, one line per
+    strategy (first seed's run; the mean over seeds when the schedules match)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for case in sorted({c for c, _ in groups}):
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        for strategy in sorted({s for c, s in groups if c == case}, key=lambda s: STRATEGY_ORDER.get(s, 9)):
+            runs = groups[(case, strategy)]
+            histories = [r["iterations"] for r in runs]
+            length = min(len(h) for h in histories)
+            episodes = [row["train/episodes_cumulative"] for row in histories[0][:length]]
+            for ax, key in zip(axes, ("train/reward_mean", "train/collisions_cumulative")):
+                values = [statistics.fmean(h[i].get(key, float("nan")) for h in histories) for i in range(length)]
+                ax.plot(episodes, values, label=f"{strategy} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        for ax, label in zip(axes, ("mean episode reward", "cumulative collisions")):
+            ax.set_xlabel("training episodes")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+            ax.legend()
+        fig.suptitle(case)
+        fig.tight_layout()
+        path = out_dir / f"training_{case.replace('(', '_').replace(')', '').replace('=', '').replace('+', '_').replace(' ', '_')}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("roots", nargs="+", type=Path, help="directories holding run directories")
     parser.add_argument("--out", type=Path, help="also write the table to this markdown file")
+    parser.add_argument("--plots", type=Path, help="also write per-case training plots into this folder")
     args = parser.parse_args()
     groups: dict = defaultdict(list)
     for root in args.roots:
@@ -83,6 +118,9 @@ def main() -> None:
     print(text)
     if args.out:
         args.out.write_text(text + "\n")
+    if args.plots:
+        for path in plot_cases(groups, args.plots):
+            print(f"wrote {path}")
 
 
 if __name__ == "__main__":
