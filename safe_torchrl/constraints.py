@@ -7,6 +7,8 @@ c_j(x) <= C_j this is c_j = -d_ij and C_j = -margin.
 """
 from __future__ import annotations
 
+from typing import Protocol
+
 import torch
 from torch import Tensor
 
@@ -36,6 +38,23 @@ def count_collisions(positions: Tensor, radius: float) -> Tensor:
     i, j = torch.triu_indices(n, n, offset=1, device=positions.device)
     distance = torch.linalg.vector_norm(positions[..., i, :] - positions[..., j, :], dim=-1)
     return (distance < 2 * radius).sum(-1)
+
+
+class ConstraintSignals(Protocol):
+    """What the safety layer needs of a constraint set, c_j(x) <= C_j, j = 1..K.
+
+    Implement it for another task (another VMAS scenario, other constraints) and the
+    layer, the data set and the fit work unchanged.
+    """
+
+    num_constraints: int
+
+    def signal(self, observation: Tensor) -> Tensor:
+        """c(x) [*B, K] from per-agent observations [*B, N, obs_dim]."""
+
+    @property
+    def bound(self) -> float | Tensor:
+        """C, a float or a [K] tensor."""
 
 
 class CollisionAvoidance:

@@ -29,11 +29,12 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from safe_torchrl import keys
-from safe_torchrl.builders import build_env, build_safety_layer, constraint_model
+from safe_torchrl.builders import build_env, build_safety_layer, constraint_model, constraint_model_config
 from safe_torchrl.config import as_str, validate
 from safe_torchrl.maddpg import make_actor, make_critic, make_exploration, make_loss
 from safe_torchrl.metrics import EpisodeTracker, Episodes, batch_rates, summarize
 from safe_torchrl.plots import plot_training
+from safe_torchrl.safety.store import save_constraint_model
 
 log = logging.getLogger(__name__)
 
@@ -187,8 +188,6 @@ class Trainer:
         torch.save(self.actor.state_dict(), self.run_dir / "actor.pt")
         torch.save(self.critic.state_dict(), self.run_dir / "critic.pt")
         if self.safety_layer is not None:
-            from safe_torchrl.safety.store import save_constraint_model
-            from safe_torchrl.builders import constraint_model_config
             save_constraint_model(self.run_dir / "constraint_model.pt", self.safety_layer.model,
                                   constraint_model_config(self.cfg), self.fit_report)
 

@@ -23,7 +23,7 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import Transform
 
 from safe_torchrl import keys
-from safe_torchrl.constraints import CollisionAvoidance
+from safe_torchrl.constraints import ConstraintSignals
 from safe_torchrl.safety.model import ConstraintModel
 from safe_torchrl.safety.projection import project
 from safe_torchrl.safety.solvers import SOLVER_NAMES
@@ -36,7 +36,8 @@ class SafetyLayer(TensorDictModuleBase):
 
     Args:
         model: fitted constraint model (frozen here).
-        constraint: the constraint signals c(x) and their bound C.
+        constraint: the constraint signals c(x) and their bound C (any
+            :class:`~safe_torchrl.constraints.ConstraintSignals`, e.g. ``CollisionAvoidance``).
         soft: solve the soft (slack + L1 penalty) problem; else the hard one.
         rho: the soft problem's penalty weight (> 0).
         low, high: the per-dimension action box (the env's bounds).
@@ -50,7 +51,7 @@ class SafetyLayer(TensorDictModuleBase):
         >>> policy = TensorDictSequential(actor, noise, layer)  # doctest: +SKIP
     """
 
-    def __init__(self, model: ConstraintModel, constraint: CollisionAvoidance, *, soft: bool = True,
+    def __init__(self, model: ConstraintModel, constraint: ConstraintSignals, *, soft: bool = True,
                  rho: float = 1000.0, low: float = -1.0, high: float = 1.0, solver: str = "batched",
                  differentiable: bool = False, observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
