@@ -303,3 +303,28 @@ def test_agrees_with_the_cvxpylayers_backend(soft):
     assert int(b.infeasible.sum()) == (0 if soft else 3)
     assert (b.action - c.action).abs().max() <= 1e-5
     assert (gb - gc).abs().max() <= 1e-3 * (1 + gc.abs().max())
+
+
+@pytest.mark.parametrize("n,k,batch", [(6, 6, 60), (20, 90, 16)])
+def test_badly_infeasible_soft_problems_match_clarabel(n, k, batch):
+    """Soft problems far from hard-feasible (h shifted down by up to 0.5, many rows penalized at
+    rho = 1000) match CLARABEL to its accuracy; the same problems as hard ones are flagged
+    infeasible exactly where CLARABEL says so, and match it elsewhere."""
+    rng = np.random.default_rng(100 + n)
+    a0, G, h, low, high, _ = make_problems(rng, batch, n, k, degenerate=False, infeasible_share=0.0)
+    h = h - 0.5 * rng.random(h.shape)
+    for soft in (True, False):
+        out = _batched(a0, G, h, low, high, soft)
+        action = out.action.numpy()
+        assert np.all(action >= low) and np.all(action <= high)
+        for i in range(batch):
+            ref, ref_infeasible = _clarabel(a0[i], G[i], h[i], low[i], high[i], soft)
+            assert bool(out.infeasible[i]) == ref_infeasible, (soft, i)
+            if not ref_infeasible:
+                err = np.abs(action[i] - ref).max()
+                assert err <= 1e-6, f"n={n} K={k} soft={soft} instance {i}: error {err:.3e}"
+        if soft:
+            slack = out.slack.numpy()
+            assert np.all(slack >= 0)
+            assert np.all(np.einsum("bkn,bn->bk", G, action) - h <= slack + 1e-9)
+            assert (slack > 0).any()
