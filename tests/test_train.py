@@ -43,6 +43,13 @@ def test_smoke_run_writes_every_output(strategy, tmp_path):
     assert metrics["train/collisions_total"] == stored["train/collisions_total"]
 
 
+def test_differentiable_safety_trains_end_to_end(tmp_path):
+    metrics = train(_cfg("safety=soft", "safety.differentiable=true", "env.init=unsafe", cache=tmp_path / "cache"),
+                    tmp_path / "run")
+    assert metrics["status"] == "completed"
+    assert all(math.isfinite(row["train/loss_actor"]) for row in metrics["iterations"])
+
+
 def test_soft_layer_intervenes_when_agents_start_close(tmp_path):
     cfg = _cfg("safety=soft", "env.init=unsafe", "safety.margin=0.6", cache=tmp_path / "cache")
     metrics = train(cfg, tmp_path / "run")
