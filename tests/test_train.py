@@ -117,3 +117,20 @@ def test_presets_compose_and_validate():
             cfg = compose(config_name="config", overrides=[f"experiment={preset}"])
         validate(cfg)
         assert check(cfg), preset
+
+
+def test_report_builds_the_table_and_plots_from_runs(tmp_path):
+    from safe_torchrl.report import collect, plot_cases, table
+
+    for strategy in ("none", "soft"):
+        for seed in (0, 1):
+            train(_cfg(f"safety={strategy}", "env.init=unsafe", f"seed={seed}", cache=tmp_path / "cache"),
+                  tmp_path / "runs" / f"{strategy}{seed}")
+    groups = collect(tmp_path / "runs")
+    assert sorted(groups) == [("UI", "none"), ("UI", "soft")]
+    text = table(groups)
+    assert "| UI | MADDPG | 2 |" in text and "| UI | soft MADDPG | 2 |" in text
+    collisions = [json.loads((tmp_path / "runs" / f"none{s}" / "metrics.json").read_text())["train/collisions_total"]
+                  for s in (0, 1)]
+    assert f"{sum(collisions) / 2:.4g} (" in text  # mean with a confidence interval over the two seeds
+    assert [p.name for p in plot_cases(groups, tmp_path / "figures")] == ["training_UI.png"]
