@@ -39,7 +39,7 @@ from torch import Tensor
 
 from safe_torchrl.safety.projection import Projection, clip_to_box
 
-IPM_ITERS = 28  # hard problems
+IPM_ITERS = 14  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
 IPM_ITERS_SOFT = 28
 PDAS_ROUNDS = 3
 REFINE_STEPS = 5
@@ -51,6 +51,7 @@ KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm r
 TIGHT_TOL = 1e-12  # a coordinate with high - low <= this is fixed at low
 FEASIBILITY_TOL = 1e-7  # same rule as the cvxpylayers backend's phase-1 check
 STEP_TO_BOUNDARY = 0.99
+S0_MIN = 1.0
 
 _F64 = torch.float64
 
@@ -168,11 +169,15 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = 
             eps = 1.0 / z[:, o2:o3]
             s[:, o2:o3] = eps
         gap = h - Ga + (eps if soft else 0.0)
-        rp[:, :o2] = 1.0 - gap  # the primal residual C x + s - d, with s = 1 off the eps block
+        s[:, :o2] = gap.clamp(min=S0_MIN)  # feasible rows start with their own gap, so no residual
+        rp[:, :o2] = s[:, :o2] - gap  # the primal residual C x + s - d
+    # Box slacks start at their gap where it is >= 1 (hard) or at 1 (soft).
     if has_lo:
-        rp[:, o3:o4] = 1.0 - (a - lo)
+        s[:, o3:o4] = 1.0 if soft else (a - lo).clamp(min=S0_MIN)
+        rp[:, o3:o4] = s[:, o3:o4] - (a - lo)
     if has_hi:
-        rp[:, o4:m] = 1.0 - (hi - a)
+        s[:, o4:m] = 1.0 if soft else (hi - a).clamp(min=S0_MIN)
+        rp[:, o4:m] = s[:, o4:m] - (hi - a)
     eye_diag = torch.ones(B, n, dtype=a0.dtype, device=a0.device)
 
     def c_apply(Gd, da, de):
