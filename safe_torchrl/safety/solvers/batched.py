@@ -42,7 +42,7 @@ from safe_torchrl.safety.projection import Projection, clip_to_box
 IPM_ITERS = 14  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
 IPM_ITERS_SOFT = 28
 PDAS_ROUNDS = 3
-REFINE_STEPS = 5
+REFINE_STEPS = 3
 SOFT_START = 'center'
 SOFT_EPS0 = 0.1
 MU_MIN = 1e-15  # an instance whose complementarity gap is below this stops moving
@@ -58,12 +58,12 @@ _F64 = torch.float64
 
 def _mv(G: Tensor, v: Tensor) -> Tensor:
     """Batched G @ v: [B, K, n], [B, n] -> [B, K]."""
-    return (G @ v.unsqueeze(-1)).squeeze(-1)
+    return torch.bmm(G, v.unsqueeze(-1)).squeeze(-1)
 
 
 def _mtv(G: Tensor, v: Tensor) -> Tensor:
     """Batched G^T @ v: [B, K, n], [B, K] -> [B, n]."""
-    return (v.unsqueeze(-2) @ G).squeeze(-2)
+    return torch.bmm(v.unsqueeze(-2), G).squeeze(-2)
 
 
 def _row_norms(G: Tensor) -> Tensor:
@@ -178,12 +178,6 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = 
     if has_hi:
         s[:, o4:m] = 1.0 if soft else (hi - a).clamp(min=S0_MIN)
         rp[:, o4:m] = s[:, o4:m] - (hi - a)
-    eye_diag = torch.ones(B, n, dtype=a0.dtype, device=a0.device)
-
-    def c_apply(Gd, da, de):
-        """C [da; de] for the a- and eps-parts of a step."""
-        parts = [Gd - de if soft else Gd] + ([-de] if soft else []) + ([-da] if has_lo else []) + ([da] if has_hi else [])
-        return torch.cat(parts, -1)
 
     for _ in range(iters):
         W = z / s
@@ -192,55 +186,68 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = 
         w1 = W[:, :o2]
         if soft:
             w2 = W[:, o2:o3]
-            f = w1 / (w1 + w2)
+            inv12 = 1.0 / (w1 + w2)
+            f = w1 * inv12
             weff = w2 * f
         else:
             weff = w1
-        dbox = eye_diag
-        if has_lo:
-            dbox = dbox + W[:, o3:o4]
-        if has_hi:
-            dbox = dbox + W[:, o4:m]
+        if has_lo and has_hi:
+            dbox = W[:, o3:o4] + W[:, o4:m] + 1.0
+        elif has_lo:
+            dbox = W[:, o3:o4] + 1.0
+        elif has_hi:
+            dbox = W[:, o4:m] + 1.0
+        else:
+            dbox = 1.0
         M = gram(weff)
         M.diagonal(dim1=-2, dim2=-1).add_(dbox)
         fac = _SPD(M)
         d = a0 - a
-        zrp = z * rp
+        Wrp = W * rp
 
-        def newton(rc):
-            q = (rc + zrp) / s
-            y = z + q
+        def newton(y):
+            """The step for the complementarity target making ``z + q = y`` (``q`` the dz before the C dx term)."""
             yr = y[:, :o2]
             if soft:
                 rhs_e = yr + y[:, o2:o3] - half_rho
                 yr = yr - f * rhs_e
-            rhs = d - _mtv(G, yr)
-            if has_lo:
+            rhs = torch.baddbmm(d.unsqueeze(-2), yr.unsqueeze(-2), G, alpha=-1.0).squeeze(-2)  # d - G^T yr
+            if has_lo and has_hi:
+                rhs = rhs + (y[:, o3:o4] - y[:, o4:m])
+            elif has_lo:
                 rhs = rhs + y[:, o3:o4]
-            if has_hi:
+            elif has_hi:
                 rhs = rhs - y[:, o4:m]
             da = fac.solve(rhs)
             Gda = _mv(G, da)
-            de = (rhs_e + w1 * Gda) / (w1 + w2) if soft else None
-            cdx = c_apply(Gda, da, de)
-            return da, de, Gda, torch.cat([-rp - cdx, q + W * cdx], -1)
+            # u = -C [da; de]; ds = u - rp, dz = y - z - W u.
+            if soft:
+                de = (rhs_e + w1 * Gda) * inv12
+                parts = [de - Gda, de]
+            else:
+                parts = [-Gda]
+            if has_lo:
+                parts.append(da)
+            if has_hi:
+                parts.append(-da)
+            u = torch.cat(parts, -1)
+            return da, torch.cat([u - rp, y - z - W * u], -1)
 
         def max_step(dsz):
             worst = (dsz / sz).amin(-1, keepdim=True)
-            return 1.0 / (-worst).clamp(min=1.0)
+            return -1.0 / worst.clamp(max=-1.0)
 
-        _, _, _, dsz = newton(-sz_prod)
+        _, dsz = newton(Wrp)
         alpha = max_step(dsz)
         v = torch.addcmul(sz, alpha, dsz)
         mu_aff = (v[:, :m] * v[:, m:]).mean(-1, keepdim=True)
         sigma = (mu_aff / mu).clamp(0, 1) ** 3
-        da, de, Gda, dsz2 = newton(sigma * mu - sz_prod - dsz[:, :m] * dsz[:, m:])
+        da, dsz2 = newton(torch.addcmul(sigma * mu, dsz[:, :m], dsz[:, m:], value=-1.0) / s + Wrp)
         alpha = STEP_TO_BOUNDARY * max_step(dsz2)
         # Converged or broken instances stop moving: no NaN can arise from a vanishing slack.
         alpha = torch.where((mu > MU_MIN) & torch.isfinite(alpha), alpha, torch.zeros_like(alpha))
         sz.addcmul_(alpha, torch.nan_to_num(dsz2, nan=0.0, posinf=0.0, neginf=0.0))
         a = torch.addcmul(a, alpha, torch.nan_to_num(da, nan=0.0, posinf=0.0, neginf=0.0))
-        Ga = Ga + alpha * Gda
         rp = rp * (1 - alpha)
     box = torch.zeros_like(a0)
     if has_lo:
