@@ -5,7 +5,7 @@ per instance, solved for the whole batch at once, in float64, with fixed iterati
 counts (no host-device synchronisation, no per-instance Python loop):
 
 1. **Interior point.** A Mehrotra predictor-corrector primal-dual method runs
-   ``IPM_ITERS`` iterations on a normalized copy of the problem (unit-norm rows,
+   ``IPM_ITERS`` (hard) or ``IPM_ITERS_SOFT`` iterations on a normalized copy of the problem (unit-norm rows,
    coordinates with a tight box ``low == high`` eliminated). The soft problem's slack
    variables are eliminated from each Newton system in closed form, so every
    iteration factors one n x n matrix per instance (n = action size), whatever K is.
@@ -40,10 +40,9 @@ from torch import Tensor
 from safe_torchrl.safety.projection import Projection, clip_to_box
 
 IPM_ITERS = 14  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
-IPM_ITERS_SOFT = 28
+IPM_ITERS_SOFT = 28  # soft problems: degenerate ones (near-parallel rows, caps 1e1..1e5) still need ~28
 PDAS_ROUNDS = 3
 REFINE_STEPS = 3
-SOFT_START = 'center'
 SOFT_EPS0 = 0.1
 MU_MIN = 1e-15  # an instance whose complementarity gap is below this stops moving
 REG = 1e-7  # regularization of the polish's KKT system; refinement removes its bias
@@ -51,7 +50,7 @@ KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm r
 TIGHT_TOL = 1e-12  # a coordinate with high - low <= this is fixed at low
 FEASIBILITY_TOL = 1e-7  # same rule as the cvxpylayers backend's phase-1 check
 STEP_TO_BOUNDARY = 0.99
-S0_MIN = 1.0
+S0_MIN = 1.0  # hard start: slacks below this start here, with a primal residual
 
 _F64 = torch.float64
 
@@ -146,30 +145,27 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = 
         a = torch.minimum(a0, hi - 0.1)
     else:
         a = a0.clone()
-    Ga = _mv(G, a)
     half_rho = rho_rows / 2
     sz = torch.ones(B, 2 * m, dtype=a0.dtype, device=a0.device)  # [s | z]
     s, z = sz[:, :m], sz[:, m:]
-    eps = None
     rp = torch.zeros(B, m, dtype=a0.dtype, device=a0.device)
-    if soft and SOFT_START == "center":
-        viol = Ga - h
+    if soft:
+        # Primal-feasible start on the rows: eps at the positive part of the violation plus
+        # SOFT_EPS0, each row slack at eps - violation (>= SOFT_EPS0), both multipliers of a
+        # row at a quarter of its cap (so z_r + z_e = rho/2: the eps stationarity holds).
+        # A start with a row residual lets Mehrotra's second-order term blow up on badly
+        # infeasible problems (many rows penalized at a large rho).
+        viol = _mv(G, a) - h
         eps = viol.clamp(min=0) + SOFT_EPS0
         z[:, :o2] = half_rho / 2
         z[:, o2:o3] = half_rho / 2
         s[:, o2:o3] = eps
         s[:, :o2] = eps - viol
     else:
-        if soft:
-            # z_r + z_e = rho/2 holds from the start (and stays: that residual is linear), and
-            # s * z = 1 on the eps >= 0 block, so a huge penalty does not inflate the gap.
-            z1 = torch.clamp(rho_rows / 4, max=1.0)
-            z[:, :o2] = z1
-            z[:, o2:o3] = half_rho - z1
-            eps = 1.0 / z[:, o2:o3]
-            s[:, o2:o3] = eps
-        gap = h - Ga + (eps if soft else 0.0)
-        s[:, :o2] = gap.clamp(min=S0_MIN)  # feasible rows start with their own gap, so no residual
+        # Each row slack starts at its gap where that is >= S0_MIN (no residual there), else
+        # at S0_MIN with the difference carried as the primal residual.
+        gap = h - _mv(G, a)
+        s[:, :o2] = gap.clamp(min=S0_MIN)
         rp[:, :o2] = s[:, :o2] - gap  # the primal residual C x + s - d
     # Box slacks start at their gap where it is >= 1 (hard) or at 1 (soft).
     if has_lo:
