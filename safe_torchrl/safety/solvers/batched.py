@@ -9,6 +9,8 @@ counts (no host-device synchronisation, no per-instance Python loop):
    coordinates with a tight box ``low == high`` eliminated). The soft problem's slack
    variables are eliminated from each Newton system in closed form, so every
    iteration factors one n x n matrix per instance (n = action size), whatever K is.
+   Primal and dual step lengths are separate (the dual residual is recomputed each
+   iteration, the primal one carried), which stops Mehrotra's cycling on near-parallel rows.
 2. **Exact polish.** Each constraint row is classified as inactive, active
    (``G_i a = h_i``) or, for soft, penalized (``eps_i > 0``: multiplier ``rho/2``);
    each coordinate as free or fixed at a bound. The equality-constrained QP of that
@@ -39,8 +41,8 @@ from torch import Tensor
 
 from safe_torchrl.safety.projection import Projection, clip_to_box
 
-IPM_ITERS = 14  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
-IPM_ITERS_SOFT = 28  # soft problems: degenerate ones (near-parallel rows, caps 1e1..1e5) still need ~28
+IPM_ITERS = 12  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
+IPM_ITERS_SOFT = 24  # soft problems: degenerate ones (near-parallel rows, caps 1e1..1e5) need ~20-22
 PDAS_ROUNDS = 3
 REFINE_STEPS = 3
 SOFT_EPS0 = 0.1
@@ -230,21 +232,23 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = 
             return da, torch.cat([u - rp, y - z - W * u], -1)
 
         def max_step(dsz):
-            worst = (dsz / sz).amin(-1, keepdim=True)
+            """Largest primal and dual steps in (0, 1] keeping s, z >= 0: [B, 2, 1]."""
+            worst = (dsz / sz).view(B, 2, m).amin(-1, keepdim=True)
             return -1.0 / worst.clamp(max=-1.0)
 
         _, dsz = newton(Wrp)
         alpha = max_step(dsz)
-        v = torch.addcmul(sz, alpha, dsz)
-        mu_aff = (v[:, :m] * v[:, m:]).mean(-1, keepdim=True)
+        v = torch.addcmul(sz.view(B, 2, m), alpha, dsz.view(B, 2, m))
+        mu_aff = (v[:, 0] * v[:, 1]).mean(-1, keepdim=True)
         sigma = (mu_aff / mu).clamp(0, 1) ** 3
         da, dsz2 = newton(torch.addcmul(sigma * mu, dsz[:, :m], dsz[:, m:], value=-1.0) / s + Wrp)
         alpha = STEP_TO_BOUNDARY * max_step(dsz2)
         # Converged or broken instances stop moving: no NaN can arise from a vanishing slack.
-        alpha = torch.where((mu > MU_MIN) & torch.isfinite(alpha), alpha, torch.zeros_like(alpha))
-        sz.addcmul_(alpha, torch.nan_to_num(dsz2, nan=0.0, posinf=0.0, neginf=0.0))
-        a = torch.addcmul(a, alpha, torch.nan_to_num(da, nan=0.0, posinf=0.0, neginf=0.0))
-        rp = rp * (1 - alpha)
+        alpha = torch.where((mu > MU_MIN).unsqueeze(-1) & torch.isfinite(alpha), alpha, torch.zeros_like(alpha))
+        sz.view(B, 2, m).addcmul_(alpha, torch.nan_to_num(dsz2, nan=0.0, posinf=0.0, neginf=0.0).view(B, 2, m))
+        alpha_p = alpha[:, 0]
+        a = torch.addcmul(a, alpha_p, torch.nan_to_num(da, nan=0.0, posinf=0.0, neginf=0.0))
+        rp = rp * (1 - alpha_p)
     box = torch.zeros_like(a0)
     if has_lo:
         box = box - z[:, o3:o4]
