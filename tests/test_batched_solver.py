@@ -328,3 +328,22 @@ def test_badly_infeasible_soft_problems_match_clarabel(n, k, batch):
             assert np.all(slack >= 0)
             assert np.all(np.einsum("bkn,bn->bk", G, action) - h <= slack + 1e-9)
             assert (slack > 0).any()
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_matches_exhaustive_reference_on_more_seeds(soft):
+    """More degenerate problems (other seeds; near-parallel and anti-parallel rows among them,
+    where an interior point can cycle): <= 1e-8, flags exact."""
+    for seed in (12, 13):
+        rng = np.random.default_rng(seed)
+        sizes = [(2, 3, 4000), (3, 3, 1000)] if soft else [(2, 3, 3500), (3, 4, 1500)]
+        for n, k, batch in sizes:
+            a0, G, h, low, high, _ = make_problems(rng, batch, n, k)
+            ref, ref_infeasible = enumerate_reference(a0, G, h, low, high, soft=soft)
+            out = _batched(a0, G, h, low, high, soft)
+            action, infeasible = out.action.numpy(), out.infeasible.numpy()
+            assert np.all(action >= low) and np.all(action <= high)
+            assert np.array_equal(infeasible, ref_infeasible)
+            feasible = ~ref_infeasible
+            err = np.abs(action[feasible] - ref[feasible]).max()
+            assert err <= TOL, f"seed {seed} n={n} K={k} soft={soft}: max abs error {err:.3e}"
