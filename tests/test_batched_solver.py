@@ -161,10 +161,13 @@ def _batched(a0, G, h, low, high, soft):
     return project(*_t(a0, G, h), soft=soft, rho=RHO, low=torch.tensor(low), high=torch.tensor(high), solver="batched")
 
 
+@pytest.mark.parametrize("seed", [None, 12, 13])
 @pytest.mark.parametrize("soft", [False, True])
-def test_matches_exhaustive_reference_on_many_degenerate_problems(soft):
-    """5,000 problems per mode (10,000 in all), degenerate ones included: <= 1e-8, flags exact."""
-    rng = np.random.default_rng(1 if soft else 0)
+def test_matches_exhaustive_reference_on_many_degenerate_problems(soft, seed):
+    """5,000 problems per mode and seed (10,000 in all for the first seed), degenerate ones
+    included (near-parallel and anti-parallel rows, where an interior point can cycle, among
+    them): <= 1e-8, flags exact."""
+    rng = np.random.default_rng((1 if soft else 0) if seed is None else seed)
     sizes = [(2, 3, 4000), (3, 3, 1000)] if soft else [(2, 3, 3500), (3, 4, 1500)]
     for n, k, batch in sizes:
         a0, G, h, low, high, built_infeasible = make_problems(rng, batch, n, k)
@@ -185,7 +188,7 @@ def test_matches_exhaustive_reference_on_many_degenerate_problems(soft):
             assert np.all(out.slack.numpy() == 0)
         feasible = ~ref_infeasible
         err = np.abs(action[feasible] - ref[feasible]).max()
-        assert err <= TOL, f"n={n} K={k} soft={soft}: max abs error {err:.3e}"
+        assert err <= TOL, f"seed {seed} n={n} K={k} soft={soft}: max abs error {err:.3e}"
 
 
 def _clarabel(a0, G, h, low, high, soft):
@@ -330,20 +333,3 @@ def test_badly_infeasible_soft_problems_match_clarabel(n, k, batch):
             assert (slack > 0).any()
 
 
-@pytest.mark.parametrize("soft", [False, True])
-def test_matches_exhaustive_reference_on_more_seeds(soft):
-    """More degenerate problems (other seeds; near-parallel and anti-parallel rows among them,
-    where an interior point can cycle): <= 1e-8, flags exact."""
-    for seed in (12, 13):
-        rng = np.random.default_rng(seed)
-        sizes = [(2, 3, 4000), (3, 3, 1000)] if soft else [(2, 3, 3500), (3, 4, 1500)]
-        for n, k, batch in sizes:
-            a0, G, h, low, high, _ = make_problems(rng, batch, n, k)
-            ref, ref_infeasible = enumerate_reference(a0, G, h, low, high, soft=soft)
-            out = _batched(a0, G, h, low, high, soft)
-            action, infeasible = out.action.numpy(), out.infeasible.numpy()
-            assert np.all(action >= low) and np.all(action <= high)
-            assert np.array_equal(infeasible, ref_infeasible)
-            feasible = ~ref_infeasible
-            err = np.abs(action[feasible] - ref[feasible]).max()
-            assert err <= TOL, f"seed {seed} n={n} K={k} soft={soft}: max abs error {err:.3e}"
