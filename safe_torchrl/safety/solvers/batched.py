@@ -2,7 +2,9 @@
 
 The projection (see :mod:`safe_torchrl.safety.projection`) is a tiny strictly convex QP
 per instance, solved for the whole batch at once, in float64, with fixed iteration
-counts (no host-device synchronisation, no per-instance Python loop):
+counts (no host-device synchronisation, no per-instance Python loop; on the CPU only,
+where reading a flag costs nothing, the interior point stops early once every
+instance has converged, which leaves results unchanged):
 
 1. **Interior point.** A Mehrotra predictor-corrector primal-dual method runs
    ``IPM_ITERS`` (hard) or ``IPM_ITERS_SOFT`` iterations on a normalized copy of the problem (unit-norm rows,
@@ -52,6 +54,8 @@ KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm r
 TIGHT_TOL = 1e-12  # a coordinate with high - low <= this is fixed at low
 FEASIBILITY_TOL = 1e-7  # same rule as the cvxpylayers backend's phase-1 check
 STEP_TO_BOUNDARY = 0.99
+EARLY_EXIT_GAP = 1e-13  # CPU only: stop the interior point when every s_i z_i and residual is below this
+EARLY_EXIT_MIN_ITERS = 6
 S0_MIN = 1.0  # hard start: slacks below this start here, with a primal residual
 
 _F64 = torch.float64
@@ -177,7 +181,13 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = 
         s[:, o4:m] = 1.0 if soft else (hi - a).clamp(min=S0_MIN)
         rp[:, o4:m] = s[:, o4:m] - (hi - a)
 
-    for _ in range(iters):
+    # On the CPU a host check costs nothing, so the loop stops once every instance has
+    # converged; on other devices it runs the fixed count (no host-device sync).
+    early_exit = a0.device.type == "cpu"
+    for it in range(iters):
+        if early_exit and it >= EARLY_EXIT_MIN_ITERS and it % 2 == 0 and bool(
+                ((s * z).amax() < EARLY_EXIT_GAP) & (rp.abs().amax() < EARLY_EXIT_GAP)):
+            break
         W = z / s
         sz_prod = s * z
         mu = sz_prod.mean(-1, keepdim=True)
