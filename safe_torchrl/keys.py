@@ -4,8 +4,8 @@ AGENTS = "agents"
 OBSERVATION = (AGENTS, "observation")
 ACTION = (AGENTS, "action")
 REWARD = (AGENTS, "reward")
-DONE = (AGENTS, "done")
-EPISODE_REWARD = (AGENTS, "episode_reward")
+DONE = (AGENTS, "done")  # per-agent copies of the env's flags, for the loss
+TERMINATED = (AGENTS, "terminated")
 # What the env actually applied (after the safety layer and the disturbance),
 # reported by the scenario every step as an info entry.
 EXECUTED_ACTION = (AGENTS, "info", "executed_action")

@@ -123,7 +123,7 @@ def make_loss(actor: TensorDictModule, critic: TensorDictModule, *, gamma: float
               action_projection=None) -> MADDPGLoss:
     loss = MADDPGLoss(actor, critic, delay_actor=True, delay_value=True, action_projection=action_projection)
     loss.set_keys(state_action_value=STATE_ACTION_VALUE, reward=keys.REWARD, done=keys.DONE,
-                  terminated=(keys.AGENTS, "terminated"))
+                  terminated=keys.TERMINATED)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     return loss
 

@@ -43,13 +43,12 @@ class Episodes:
     reward: list[float] = field(default_factory=list)  # episode return, mean over agents
     collisions: list[int] = field(default_factory=list)
     infeasible_steps: list[int] = field(default_factory=list)
-    steps: list[int] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.reward)
 
     def extend(self, other: "Episodes") -> None:
-        for name in ("reward", "collisions", "infeasible_steps", "steps"):
+        for name in ("reward", "collisions", "infeasible_steps"):
             getattr(self, name).extend(getattr(other, name))
 
 
@@ -61,7 +60,6 @@ class EpisodeTracker:
         self.reward = torch.zeros(num_envs)
         self.collisions = torch.zeros(num_envs, dtype=torch.long)
         self.infeasible = torch.zeros(num_envs, dtype=torch.long)
-        self.steps = torch.zeros(num_envs, dtype=torch.long)
 
     def update(self, batch: TensorDictBase) -> Episodes:
         """Consume a batch [E, T] (env, time); return the episodes it completed."""
@@ -75,14 +73,12 @@ class EpisodeTracker:
             self.reward += reward[:, t]
             self.collisions += collisions[:, t]
             self.infeasible += infeasible[:, t]
-            self.steps += 1
             ended = done[:, t]
             if ended.any():
                 finished.reward.extend(self.reward[ended].tolist())
                 finished.collisions.extend(self.collisions[ended].tolist())
                 finished.infeasible_steps.extend(self.infeasible[ended].tolist())
-                finished.steps.extend(self.steps[ended].tolist())
-                for acc in (self.reward, self.collisions, self.infeasible, self.steps):
+                for acc in (self.reward, self.collisions, self.infeasible):
                     acc[ended] = 0
         return finished
 

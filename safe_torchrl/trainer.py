@@ -45,8 +45,8 @@ def executed_transitions(batch: TensorDictBase) -> TensorDictBase:
     batch = batch.clone(False)
     batch.set(keys.ACTION, batch.get(("next", *keys.EXECUTED_ACTION)))
     agent_shape = batch.get(("next", *keys.REWARD)).shape
-    for flag in ("done", "terminated"):
-        batch.set(("next", keys.AGENTS, flag), batch.get(("next", flag)).unsqueeze(-2).expand(agent_shape))
+    for flag, per_agent in (("done", keys.DONE), ("terminated", keys.TERMINATED)):
+        batch.set(("next", *per_agent), batch.get(("next", flag)).unsqueeze(-2).expand(agent_shape))
     return batch.reshape(-1)
 
 

@@ -116,6 +116,7 @@ class SafetyTransform(Transform):
         self.layer = layer
         self.applied_action_key = applied_action_key
         self._recorded = [applied_action_key, layer.slack_key, layer.infeasible_key, layer.intervention_key]
+        self._reset_values = None  # zeros of what is recorded, built on the first reset
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.layer(tensordict)
@@ -128,7 +129,9 @@ class SafetyTransform(Transform):
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return tensordict_reset.update(self._recorded_spec().zero())
+        if self._reset_values is None:
+            self._reset_values = self._recorded_spec().zero()
+        return tensordict_reset.update(self._reset_values.clone())
 
     def _recorded_spec(self) -> Composite:
         """Specs of what the transform writes into each step's ``next``."""
@@ -145,6 +148,7 @@ class SafetyTransform(Transform):
         return spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._reset_values = None  # the specs (batch, device) may have changed
         recorded = self._recorded_spec()
         for key in self._recorded:
             observation_spec[key] = recorded[key]
