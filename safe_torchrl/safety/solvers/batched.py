@@ -46,6 +46,8 @@ from safe_torchrl.safety.projection import Projection, clip_to_box
 IPM_ITERS = 12  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
 IPM_ITERS_SOFT = 24  # soft problems: degenerate ones (near-parallel rows, caps 1e1..1e5) need ~20-22
 PDAS_ROUNDS = 3
+FAST_IPM_ITERS = 5  # CPU first pass: with one polish round ~99.7% of instances pass the KKT check
+FAST_PDAS_ROUNDS = 1
 REFINE_STEPS = 3
 SOFT_EPS0 = 0.1
 MU_MIN = 1e-15  # an instance whose complementarity gap is below this stops moving
@@ -423,9 +425,48 @@ def _kkt_ok(a, nu, beta, G, h, lo, hi, tight, st: _State, rho: float, soft: bool
     return ok_rows.all(-1) & ok_box.all(-1)
 
 
+def _polished(a0, G, h, lo, hi, tight, *, soft: bool, rho: float, ipm_iters: int | None, rounds: int):
+    """Interior point (``ipm_iters``; None = the full count), ``rounds`` no-grad polish rounds,
+    then the differentiable polish: returns ``(a, nu, beta, st, gram)``, ``a`` before the box clip."""
+    rho_eff = rho if soft else 0.0
+    with torch.no_grad():
+        a0d, Gd, hd = a0.detach(), G.detach(), h.detach()
+        lod = lo.detach() if lo is not None else None
+        hid = hi.detach() if hi is not None else None
+        # Interior point on a normalized copy: tight coordinates substituted, rows unit-norm.
+        fixed_val = torch.where(tight, lod, torch.zeros_like(a0d)) if lod is not None else torch.zeros_like(a0d)
+        Gw = Gd * (~tight).to(_F64).unsqueeze(-2)
+        hw = hd - _mv(Gd, fixed_val)
+        norms_w = _row_norms(Gw)
+        Gn, hn = Gw / norms_w.unsqueeze(-1), hw / norms_w
+        rho_rows = rho * norms_w  # the penalty of a row scaled by 1/norm scales by norm
+        a0w = torch.where(tight, torch.zeros_like(a0d), a0d)
+        low_w = torch.where(tight, -torch.ones_like(a0d), lod) if lod is not None else None
+        high_w = torch.where(tight, torch.ones_like(a0d), hid) if hid is not None else None
+        a_ipm, lam_n, beta = _interior_point(a0w, Gn, hn, low_w, high_w, rho_rows, soft, iters=ipm_iters)
+        a_ipm = torch.where(tight, fixed_val, a_ipm)
+        nu = lam_n / norms_w
+        st = _classify(a_ipm, nu, beta, Gd, hd, lod, hid, tight, rho_eff, soft)
+        gram = _Gram(Gd)
+        for _ in range(rounds):
+            a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu, gram)
+            st = _classify(a_p, nu * (st.active | st.penalized), beta, Gd, hd, lod, hid, tight, rho_eff, soft)
+    a, nu, beta = _ActiveSetProjection.apply(a0, G, h, lo, hi, st, rho_eff, nu, gram)
+    return a, nu, beta, st
+
+
+def _merge(full: Tensor, idx: Tensor, part: Tensor) -> Tensor:
+    """``full`` with rows ``idx`` replaced by ``part`` (differentiable in both)."""
+    return full.index_put((idx,), part)
+
+
 def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
     """Solve in float64; returns (action, slack, infeasible, kkt_ok), action and slack in float64.
 
+    On the CPU the interior point first runs ``FAST_IPM_ITERS`` iterations for the whole
+    batch, then one polish round and the final solve; the instances whose result fails the
+    KKT check (typically under 1%) are solved again, alone, with the full counts. Elsewhere
+    the full counts run for all (a check would be a host-device sync).
     ``kkt_ok`` (a diagnostic, computed only when ``check``; else None) says per instance
     whether the returned point passed the KKT check at ``KKT_TOL``.
     """
@@ -438,38 +479,31 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
         none = torch.zeros(batch, dtype=torch.bool, device=action.device)
         return clip_to_box(a0, lo, hi), h64, none, (~none if check else None)
     rho_eff = rho if soft else 0.0
-    with torch.no_grad():
-        a0d, Gd, hd = a0.detach(), G64.detach(), h64.detach()
-        lod = lo.detach() if lo is not None else None
-        hid = hi.detach() if hi is not None else None
-        if lod is not None and hid is not None:
-            tight = (hid - lod) <= TIGHT_TOL
-        else:
-            tight = torch.zeros_like(a0d, dtype=torch.bool)
-        # Interior point on a normalized copy: tight coordinates substituted, rows unit-norm.
-        fixed_val = torch.where(tight, lod, torch.zeros_like(a0d)) if lod is not None else torch.zeros_like(a0d)
-        Gw = Gd * (~tight).to(_F64).unsqueeze(-2)
-        hw = hd - _mv(Gd, fixed_val)
-        norms_w = _row_norms(Gw)
-        Gn, hn = Gw / norms_w.unsqueeze(-1), hw / norms_w
-        rho_rows = rho * norms_w  # the penalty of a row scaled by 1/norm scales by norm
-        a0w = torch.where(tight, torch.zeros_like(a0d), a0d)
-        low_w = torch.where(tight, -torch.ones_like(a0d), lod) if lod is not None else None
-        high_w = torch.where(tight, torch.ones_like(a0d), hid) if hid is not None else None
-        a_ipm, lam_n, beta = _interior_point(a0w, Gn, hn, low_w, high_w, rho_rows, soft)
-        a_ipm = torch.where(tight, fixed_val, a_ipm)
-        lam = lam_n / norms_w
-        st = _classify(a_ipm, lam, beta, Gd, hd, lod, hid, tight, rho_eff, soft)
-        nu = lam
-        gram = _Gram(Gd)
-        for _ in range(PDAS_ROUNDS):
-            a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu, gram)
-            st = _classify(a_p, nu * (st.active | st.penalized), beta, Gd, hd, lod, hid, tight, rho_eff, soft)
-    a, nu, beta = _ActiveSetProjection.apply(a0, G64, h64, lo, hi, st, rho_eff, nu, gram)
+    if lo is not None and hi is not None:
+        tight = (hi.detach() - lo.detach()) <= TIGHT_TOL
+    else:
+        tight = torch.zeros_like(a0, dtype=torch.bool)
+    adaptive = a0.device.type == "cpu"
+    a, nu, beta, st = _polished(a0, G64, h64, lo, hi, tight, soft=soft, rho=rho,
+                                ipm_iters=FAST_IPM_ITERS if adaptive else None,
+                                rounds=FAST_PDAS_ROUNDS if adaptive else PDAS_ROUNDS)
     kkt_ok = None
-    if check:
+    if adaptive or check:
         with torch.no_grad():
-            kkt_ok = _kkt_ok(a, nu, beta, Gd, hd, lod, hid, tight, st, rho_eff, soft)
+            kkt_ok = _kkt_ok(a, nu, beta, G64.detach(), h64.detach(), _detach(lo), _detach(hi), tight, st, rho_eff, soft)
+    if adaptive and not bool(kkt_ok.all()):
+        idx = (~kkt_ok).nonzero().squeeze(1)
+        sub = lambda x: x[idx] if x is not None else None  # noqa: E731
+        a_s, nu_s, beta_s, st_s = _polished(a0[idx], G64[idx], h64[idx], sub(lo), sub(hi), tight[idx], soft=soft,
+                                            rho=rho, ipm_iters=None, rounds=PDAS_ROUNDS)
+        a, nu, beta = _merge(a, idx, a_s), _merge(nu, idx, nu_s), _merge(beta, idx, beta_s)
+        st = _State(*(_merge(x, idx, y) for x, y in zip(
+            (st.active, st.penalized, st.at_lo, st.at_hi), (st_s.active, st_s.penalized, st_s.at_lo, st_s.at_hi))))
+        if check:
+            with torch.no_grad():
+                kkt_ok = _merge(kkt_ok, idx, _kkt_ok(a_s, nu_s, beta_s, G64[idx].detach(), h64[idx].detach(),
+                                                      _detach(sub(lo)), _detach(sub(hi)), tight[idx], st_s, rho_eff, soft))
+    kkt_ok = kkt_ok if check else None
     safe = clip_to_box(a, lo, hi)
     if soft:
         slack = torch.where(st.penalized, (_mv(G64, safe) - h64).clamp(min=0), torch.zeros_like(h64))
@@ -477,11 +511,15 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
     else:
         slack = torch.zeros_like(h64)
         with torch.no_grad():
-            violation = (_mv(Gd, safe.detach()) - hd).amax(-1)
-            infeasible = ~(violation <= FEASIBILITY_TOL * (1 + hd.abs().amax(-1)))
+            violation = (_mv(G64.detach(), safe.detach()) - h64.detach()).amax(-1)
+            infeasible = ~(violation <= FEASIBILITY_TOL * (1 + h64.detach().abs().amax(-1)))
         safe = torch.where(infeasible[:, None], clip_to_box(a0, lo, hi), safe)
         kkt_ok = kkt_ok | infeasible if check else None
     return safe, slack, infeasible, kkt_ok
+
+
+def _detach(x):
+    return x.detach() if x is not None else None
 
 
 def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, high) -> Projection:
