@@ -111,12 +111,40 @@ def project(
     safe_action = torch.where(finite[:, None], action, torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0))
     G = torch.where(finite[:, None, None], G, torch.zeros_like(G))
     h = torch.where(finite[:, None], h, torch.ones_like(h))
-    result = get_solver(solver)(safe_action, G, h, soft=soft, rho=float(rho), low=low, high=high)
+    result = _solve_unsafe_only(get_solver(solver), safe_action, G, h, soft=soft, rho=float(rho), low=low, high=high)
     return Projection(
         torch.where(finite[:, None], result.action, clip_to_box(safe_action, low, high)),
         torch.where(finite[:, None], result.slack, torch.zeros_like(result.slack)),
         result.infeasible | ~finite,
     )
+
+
+def _solve_unsafe_only(solve, action, G, h, *, soft, rho, low, high) -> Projection:
+    """``solve`` for the instances whose clipped action violates some row; the others are exact already.
+
+    An action whose clip to the box satisfies every row strictly is its own projection
+    (hard and soft, no slack), with the clip's derivative. On the CPU the backend then sees
+    only the other instances (in a collector most actions are safe); elsewhere the split
+    would be a host-device sync, so every instance goes to the backend.
+    """
+    if action.device.type != "cpu":
+        return solve(action, G, h, soft=soft, rho=rho, low=low, high=high)
+    with torch.no_grad():
+        clipped = clip_to_box(action.detach(), low, high)
+        unsafe = ~(torch.bmm(G.detach(), clipped.unsqueeze(-1)).squeeze(-1) < h.detach()).all(1)
+    if bool(unsafe.all()):
+        return solve(action, G, h, soft=soft, rho=rho, low=low, high=high)
+    batch, k = h.shape
+    safe = clip_to_box(action, low, high)
+    slack = action.new_zeros(batch, k)
+    infeasible = torch.zeros(batch, dtype=torch.bool)
+    if not bool(unsafe.any()):
+        return Projection(safe, slack, infeasible)
+    idx = unsafe.nonzero().squeeze(1)
+    part = solve(action[idx], G[idx], h[idx], soft=soft, rho=rho,
+                 low=low[idx] if low is not None else None, high=high[idx] if high is not None else None)
+    return Projection(safe.index_put((idx,), part.action), slack.index_put((idx,), part.slack),
+                      infeasible.index_put((idx,), part.infeasible))
 
 
 def clip_to_box(action: Tensor, low: Tensor | None, high: Tensor | None) -> Tensor:
