@@ -81,8 +81,7 @@ def _row_norms(G: Tensor) -> Tensor:
 
 # --------------------------------------------------------------------------- small dense algebra
 
-SPD_INVERSE = False
-SMALL_N = 8  # up to this action size, SPD systems are solved by an explicit batched inverse (one LAPACK call)
+SMALL_N = 8  # up to this action size, the fast pass solves its SPD systems by an explicit batched inverse
 GRAM_CACHE_ELEMENTS = 1 << 22  # outer products G_k G_k^T are cached when B*K*n*n is at most this
 
 
@@ -105,12 +104,13 @@ class _Gram:
 class _SPD:
     """A batch of SPD matrices [B, n, n], factored once, solved many times (no error raised; no sync).
 
-    Small ones keep an explicit inverse (one batched LAPACK call; each solve is then one
-    batched matrix-vector product), larger ones a Cholesky factor.
+    With ``inverse`` small ones keep an explicit inverse (one batched LAPACK call; each
+    solve is then one batched matrix-vector product: faster, less accurate when ``M`` is
+    ill-conditioned, as late in an interior point), else a Cholesky factor.
     """
 
-    def __init__(self, M: Tensor):
-        self.small = M.shape[-1] <= SMALL_N and SPD_INVERSE
+    def __init__(self, M: Tensor, inverse: bool = False):
+        self.small = M.shape[-1] <= SMALL_N and inverse
         self.F = torch.linalg.inv_ex(M)[0] if self.small else torch.linalg.cholesky_ex(M)[0]
 
     def solve(self, b: Tensor) -> Tensor:
@@ -123,7 +123,7 @@ class _SPD:
 # --------------------------------------------------------------------------- interior point
 
 
-def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = None):
+def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = None, inverse: bool = False):
     """Mehrotra predictor-corrector on the normalized problem, all constraints stacked.
 
     Constraints ``C x + s = d``, ``s >= 0``, duals ``z >= 0``, in blocks:
@@ -211,7 +211,7 @@ def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = 
             dbox = 1.0
         M = gram(weff)
         M.diagonal(dim1=-2, dim2=-1).add_(dbox)
-        fac = _SPD(M)
+        fac = _SPD(M, inverse)
         d = a0 - a
         Wrp = W * rp
 
@@ -443,7 +443,8 @@ def _polished(a0, G, h, lo, hi, tight, *, soft: bool, rho: float, ipm_iters: int
         a0w = torch.where(tight, torch.zeros_like(a0d), a0d)
         low_w = torch.where(tight, -torch.ones_like(a0d), lod) if lod is not None else None
         high_w = torch.where(tight, torch.ones_like(a0d), hid) if hid is not None else None
-        a_ipm, lam_n, beta = _interior_point(a0w, Gn, hn, low_w, high_w, rho_rows, soft, iters=ipm_iters)
+        a_ipm, lam_n, beta = _interior_point(a0w, Gn, hn, low_w, high_w, rho_rows, soft, iters=ipm_iters,
+                                             inverse=ipm_iters is not None)
         a_ipm = torch.where(tight, fixed_val, a_ipm)
         nu = lam_n / norms_w
         st = _classify(a_ipm, nu, beta, Gd, hd, lod, hid, tight, rho_eff, soft)
