@@ -46,7 +46,8 @@ from safe_torchrl.safety.projection import Projection, clip_to_box
 IPM_ITERS = 12  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
 IPM_ITERS_SOFT = 24  # soft problems: degenerate ones (near-parallel rows, caps 1e1..1e5) need ~20-22
 PDAS_ROUNDS = 3
-FAST_IPM_ITERS = 5  # CPU first pass: with one polish round ~99.7% of instances pass the KKT check
+COLD_PDAS_ROUNDS = 1  # CPU first stage, from the clipped action: ~2/3 of the benchmark's instances pass
+FAST_IPM_ITERS = 5  # CPU second stage: with one polish round ~99.7% of instances pass the KKT check
 FAST_PDAS_ROUNDS = 1
 REFINE_STEPS = 3
 SOFT_EPS0 = 0.1
@@ -425,29 +426,39 @@ def _kkt_ok(a, nu, beta, G, h, lo, hi, tight, st: _State, rho: float, soft: bool
     return ok_rows.all(-1) & ok_box.all(-1)
 
 
-def _polished(a0, G, h, lo, hi, tight, *, soft: bool, rho: float, ipm_iters: int | None, rounds: int):
-    """Interior point (``ipm_iters``; None = the full count), ``rounds`` no-grad polish rounds,
-    then the differentiable polish: returns ``(a, nu, beta, st, gram)``, ``a`` before the box clip."""
+def _cold_start(a0, G, h, lo, hi, tight, *, soft: bool, rho: float):
+    """The classification of the clipped action (violated rows active, clipped coordinates fixed)."""
+    a = clip_to_box(a0, lo, hi)
+    nu = torch.zeros_like(h)
+    return _classify(a, nu, a0 - a, G, h, lo, hi, tight, rho if soft else 0.0, soft), nu
+
+
+def _interior_point_start(a0, G, h, lo, hi, tight, *, soft: bool, rho: float, iters: int | None):
+    """The classification and row multipliers after ``iters`` interior-point iterations (None = all)."""
+    # Interior point on a normalized copy: tight coordinates substituted, rows unit-norm.
+    fixed_val = torch.where(tight, lo, torch.zeros_like(a0)) if lo is not None else torch.zeros_like(a0)
+    Gw = G * (~tight).to(_F64).unsqueeze(-2)
+    hw = h - _mv(G, fixed_val)
+    norms_w = _row_norms(Gw)
+    Gn, hn = Gw / norms_w.unsqueeze(-1), hw / norms_w
+    rho_rows = rho * norms_w  # the penalty of a row scaled by 1/norm scales by norm
+    a0w = torch.where(tight, torch.zeros_like(a0), a0)
+    low_w = torch.where(tight, -torch.ones_like(a0), lo) if lo is not None else None
+    high_w = torch.where(tight, torch.ones_like(a0), hi) if hi is not None else None
+    a_ipm, lam_n, beta = _interior_point(a0w, Gn, hn, low_w, high_w, rho_rows, soft, iters=iters,
+                                         inverse=iters is not None)
+    a_ipm = torch.where(tight, fixed_val, a_ipm)
+    nu = lam_n / norms_w
+    return _classify(a_ipm, nu, beta, G, h, lo, hi, tight, rho if soft else 0.0, soft), nu
+
+
+def _polish(a0, G, h, lo, hi, tight, start, *, soft: bool, rho: float, rounds: int):
+    """From the classification ``start`` gives, ``rounds`` no-grad active-set rounds, then the
+    differentiable solve: returns ``(a, nu, beta, st)``, ``a`` before the box clip."""
     rho_eff = rho if soft else 0.0
     with torch.no_grad():
-        a0d, Gd, hd = a0.detach(), G.detach(), h.detach()
-        lod = lo.detach() if lo is not None else None
-        hid = hi.detach() if hi is not None else None
-        # Interior point on a normalized copy: tight coordinates substituted, rows unit-norm.
-        fixed_val = torch.where(tight, lod, torch.zeros_like(a0d)) if lod is not None else torch.zeros_like(a0d)
-        Gw = Gd * (~tight).to(_F64).unsqueeze(-2)
-        hw = hd - _mv(Gd, fixed_val)
-        norms_w = _row_norms(Gw)
-        Gn, hn = Gw / norms_w.unsqueeze(-1), hw / norms_w
-        rho_rows = rho * norms_w  # the penalty of a row scaled by 1/norm scales by norm
-        a0w = torch.where(tight, torch.zeros_like(a0d), a0d)
-        low_w = torch.where(tight, -torch.ones_like(a0d), lod) if lod is not None else None
-        high_w = torch.where(tight, torch.ones_like(a0d), hid) if hid is not None else None
-        a_ipm, lam_n, beta = _interior_point(a0w, Gn, hn, low_w, high_w, rho_rows, soft, iters=ipm_iters,
-                                             inverse=ipm_iters is not None)
-        a_ipm = torch.where(tight, fixed_val, a_ipm)
-        nu = lam_n / norms_w
-        st = _classify(a_ipm, nu, beta, Gd, hd, lod, hid, tight, rho_eff, soft)
+        a0d, Gd, hd, lod, hid = (_detach(x) for x in (a0, G, h, lo, hi))
+        st, nu = start(a0d, Gd, hd, lod, hid, tight, soft=soft, rho=rho)
         gram = _Gram(Gd)
         for _ in range(rounds):
             a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu, gram)
@@ -456,20 +467,33 @@ def _polished(a0, G, h, lo, hi, tight, *, soft: bool, rho: float, ipm_iters: int
     return a, nu, beta, st
 
 
-def _merge(full: Tensor, idx: Tensor, part: Tensor) -> Tensor:
-    """``full`` with rows ``idx`` replaced by ``part`` (differentiable in both)."""
-    return full.index_put((idx,), part)
+def _stages(device: torch.device):
+    """(start, polish rounds) tried in turn, each on the instances the ones before failed.
+
+    On the CPU: the clipped action's classification (enough where few rows are active), a
+    short interior point, then the full one. Elsewhere only the full one runs: selecting
+    the failed instances would be a host-device sync.
+    """
+    full = (lambda *args, **kw: _interior_point_start(*args, **kw, iters=None), PDAS_ROUNDS)
+    if device.type != "cpu":
+        return [full]
+    return [(_cold_start, COLD_PDAS_ROUNDS),
+            (lambda *args, **kw: _interior_point_start(*args, **kw, iters=FAST_IPM_ITERS), FAST_PDAS_ROUNDS),
+            full]
+
+
+def _merge(full: Tensor | None, idx: Tensor | None, part: Tensor) -> Tensor:
+    """``full`` with rows ``idx`` replaced by ``part`` (differentiable in both); ``part`` if no ``idx``."""
+    return part if idx is None else full.index_put((idx,), part)
 
 
 def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
     """Solve in float64; returns (action, slack, infeasible, kkt_ok), action and slack in float64.
 
-    On the CPU the interior point first runs ``FAST_IPM_ITERS`` iterations for the whole
-    batch, then one polish round and the final solve; the instances whose result fails the
-    KKT check (typically under 1%) are solved again, alone, with the full counts. Elsewhere
-    the full counts run for all (a check would be a host-device sync).
-    ``kkt_ok`` (a diagnostic, computed only when ``check``; else None) says per instance
-    whether the returned point passed the KKT check at ``KKT_TOL``.
+    The stages of :func:`_stages` run in turn; each passes on the instances whose result
+    fails the KKT check, and the last one's results are final. ``kkt_ok`` (a diagnostic,
+    computed only when ``check``; else None) says per instance whether the returned point
+    passed the KKT check at ``KKT_TOL``.
     """
     a0 = action.to(_F64)
     G64, h64 = G.to(_F64), h.to(_F64)
@@ -484,26 +508,27 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
         tight = (hi.detach() - lo.detach()) <= TIGHT_TOL
     else:
         tight = torch.zeros_like(a0, dtype=torch.bool)
-    adaptive = a0.device.type == "cpu"
-    a, nu, beta, st = _polished(a0, G64, h64, lo, hi, tight, soft=soft, rho=rho,
-                                ipm_iters=FAST_IPM_ITERS if adaptive else None,
-                                rounds=FAST_PDAS_ROUNDS if adaptive else PDAS_ROUNDS)
-    kkt_ok = None
-    if adaptive or check:
-        with torch.no_grad():
-            kkt_ok = _kkt_ok(a, nu, beta, G64.detach(), h64.detach(), _detach(lo), _detach(hi), tight, st, rho_eff, soft)
-    if adaptive and not bool(kkt_ok.all()):
-        idx = (~kkt_ok).nonzero().squeeze(1)
-        sub = lambda x: x[idx] if x is not None else None  # noqa: E731
-        a_s, nu_s, beta_s, st_s = _polished(a0[idx], G64[idx], h64[idx], sub(lo), sub(hi), tight[idx], soft=soft,
-                                            rho=rho, ipm_iters=None, rounds=PDAS_ROUNDS)
+    stages = _stages(a0.device)
+    idx = None  # the global indices of the instances the current stage solves (None: all)
+    a = nu = beta = kkt_ok = None
+    fields = [None] * 4
+    for number, (start, rounds) in enumerate(stages):
+        sub = (lambda x: x) if idx is None else (lambda x: x[idx] if x is not None else None)
+        args = (sub(a0), sub(G64), sub(h64), sub(lo), sub(hi), sub(tight))
+        a_s, nu_s, beta_s, st_s = _polish(*args, start, soft=soft, rho=rho, rounds=rounds)
         a, nu, beta = _merge(a, idx, a_s), _merge(nu, idx, nu_s), _merge(beta, idx, beta_s)
-        st = _State(*(_merge(x, idx, y) for x, y in zip(
-            (st.active, st.penalized, st.at_lo, st.at_hi), (st_s.active, st_s.penalized, st_s.at_lo, st_s.at_hi))))
-        if check:
-            with torch.no_grad():
-                kkt_ok = _merge(kkt_ok, idx, _kkt_ok(a_s, nu_s, beta_s, G64[idx].detach(), h64[idx].detach(),
-                                                      _detach(sub(lo)), _detach(sub(hi)), tight[idx], st_s, rho_eff, soft))
+        fields = [_merge(f, idx, x) for f, x in zip(fields, (st_s.active, st_s.penalized, st_s.at_lo, st_s.at_hi))]
+        last = number == len(stages) - 1
+        if last and not check:
+            break
+        with torch.no_grad():
+            ok = _kkt_ok(a_s, nu_s, beta_s, *(_detach(x) for x in args[1:]), st_s, rho_eff, soft)
+        kkt_ok = _merge(kkt_ok, idx, ok)
+        if last or bool(ok.all()):
+            break
+        failed = (~ok).nonzero().squeeze(1)
+        idx = failed if idx is None else idx[failed]
+    st = _State(*fields)
     kkt_ok = kkt_ok if check else None
     safe = clip_to_box(a, lo, hi)
     if soft:
