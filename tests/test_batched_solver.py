@@ -24,6 +24,7 @@ import pytest
 import torch
 
 from safe_torchrl.safety import project
+from safe_torchrl.safety.solvers import batched
 
 RHO = 1000.0
 MARGIN = 1e-3
@@ -153,6 +154,15 @@ def enumerate_reference(a0, G, h, low, high, *, soft: bool, rho: float = RHO, to
 # --------------------------------------------------------------------------- tests
 
 
+@pytest.fixture(params=["cascade", "interior_point_only"])
+def solver_path(request, monkeypatch):
+    """Both of the backend's paths on this CPU: the staged one it takes on the CPU, and the
+    full interior point for every instance it takes on other devices (as on CUDA)."""
+    if request.param == "interior_point_only":
+        monkeypatch.setattr(batched, "CASCADE_DEVICES", ())
+    return request.param
+
+
 def _t(*arrays):
     return [torch.tensor(x) for x in arrays]
 
@@ -163,7 +173,7 @@ def _batched(a0, G, h, low, high, soft):
 
 @pytest.mark.parametrize("seed", [None, 12, 13])
 @pytest.mark.parametrize("soft", [False, True])
-def test_matches_exhaustive_reference_on_many_degenerate_problems(soft, seed):
+def test_matches_exhaustive_reference_on_many_degenerate_problems(soft, seed, solver_path):
     """5,000 problems per mode and seed (10,000 in all for the first seed), degenerate ones
     included (near-parallel and anti-parallel rows, where an interior point can cycle, among
     them): <= 1e-8, flags exact."""
@@ -208,7 +218,7 @@ def _clarabel(a0, G, h, low, high, soft):
 
 @pytest.mark.parametrize("soft", [False, True])
 @pytest.mark.parametrize("n,k,batch", [(6, 6, 60), (20, 90, 12)])
-def test_real_sizes_match_clarabel(soft, n, k, batch):
+def test_real_sizes_match_clarabel(soft, n, k, batch, solver_path):
     """3 and 10 agents' shapes: agree with CLARABEL at tight tolerance (to its accuracy, 1e-6)."""
     rng = np.random.default_rng(10 * n + soft)
     a0, G, h, low, high, built_infeasible = make_problems(rng, batch, n, k, degenerate=False, infeasible_share=0.0)
@@ -234,7 +244,7 @@ def _gradcheck_problem(seed, batch, n, k):
 
 
 @pytest.mark.parametrize("soft", [False, True])
-def test_gradients_match_finite_differences(soft):
+def test_gradients_match_finite_differences(soft, solver_path):
     """Implicit-differentiation backward vs central differences, relative 1e-6 (float64)."""
     a0, G, h, low, high = _gradcheck_problem(5 + soft, 6, 4, 5)
     if soft:
@@ -309,7 +319,7 @@ def test_agrees_with_the_cvxpylayers_backend(soft):
 
 
 @pytest.mark.parametrize("n,k,batch", [(6, 6, 60), (20, 90, 16)])
-def test_badly_infeasible_soft_problems_match_clarabel(n, k, batch):
+def test_badly_infeasible_soft_problems_match_clarabel(n, k, batch, solver_path):
     """Soft problems far from hard-feasible (h shifted down by up to 0.5, many rows penalized at
     rho = 1000) match CLARABEL to its accuracy; the same problems as hard ones are flagged
     infeasible exactly where CLARABEL says so, and match it elsewhere."""

@@ -295,3 +295,30 @@ def test_non_finite_instance_is_flagged_others_solved(solver):
         check_against_reference(Projection(result.action[keep], result.slack[keep], result.infeasible[keep]),
                                 action[keep], G[keep], h[keep], soft=soft, rho=1000.0, low=low, high=high,
                                 atol=atol_for(solver))
+
+
+def test_already_safe_actions_pass_through_with_the_clip_gradient(solver):
+    """Instances whose clipped action satisfies every row strictly come back as that clip, with
+    zero slack and the clip's derivative (1 on free coordinates, 0 on clipped ones, none for
+    G and h); the others in the same batch are solved as if alone."""
+    action, G, h = random_problems(6, seed=21)
+    action = action.clone()
+    safe = [0, 2, 5]
+    h = h.clone()
+    clipped = action.clamp(-1, 1)
+    h[safe] = torch.einsum("bkn,bn->bk", G[safe], clipped[safe]) + 0.1  # every row strictly satisfied
+    unsafe = [1, 3, 4]
+    assert (torch.einsum("bkn,bn->bk", G[unsafe], clipped[unsafe]) > h[unsafe]).any(1).all()
+    for soft in (False, True):
+        a = action.clone().requires_grad_()
+        g = G.clone().requires_grad_()
+        result = project(a, g, h, soft=soft, low=-1.0, high=1.0, solver=solver)
+        assert torch.equal(result.action[safe].detach(), clipped[safe])
+        assert torch.equal(result.slack[safe], torch.zeros_like(result.slack[safe]))
+        assert not result.infeasible[safe].any()
+        (result.action[safe].sum()).backward()
+        free = (action[safe].abs() < 1).double()
+        assert torch.equal(a.grad[safe], free)
+        assert torch.equal(g.grad, torch.zeros_like(g.grad))
+        alone = project(action[unsafe], G[unsafe], h[unsafe], soft=soft, low=-1.0, high=1.0, solver=solver)
+        torch.testing.assert_close(result.action[unsafe].detach(), alone.action, rtol=0, atol=1e-12)

@@ -46,9 +46,16 @@ from safe_torchrl.safety.projection import Projection, clip_to_box
 IPM_ITERS = 12  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
 IPM_ITERS_SOFT = 24  # soft problems: degenerate ones (near-parallel rows, caps 1e1..1e5) need ~20-22
 PDAS_ROUNDS = 3
-COLD_PDAS_ROUNDS = 1  # CPU first stage, from the clipped action: ~2/3 of the benchmark's instances pass
-FAST_IPM_ITERS = 5  # CPU second stage: with one polish round ~99.7% of instances pass the KKT check
-FAST_PDAS_ROUNDS = 1
+COLD_PDAS_ROUNDS = 1  # CPU first stage, from the clipped action: ~2/3 of the benchmark's 3-agent instances pass
+# CPU: the interior point stops to polish at these iteration counts (hard, soft); the last one's
+# results are final. Few rows (3 agents, K = 6): ~99.7% pass at 5. Many (10 agents, K = 90): none
+# does at 5, 60-95% at 8-10, the rest by 12-16, so an early stop there is a wasted polish.
+FEW_ROWS = 12
+CASCADE_DEVICES = ("cpu",)  # where unfinished instances are selected (a host-device sync elsewhere)
+CHECKPOINTS_FEW_ROWS = ((5, 8, IPM_ITERS), (5, 10, 16, IPM_ITERS_SOFT))
+CHECKPOINTS_MANY_ROWS = ((10, IPM_ITERS), (12, 16, IPM_ITERS_SOFT))
+FAST_IPM_ITERS = 5  # up to this iteration the interior point solves by explicit inverses
+FAST_PDAS_ROUNDS = 1  # polish rounds at a checkpoint before the last
 REFINE_STEPS = 3
 SOFT_EPS0 = 0.1
 MU_MIN = 1e-15  # an instance whose complementarity gap is below this stops moving
@@ -57,8 +64,6 @@ KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm r
 TIGHT_TOL = 1e-12  # a coordinate with high - low <= this is fixed at low
 FEASIBILITY_TOL = 1e-7  # same rule as the cvxpylayers backend's phase-1 check
 STEP_TO_BOUNDARY = 0.99
-EARLY_EXIT_GAP = 1e-13  # CPU only: stop the interior point when every s_i z_i and residual is below this
-EARLY_EXIT_MIN_ITERS = 6
 S0_MIN = 1.0  # hard start: slacks below this start here, with a primal residual
 
 _F64 = torch.float64
@@ -124,150 +129,190 @@ class _SPD:
 # --------------------------------------------------------------------------- interior point
 
 
-def _interior_point(a0, G, h, lo, hi, rho_rows, soft: bool, iters: int | None = None, inverse: bool = False):
-    """Mehrotra predictor-corrector on the normalized problem, all constraints stacked.
+class _InteriorPoint:
+    """Mehrotra predictor-corrector on the normalized problem, all constraints stacked; resumable.
 
-    Constraints ``C x + s = d``, ``s >= 0``, duals ``z >= 0``, in blocks:
+    The problem is normalized first: coordinates with a tight box are substituted, rows
+    scaled to unit norm. Constraints ``C x + s = d``, ``s >= 0``, duals ``z >= 0``, in blocks:
     ``G a - eps + s = h`` (``eps`` only when soft), ``-eps + s = 0`` (soft),
     ``-a + s = -lo``, ``a + s = hi`` (where the bound exists). Every block but the
     first starts primal feasible, and a Newton step keeps a linear residual at
     ``(1 - alpha)`` times itself, so only the first block's residual is carried, and
     it is updated by that factor. The soft ``eps`` are eliminated from each Newton
     system in closed form (their block is diagonal), and so is the box (a diagonal
-    term), so one n x n SPD matrix is factored per iteration. Returns
-    ``(a, lam, beta)``: the point, the row multipliers [B, K] and the signed box
-    multipliers [B, n].
+    term), so one n x n SPD matrix is factored per iteration.
+
+    ``run(iters)`` continues the iterations, ``keep(idx)`` narrows the state to some
+    instances (those a polish has not finished), ``classification()`` reads the current
+    point as a classification and row multipliers in the original problem's units.
     """
-    B, K, n = G.shape
-    iters = (IPM_ITERS_SOFT if soft else IPM_ITERS) if iters is None else iters
-    has_lo, has_hi = lo is not None, hi is not None
-    gram = _Gram(G)
-    o2 = K
-    o3 = o2 + (K if soft else 0)
-    o4 = o3 + (n if has_lo else 0)
-    m = o4 + (n if has_hi else 0)
-    if has_lo and has_hi:
-        a = lo + (hi - lo) * ((a0 - lo) / (hi - lo)).clamp(0.1, 0.9)
-    elif has_lo:
-        a = torch.maximum(a0, lo + 0.1)
-    elif has_hi:
-        a = torch.minimum(a0, hi - 0.1)
-    else:
-        a = a0.clone()
-    half_rho = rho_rows / 2
-    sz = torch.ones(B, 2 * m, dtype=a0.dtype, device=a0.device)  # [s | z]
-    s, z = sz[:, :m], sz[:, m:]
-    rp = torch.zeros(B, m, dtype=a0.dtype, device=a0.device)
-    if soft:
-        # Primal-feasible start on the rows: eps at the positive part of the violation plus
-        # SOFT_EPS0, each row slack at eps - violation (>= SOFT_EPS0), both multipliers of a
-        # row at a quarter of its cap (so z_r + z_e = rho/2: the eps stationarity holds).
-        # A start with a row residual lets Mehrotra's second-order term blow up on badly
-        # infeasible problems (many rows penalized at a large rho).
-        viol = _mv(G, a) - h
-        eps = viol.clamp(min=0) + SOFT_EPS0
-        z[:, :o2] = half_rho / 2
-        z[:, o2:o3] = half_rho / 2
-        s[:, o2:o3] = eps
-        s[:, :o2] = eps - viol
-    else:
-        # Each row slack starts at its gap where that is >= S0_MIN (no residual there), else
-        # at S0_MIN with the difference carried as the primal residual.
-        gap = h - _mv(G, a)
-        s[:, :o2] = gap.clamp(min=S0_MIN)
-        rp[:, :o2] = s[:, :o2] - gap  # the primal residual C x + s - d
-    # Box slacks start at their gap where it is >= 1 (hard) or at 1 (soft).
-    if has_lo:
-        s[:, o3:o4] = 1.0 if soft else (a - lo).clamp(min=S0_MIN)
-        rp[:, o3:o4] = s[:, o3:o4] - (a - lo)
-    if has_hi:
-        s[:, o4:m] = 1.0 if soft else (hi - a).clamp(min=S0_MIN)
-        rp[:, o4:m] = s[:, o4:m] - (hi - a)
 
-    # On the CPU a host check costs nothing, so the loop stops once every instance has
-    # converged; on other devices it runs the fixed count (no host-device sync).
-    early_exit = a0.device.type == "cpu"
-    for it in range(iters):
-        if early_exit and it >= EARLY_EXIT_MIN_ITERS and it % 2 == 0 and bool(
-                ((s * z).amax() < EARLY_EXIT_GAP) & (rp.abs().amax() < EARLY_EXIT_GAP)):
-            break
-        W = z / s
-        sz_prod = s * z
-        mu = sz_prod.mean(-1, keepdim=True)
-        w1 = W[:, :o2]
-        if soft:
-            w2 = W[:, o2:o3]
-            inv12 = 1.0 / (w1 + w2)
-            f = w1 * inv12
-            weff = w2 * f
-        else:
-            weff = w1
-        if has_lo and has_hi:
-            dbox = W[:, o3:o4] + W[:, o4:m] + 1.0
-        elif has_lo:
-            dbox = W[:, o3:o4] + 1.0
-        elif has_hi:
-            dbox = W[:, o4:m] + 1.0
-        else:
-            dbox = 1.0
-        M = gram(weff)
-        M.diagonal(dim1=-2, dim2=-1).add_(dbox)
-        fac = _SPD(M, inverse)
-        d = a0 - a
-        Wrp = W * rp
+    def __init__(self, a0, G, h, lo, hi, tight, *, soft: bool, rho: float):
+        self.orig = [a0, G, h, lo, hi, tight]
+        self.soft, self.rho = soft, rho
+        self.fixed_val = torch.where(tight, lo, torch.zeros_like(a0)) if lo is not None else torch.zeros_like(a0)
+        Gw = G * (~tight).to(_F64).unsqueeze(-2)
+        self.norms = _row_norms(Gw)
+        Gn, hn = Gw / self.norms.unsqueeze(-1), (h - _mv(G, self.fixed_val)) / self.norms
+        a0n = torch.where(tight, torch.zeros_like(a0), a0)
+        lon = torch.where(tight, -torch.ones_like(a0), lo) if lo is not None else None
+        hin = torch.where(tight, torch.ones_like(a0), hi) if hi is not None else None
+        self.half_rho = rho * self.norms / 2  # the penalty of a row scaled by 1/norm scales by norm
+        self.problem = [a0n, Gn, hn, lon, hin]
+        self.gram = _Gram(Gn)
+        B, K, n = Gn.shape
+        self.o2 = K
+        self.o3 = self.o2 + (K if soft else 0)
+        self.o4 = self.o3 + (n if lon is not None else 0)
+        self.m = self.o4 + (n if hin is not None else 0)
+        self._start()
 
-        def newton(y):
-            """The step for the complementarity target making ``z + q = y`` (``q`` the dz before the C dx term)."""
-            yr = y[:, :o2]
+    def _start(self):
+        a0, G, h, lo, hi = self.problem
+        o2, o3, o4, m = self.o2, self.o3, self.o4, self.m
+        B = a0.shape[0]
+        if lo is not None and hi is not None:
+            a = lo + (hi - lo) * ((a0 - lo) / (hi - lo)).clamp(0.1, 0.9)
+        elif lo is not None:
+            a = torch.maximum(a0, lo + 0.1)
+        elif hi is not None:
+            a = torch.minimum(a0, hi - 0.1)
+        else:
+            a = a0.clone()
+        sz = torch.ones(B, 2 * m, dtype=a0.dtype, device=a0.device)  # [s | z]
+        s, z = sz[:, :m], sz[:, m:]
+        rp = torch.zeros(B, m, dtype=a0.dtype, device=a0.device)
+        if self.soft:
+            # Primal-feasible start on the rows: eps at the positive part of the violation plus
+            # SOFT_EPS0, each row slack at eps - violation (>= SOFT_EPS0), both multipliers of a
+            # row at a quarter of its cap (so z_r + z_e = rho/2: the eps stationarity holds).
+            # A start with a row residual lets Mehrotra's second-order term blow up on badly
+            # infeasible problems (many rows penalized at a large rho).
+            viol = _mv(G, a) - h
+            eps = viol.clamp(min=0) + SOFT_EPS0
+            z[:, :o2] = self.half_rho / 2
+            z[:, o2:o3] = self.half_rho / 2
+            s[:, o2:o3] = eps
+            s[:, :o2] = eps - viol
+        else:
+            # Each row slack starts at its gap where that is >= S0_MIN (no residual there), else
+            # at S0_MIN with the difference carried as the primal residual.
+            gap = h - _mv(G, a)
+            s[:, :o2] = gap.clamp(min=S0_MIN)
+            rp[:, :o2] = s[:, :o2] - gap  # the primal residual C x + s - d
+        # Box slacks start at their gap where it is >= 1 (hard) or at 1 (soft).
+        if lo is not None:
+            s[:, o3:o4] = 1.0 if self.soft else (a - lo).clamp(min=S0_MIN)
+            rp[:, o3:o4] = s[:, o3:o4] - (a - lo)
+        if hi is not None:
+            s[:, o4:m] = 1.0 if self.soft else (hi - a).clamp(min=S0_MIN)
+            rp[:, o4:m] = s[:, o4:m] - (hi - a)
+        self.a, self.sz, self.rp = a, sz, rp
+
+    def keep(self, idx: Tensor) -> None:
+        """Narrow every per-instance tensor to the instances ``idx``."""
+        pick = lambda x: x[idx] if x is not None else None  # noqa: E731
+        self.orig = [pick(x) for x in self.orig]
+        self.problem = [pick(x) for x in self.problem]
+        self.fixed_val, self.norms, self.half_rho = pick(self.fixed_val), pick(self.norms), pick(self.half_rho)
+        self.a, self.sz, self.rp = pick(self.a), pick(self.sz), pick(self.rp)
+        self.gram = _Gram(self.problem[1])
+
+    def classification(self) -> tuple["_State", Tensor]:
+        """The current point's classification and row multipliers, in the original units."""
+        a0, G, h, lo, hi, tight = self.orig
+        z = self.sz[:, self.m:]
+        box = torch.zeros_like(self.a)
+        if lo is not None:
+            box = box - z[:, self.o3:self.o4]
+        if hi is not None:
+            box = box + z[:, self.o4:self.m]
+        a = torch.where(tight, self.fixed_val, self.a)
+        nu = z[:, :self.o2] / self.norms
+        return _classify(a, nu, box, G, h, lo, hi, tight, self.rho if self.soft else 0.0, self.soft), nu
+
+    def run(self, iters: int, inverse: bool = False) -> None:
+        """``iters`` more iterations; ``inverse``: solve by explicit inverses (early iterations only:
+        late ones are ill-conditioned)."""
+        a0, G, h, lo, hi = self.problem
+        o2, o3, o4, m, soft, half_rho = self.o2, self.o3, self.o4, self.m, self.soft, self.half_rho
+        has_lo, has_hi = lo is not None, hi is not None
+        B = a0.shape[0]
+        a, sz, rp = self.a, self.sz, self.rp
+        s, z = sz[:, :m], sz[:, m:]
+        for _ in range(iters):
+            W = z / s
+            sz_prod = s * z
+            mu = sz_prod.mean(-1, keepdim=True)
+            w1 = W[:, :o2]
             if soft:
-                rhs_e = yr + y[:, o2:o3] - half_rho
-                yr = yr - f * rhs_e
-            rhs = torch.baddbmm(d.unsqueeze(-2), yr.unsqueeze(-2), G, alpha=-1.0).squeeze(-2)  # d - G^T yr
-            if has_lo and has_hi:
-                rhs = rhs + (y[:, o3:o4] - y[:, o4:m])
-            elif has_lo:
-                rhs = rhs + y[:, o3:o4]
-            elif has_hi:
-                rhs = rhs - y[:, o4:m]
-            da = fac.solve(rhs)
-            Gda = _mv(G, da)
-            # u = -C [da; de]; ds = u - rp, dz = y - z - W u.
-            if soft:
-                de = (rhs_e + w1 * Gda) * inv12
-                parts = [de - Gda, de]
+                w2 = W[:, o2:o3]
+                inv12 = 1.0 / (w1 + w2)
+                f = w1 * inv12
+                weff = w2 * f
             else:
-                parts = [-Gda]
-            if has_lo:
-                parts.append(da)
-            if has_hi:
-                parts.append(-da)
-            u = torch.cat(parts, -1)
-            return da, torch.cat([u - rp, y - z - W * u], -1)
+                weff = w1
+            if has_lo and has_hi:
+                dbox = W[:, o3:o4] + W[:, o4:m] + 1.0
+            elif has_lo:
+                dbox = W[:, o3:o4] + 1.0
+            elif has_hi:
+                dbox = W[:, o4:m] + 1.0
+            else:
+                dbox = 1.0
+            M = self.gram(weff)
+            M.diagonal(dim1=-2, dim2=-1).add_(dbox)
+            fac = _SPD(M, inverse)
+            d = a0 - a
+            Wrp = W * rp
 
-        def max_step(dsz):
-            """Largest primal and dual steps in (0, 1] keeping s, z >= 0: [B, 2, 1]."""
-            worst = (dsz / sz).view(B, 2, m).amin(-1, keepdim=True)
-            return -1.0 / worst.clamp(max=-1.0)
+            def newton(y):
+                """The step for the complementarity target making ``z + q = y`` (``q`` the dz before the C dx term)."""
+                yr = y[:, :o2]
+                if soft:
+                    rhs_e = yr + y[:, o2:o3] - half_rho
+                    yr = yr - f * rhs_e
+                rhs = torch.baddbmm(d.unsqueeze(-2), yr.unsqueeze(-2), G, alpha=-1.0).squeeze(-2)  # d - G^T yr
+                if has_lo and has_hi:
+                    rhs = rhs + (y[:, o3:o4] - y[:, o4:m])
+                elif has_lo:
+                    rhs = rhs + y[:, o3:o4]
+                elif has_hi:
+                    rhs = rhs - y[:, o4:m]
+                da = fac.solve(rhs)
+                Gda = _mv(G, da)
+                # u = -C [da; de]; ds = u - rp, dz = y - z - W u.
+                if soft:
+                    de = (rhs_e + w1 * Gda) * inv12
+                    parts = [de - Gda, de]
+                else:
+                    parts = [-Gda]
+                if has_lo:
+                    parts.append(da)
+                if has_hi:
+                    parts.append(-da)
+                u = torch.cat(parts, -1)
+                return da, torch.cat([u - rp, y - z - W * u], -1)
 
-        _, dsz = newton(Wrp)
-        alpha = max_step(dsz)
-        v = torch.addcmul(sz.view(B, 2, m), alpha, dsz.view(B, 2, m))
-        mu_aff = (v[:, 0] * v[:, 1]).mean(-1, keepdim=True)
-        sigma = (mu_aff / mu).clamp(0, 1) ** 3
-        da, dsz2 = newton(torch.addcmul(sigma * mu, dsz[:, :m], dsz[:, m:], value=-1.0) / s + Wrp)
-        alpha = STEP_TO_BOUNDARY * max_step(dsz2)
-        # Converged or broken instances stop moving: no NaN can arise from a vanishing slack.
-        alpha = torch.where((mu > MU_MIN).unsqueeze(-1) & torch.isfinite(alpha), alpha, torch.zeros_like(alpha))
-        sz.view(B, 2, m).addcmul_(alpha, torch.nan_to_num(dsz2, nan=0.0, posinf=0.0, neginf=0.0).view(B, 2, m))
-        alpha_p = alpha[:, 0]
-        a = torch.addcmul(a, alpha_p, torch.nan_to_num(da, nan=0.0, posinf=0.0, neginf=0.0))
-        rp = rp * (1 - alpha_p)
-    box = torch.zeros_like(a0)
-    if has_lo:
-        box = box - z[:, o3:o4]
-    if has_hi:
-        box = box + z[:, o4:m]
-    return a, z[:, :o2], box
+            def max_step(dsz):
+                """Largest primal and dual steps in (0, 1] keeping s, z >= 0: [B, 2, 1]."""
+                worst = (dsz / sz).view(B, 2, m).amin(-1, keepdim=True)
+                return -1.0 / worst.clamp(max=-1.0)
+
+            _, dsz = newton(Wrp)
+            alpha = max_step(dsz)
+            v = torch.addcmul(sz.view(B, 2, m), alpha, dsz.view(B, 2, m))
+            mu_aff = (v[:, 0] * v[:, 1]).mean(-1, keepdim=True)
+            sigma = (mu_aff / mu).clamp(0, 1) ** 3
+            da, dsz2 = newton(torch.addcmul(sigma * mu, dsz[:, :m], dsz[:, m:], value=-1.0) / s + Wrp)
+            alpha = STEP_TO_BOUNDARY * max_step(dsz2)
+            # Converged or broken instances stop moving: no NaN can arise from a vanishing slack.
+            alpha = torch.where((mu > MU_MIN).unsqueeze(-1) & torch.isfinite(alpha), alpha, torch.zeros_like(alpha))
+            sz.view(B, 2, m).addcmul_(alpha, torch.nan_to_num(dsz2, nan=0.0, posinf=0.0, neginf=0.0).view(B, 2, m))
+            alpha_p = alpha[:, 0]
+            a = torch.addcmul(a, alpha_p, torch.nan_to_num(da, nan=0.0, posinf=0.0, neginf=0.0))
+            rp = rp * (1 - alpha_p)
+        self.a, self.rp = a, rp
 
 
 # --------------------------------------------------------------------------- exact polish
@@ -433,25 +478,6 @@ def _cold_start(a0, G, h, lo, hi, tight, *, soft: bool, rho: float):
     return _classify(a, nu, a0 - a, G, h, lo, hi, tight, rho if soft else 0.0, soft), nu
 
 
-def _interior_point_start(a0, G, h, lo, hi, tight, *, soft: bool, rho: float, iters: int | None):
-    """The classification and row multipliers after ``iters`` interior-point iterations (None = all)."""
-    # Interior point on a normalized copy: tight coordinates substituted, rows unit-norm.
-    fixed_val = torch.where(tight, lo, torch.zeros_like(a0)) if lo is not None else torch.zeros_like(a0)
-    Gw = G * (~tight).to(_F64).unsqueeze(-2)
-    hw = h - _mv(G, fixed_val)
-    norms_w = _row_norms(Gw)
-    Gn, hn = Gw / norms_w.unsqueeze(-1), hw / norms_w
-    rho_rows = rho * norms_w  # the penalty of a row scaled by 1/norm scales by norm
-    a0w = torch.where(tight, torch.zeros_like(a0), a0)
-    low_w = torch.where(tight, -torch.ones_like(a0), lo) if lo is not None else None
-    high_w = torch.where(tight, torch.ones_like(a0), hi) if hi is not None else None
-    a_ipm, lam_n, beta = _interior_point(a0w, Gn, hn, low_w, high_w, rho_rows, soft, iters=iters,
-                                         inverse=iters is not None)
-    a_ipm = torch.where(tight, fixed_val, a_ipm)
-    nu = lam_n / norms_w
-    return _classify(a_ipm, nu, beta, G, h, lo, hi, tight, rho if soft else 0.0, soft), nu
-
-
 def _polish(a0, G, h, lo, hi, tight, start, *, soft: bool, rho: float, rounds: int):
     """From the classification ``start`` gives, ``rounds`` no-grad active-set rounds, then the
     differentiable solve: returns ``(a, nu, beta, st)``, ``a`` before the box clip."""
@@ -463,23 +489,11 @@ def _polish(a0, G, h, lo, hi, tight, start, *, soft: bool, rho: float, rounds: i
         for _ in range(rounds):
             a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu, gram)
             st = _classify(a_p, nu * (st.active | st.penalized), beta, Gd, hd, lod, hid, tight, rho_eff, soft)
-    a, nu, beta = _ActiveSetProjection.apply(a0, G, h, lo, hi, st, rho_eff, nu, gram)
+    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in (a0, G, h, lo, hi)):
+        a, nu, beta = _ActiveSetProjection.apply(a0, G, h, lo, hi, st, rho_eff, nu, gram)
+    else:  # the same solve without the autograd.Function's cost (a collector's case)
+        a, nu, beta, _ = _equality_solve(a0, G, h, lo, hi, st, rho_eff, nu, gram)
     return a, nu, beta, st
-
-
-def _stages(device: torch.device):
-    """(start, polish rounds) tried in turn, each on the instances the ones before failed.
-
-    On the CPU: the clipped action's classification (enough where few rows are active), a
-    short interior point, then the full one. Elsewhere only the full one runs: selecting
-    the failed instances would be a host-device sync.
-    """
-    full = (lambda *args, **kw: _interior_point_start(*args, **kw, iters=None), PDAS_ROUNDS)
-    if device.type != "cpu":
-        return [full]
-    return [(_cold_start, COLD_PDAS_ROUNDS),
-            (lambda *args, **kw: _interior_point_start(*args, **kw, iters=FAST_IPM_ITERS), FAST_PDAS_ROUNDS),
-            full]
 
 
 def _merge(full: Tensor | None, idx: Tensor | None, part: Tensor) -> Tensor:
@@ -487,11 +501,35 @@ def _merge(full: Tensor | None, idx: Tensor | None, part: Tensor) -> Tensor:
     return part if idx is None else full.index_put((idx,), part)
 
 
+class _Result:
+    """The batch's solution, assembled from the stages that solved parts of it."""
+
+    def __init__(self):
+        self.a = self.nu = self.beta = self.kkt_ok = None
+        self.fields = [None] * 4
+
+    def add(self, idx, a, nu, beta, st, inputs, rho_eff, soft, check: bool):
+        """Write a stage's results for the instances ``idx`` (None: all); with ``check``, return
+        the positions (within the stage) of those failing the KKT check (None if none fails)."""
+        self.a, self.nu, self.beta = _merge(self.a, idx, a), _merge(self.nu, idx, nu), _merge(self.beta, idx, beta)
+        self.fields = [_merge(f, idx, x) for f, x in zip(self.fields, (st.active, st.penalized, st.at_lo, st.at_hi))]
+        if not check:
+            return None
+        with torch.no_grad():
+            ok = _kkt_ok(a, nu, beta, *_detach_all(*inputs[1:5]), inputs[5], st, rho_eff, soft)
+        self.kkt_ok = _merge(self.kkt_ok, idx, ok)
+        if bool(ok.all()):
+            return None
+        return (~ok).nonzero().squeeze(1)
+
+
 def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
     """Solve in float64; returns (action, slack, infeasible, kkt_ok), action and slack in float64.
 
-    The stages of :func:`_stages` run in turn; each passes on the instances whose result
-    fails the KKT check, and the last one's results are final. ``kkt_ok`` (a diagnostic,
+    On the CPU, stages run in turn, each on the instances whose result failed the KKT check
+    before: the clipped action's classification, polished; then the interior point, polished
+    at each of its checkpoints; the last checkpoint's results are final. Elsewhere the full
+    interior point and polish run for all. ``kkt_ok`` (a diagnostic,
     computed only when ``check``; else None) says per instance whether the returned point
     passed the KKT check at ``KKT_TOL``.
     """
@@ -508,26 +546,39 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
         tight = (hi.detach() - lo.detach()) <= TIGHT_TOL
     else:
         tight = torch.zeros_like(a0, dtype=torch.bool)
-    stages = _stages(a0.device)
-    idx = None  # the global indices of the instances the current stage solves (None: all)
-    a = nu = beta = kkt_ok = None
-    fields = [None] * 4
-    for number, (start, rounds) in enumerate(stages):
-        sub = (lambda x: x) if idx is None else (lambda x: x[idx] if x is not None else None)
-        args = (sub(a0), sub(G64), sub(h64), sub(lo), sub(hi), sub(tight))
-        a_s, nu_s, beta_s, st_s = _polish(*args, start, soft=soft, rho=rho, rounds=rounds)
-        a, nu, beta = _merge(a, idx, a_s), _merge(nu, idx, nu_s), _merge(beta, idx, beta_s)
-        fields = [_merge(f, idx, x) for f, x in zip(fields, (st_s.active, st_s.penalized, st_s.at_lo, st_s.at_hi))]
-        last = number == len(stages) - 1
-        if last and not check:
-            break
-        with torch.no_grad():
-            ok = _kkt_ok(a_s, nu_s, beta_s, *(_detach(x) for x in args[1:]), st_s, rho_eff, soft)
-        kkt_ok = _merge(kkt_ok, idx, ok)
-        if last or bool(ok.all()):
-            break
-        failed = (~ok).nonzero().squeeze(1)
-        idx = failed if idx is None else idx[failed]
+    result = _Result()
+    if a0.device.type not in CASCADE_DEVICES:
+        # The full interior point for all: selecting unfinished instances would be a host-device sync.
+        ipm = _InteriorPoint(*_detach_all(a0, G64, h64, lo, hi), tight, soft=soft, rho=rho)
+        ipm.run(IPM_ITERS_SOFT if soft else IPM_ITERS)
+        inputs = (a0, G64, h64, lo, hi, tight)
+        result.add(None, *_polish(*inputs, lambda *_, **__: ipm.classification(), soft=soft, rho=rho,
+                                  rounds=PDAS_ROUNDS), inputs, rho_eff, soft, check)
+    else:
+        # The clipped action's classification first; the instances it does not solve go to the
+        # interior point, which stops at each checkpoint to polish, and goes on with the unfinished.
+        inputs = (a0, G64, h64, lo, hi, tight)
+        idx = result.add(None, *_polish(*inputs, _cold_start, soft=soft, rho=rho, rounds=COLD_PDAS_ROUNDS),
+                         inputs, rho_eff, soft, True)  # the global indices of the unfinished
+        if idx is not None:
+            pick = lambda x: x[idx] if x is not None else None  # noqa: E731
+            ipm = _InteriorPoint(*_detach_all(*(pick(x) for x in (a0, G64, h64, lo, hi))), tight[idx],
+                                 soft=soft, rho=rho)
+            done = 0
+            checkpoints = (CHECKPOINTS_FEW_ROWS if k <= FEW_ROWS else CHECKPOINTS_MANY_ROWS)[int(soft)]
+            for number, checkpoint in enumerate(checkpoints):
+                last = number == len(checkpoints) - 1
+                ipm.run(checkpoint - done, inverse=checkpoint <= FAST_IPM_ITERS)
+                done = checkpoint
+                inputs = tuple(pick(x) for x in (a0, G64, h64, lo, hi, tight))
+                failed = result.add(idx, *_polish(*inputs, lambda *_, **__: ipm.classification(), soft=soft, rho=rho,
+                                                  rounds=PDAS_ROUNDS if last else FAST_PDAS_ROUNDS),
+                                    inputs, rho_eff, soft, check or not last)
+                if failed is None or last:
+                    break
+                ipm.keep(failed)
+                idx = idx[failed]
+    a, nu, beta, fields, kkt_ok = result.a, result.nu, result.beta, result.fields, result.kkt_ok
     st = _State(*fields)
     kkt_ok = kkt_ok if check else None
     safe = clip_to_box(a, lo, hi)
@@ -546,6 +597,10 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
 
 def _detach(x):
     return x.detach() if x is not None else None
+
+
+def _detach_all(*xs):
+    return tuple(_detach(x) for x in xs)
 
 
 def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, high) -> Projection:
