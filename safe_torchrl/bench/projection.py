@@ -145,26 +145,31 @@ def projection_solvers(args) -> tuple[str, str]:
     return "Projection solvers", "\n".join(lines)
 
 
-def _collector_fps(num_envs: int, layer, steps: int) -> float:
-    """Frames/s of a TorchRL Collector on navigation with an untrained MADDPG actor (+ layer)."""
+def _collector_fps(num_envs: int, layer, steps: int, init: str = "safe") -> tuple[float, float]:
+    """Frames/s of a TorchRL Collector on navigation with an untrained MADDPG actor (+ layer),
+    and the share of actions the layer changed (0 without a layer)."""
     from tensordict.nn import TensorDictSequential
     from torchrl.collectors import Collector
 
+    from safe_torchrl import keys
     from safe_torchrl.envs import make_env
     from safe_torchrl.maddpg import make_actor
 
-    env = make_env(num_envs, seed=0)
+    env = make_env(num_envs, seed=0, init=init)
+    torch.manual_seed(0)  # the same actor for every backend
     actor = make_actor(3, env.observation_spec[("agents", "observation")].shape[-1], 2, [100, 100])
     policy = TensorDictSequential(actor, *([layer] if layer is not None else []))
     frames = num_envs * steps
-    collector = Collector(env, policy, frames_per_batch=frames, total_frames=3 * frames)
-    times = []
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=4 * frames)
+    times, changed = [], []
     start = time.perf_counter()
-    for _ in collector:  # the first batch is a warm-up
+    for batch in collector:  # the first batch is a warm-up
         times.append(time.perf_counter() - start)
+        if layer is not None:
+            changed.append(float((batch[keys.INTERVENTION] > 0).double().mean()))
         start = time.perf_counter()
     collector.shutdown()
-    return frames / min(times[1:])
+    return frames / min(times[1:]), (sum(changed[1:]) / len(changed[1:]) if changed else 0.0)
 
 
 def collector_throughput(args) -> tuple[str, str]:
@@ -180,29 +185,32 @@ def collector_throughput(args) -> tuple[str, str]:
     model, _ = fit_constraint_model(data, constraint, epochs=2)
     steps = 5 if args.quick else 20
     rows = []
-    for num_envs in (60, 600):
-        none = _collector_fps(num_envs, None, steps)
+    for num_envs, init in ((60, "safe"), (600, "safe"), (600, "unsafe")):
+        none, _ = _collector_fps(num_envs, None, steps, init)
         cells = {}
         for backend in BACKENDS:
             layer = SafetyLayer(model, constraint, soft=True, solver=backend)
-            backend_steps = max(2, steps // 4) if backend == "cvxpylayers" else steps
-            cells[backend] = _collector_fps(num_envs, layer, backend_steps)
-            print(f"  collector {num_envs} envs {backend}: {cells[backend]:.0f} frames/s (none {none:.0f})",
-                  file=sys.stderr, flush=True)
-        rows.append((num_envs, none, cells))
+            cells[backend] = _collector_fps(num_envs, layer, steps, init)
+            print(f"  collector {num_envs} envs init={init} {backend}: {cells[backend][0]:.0f} frames/s "
+                  f"(none {none:.0f}), {cells[backend][1]:.1%} of actions changed", file=sys.stderr, flush=True)
+        rows.append((num_envs, init, none, cells))
     lines = [
         f"Command: `python -m safe_torchrl.bench.projection{' --quick' if args.quick else ''}`; "
         f"torch threads={torch.get_num_threads()}.  ",
         "TorchRL `Collector` on navigation (3 agents), untrained MADDPG actor, `frames_per_batch` = envs x "
-        f"{steps} steps ({max(2, steps // 4)} for cvxpylayers), best of 2 batches after a warm-up; soft layer "
-        "(rho 1000, margin 0.33) with a constraint model fitted on a small random data set.",
+        f"{steps} steps, best of 3 batches after a warm-up; soft layer "
+        "(rho 1000, margin 0.33) with a constraint model fitted on a small random data set. `init=unsafe` "
+        "starts the agents close together (the paper's UI case), so the layer changes many more actions. "
+        "An action whose clip already satisfies every row is returned without a solve (both backends), so "
+        "the share of actions the layer changed is printed beside each ratio.",
         "",
-        "| envs | safety=none frames/s | " + " | ".join(f"soft, {b} frames/s | ratio to none" for b in BACKENDS) + " |",
-        "|---|---|" + "---|---|" * len(BACKENDS),
+        "| envs | init | safety=none frames/s | " + " | ".join(
+            f"soft, {b} frames/s | ratio to none | actions changed" for b in BACKENDS) + " |",
+        "|---|---|---|" + "---|---|---|" * len(BACKENDS),
     ]
-    for num_envs, none, cells in rows:
-        lines.append(f"| {num_envs} | {none:.0f} | " + " | ".join(
-            f"{cells[b]:.0f} | {cells[b] / none:.2f}x" for b in BACKENDS) + " |")
+    for num_envs, init, none, cells in rows:
+        lines.append(f"| {num_envs} | {init} | {none:.0f} | " + " | ".join(
+            f"{cells[b][0]:.0f} | {cells[b][0] / none:.2f}x | {cells[b][1]:.1%}" for b in BACKENDS) + " |")
     return "Collector throughput", "\n".join(lines)
 
 
