@@ -160,7 +160,8 @@ def _collector_fps(num_envs: int, layer, steps: int, init: str = "safe") -> tupl
     actor = make_actor(3, env.observation_spec[("agents", "observation")].shape[-1], 2, [100, 100])
     policy = TensorDictSequential(actor, *([layer] if layer is not None else []))
     frames = num_envs * steps
-    collector = Collector(env, policy, frames_per_batch=frames, total_frames=4 * frames)
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=4 * frames,
+                          auto_register_policy_transforms=False)  # nothing here needs is_init
     times, changed = [], []
     start = time.perf_counter()
     for batch in collector:  # the first batch is a warm-up
