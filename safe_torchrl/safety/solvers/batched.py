@@ -1,13 +1,11 @@
 """Batched projection backend in pure torch: interior point, exact active-set polish, implicit backward.
 
 The projection (see :mod:`safe_torchrl.safety.projection`) is a tiny strictly convex QP
-per instance, solved for the whole batch at once, in float64, with fixed iteration
-counts (no host-device synchronisation, no per-instance Python loop; on the CPU only,
-where reading a flag costs nothing, the interior point stops early once every
-instance has converged, which leaves results unchanged):
+per instance, solved for the whole batch at once in float64, with no per-instance
+Python loop. Three parts:
 
-1. **Interior point.** A Mehrotra predictor-corrector primal-dual method runs
-   ``IPM_ITERS`` (hard) or ``IPM_ITERS_SOFT`` iterations on a normalized copy of the problem (unit-norm rows,
+1. **Interior point.** A Mehrotra predictor-corrector primal-dual method
+   (:class:`_InteriorPoint`) on a normalized copy of the problem (unit-norm rows,
    coordinates with a tight box ``low == high`` eliminated). The soft problem's slack
    variables are eliminated from each Newton system in closed form, so every
    iteration factors one n x n matrix per instance (n = action size), whatever K is.
@@ -18,12 +16,23 @@ instance has converged, which leaves results unchanged):
    each coordinate as free or fixed at a bound. The equality-constrained QP of that
    classification is solved exactly by iterative refinement of a regularized KKT
    system (exact also when the active rows are linearly dependent: duplicate or
-   parallel rows), and the classification is corrected ``PDAS_ROUNDS`` times by
-   primal-dual active-set steps. The last solve is the returned one.
+   parallel rows), and the classification is corrected by primal-dual active-set
+   rounds. The last solve is the returned one.
 3. **Implicit backward.** The last solve is a :class:`torch.autograd.Function` whose
    backward differentiates the KKT conditions of that equality QP (the implicit
    function theorem with the active set held fixed), reusing the forward's factor:
    gradients for ``action``, ``G``, ``h``, ``low`` and ``high``. Nothing is unrolled.
+
+Where the classifications come from depends on the device:
+
+- **CPU: a cascade.** Reading a flag on the host costs nothing there, so each stage
+  keeps only the instances whose polished result fails the KKT check (``KKT_TOL``) for
+  the next: first the clipped action's classification (most of a collector's instances
+  end here), then the interior point, which stops at ``CHECKPOINTS_*`` to polish and
+  goes on with the unfinished only. The last checkpoint's results are final.
+- **Other devices (CUDA):** selecting instances would be a host-device sync, so the
+  interior point runs its full fixed count (``IPM_ITERS``, ``IPM_ITERS_SOFT``) for every
+  instance, then ``PDAS_ROUNDS`` rounds; nothing in the forward syncs.
 
 A hard instance is flagged infeasible exactly when the polished point, clipped to
 the box, still violates some row by more than ``FEASIBILITY_TOL * (1 + max|h|)``,
@@ -46,12 +55,12 @@ from safe_torchrl.safety.projection import Projection, clip_to_box
 IPM_ITERS = 12  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
 IPM_ITERS_SOFT = 24  # soft problems: degenerate ones (near-parallel rows, caps 1e1..1e5) need ~20-22
 PDAS_ROUNDS = 3
+CASCADE_DEVICES = ("cpu",)  # where unfinished instances are selected (a host-device sync elsewhere)
 COLD_PDAS_ROUNDS = 1  # CPU first stage, from the clipped action: ~2/3 of the benchmark's 3-agent instances pass
 # CPU: the interior point stops to polish at these iteration counts (hard, soft); the last one's
 # results are final. Few rows (3 agents, K = 6): ~99.7% pass at 5. Many (10 agents, K = 90): none
 # does at 5, 60-95% at 8-10, the rest by 12-16, so an early stop there is a wasted polish.
 FEW_ROWS = 12
-CASCADE_DEVICES = ("cpu",)  # where unfinished instances are selected (a host-device sync elsewhere)
 CHECKPOINTS_FEW_ROWS = ((5, 8, IPM_ITERS), (5, 10, 16, IPM_ITERS_SOFT))
 CHECKPOINTS_MANY_ROWS = ((10, IPM_ITERS), (12, 16, IPM_ITERS_SOFT))
 FAST_IPM_ITERS = 5  # up to this iteration the interior point solves by explicit inverses
@@ -472,19 +481,21 @@ def _kkt_ok(a, nu, beta, G, h, lo, hi, tight, st: _State, rho: float, soft: bool
 
 
 def _cold_start(a0, G, h, lo, hi, tight, *, soft: bool, rho: float):
-    """The classification of the clipped action (violated rows active, clipped coordinates fixed)."""
-    a = clip_to_box(a0, lo, hi)
-    nu = torch.zeros_like(h)
-    return _classify(a, nu, a0 - a, G, h, lo, hi, tight, rho if soft else 0.0, soft), nu
+    """The classification of the clipped action (violated rows active, clipped coordinates fixed)
+    and zero row multipliers."""
+    with torch.no_grad():
+        a0, G, h, lo, hi = _detach_all(a0, G, h, lo, hi)
+        a = clip_to_box(a0, lo, hi)
+        nu = torch.zeros_like(h)
+        return _classify(a, nu, a0 - a, G, h, lo, hi, tight, rho if soft else 0.0, soft), nu
 
 
-def _polish(a0, G, h, lo, hi, tight, start, *, soft: bool, rho: float, rounds: int):
-    """From the classification ``start`` gives, ``rounds`` no-grad active-set rounds, then the
-    differentiable solve: returns ``(a, nu, beta, st)``, ``a`` before the box clip."""
+def _polish(a0, G, h, lo, hi, tight, st: _State, nu: Tensor, *, soft: bool, rho: float, rounds: int):
+    """From the classification ``st`` (row multipliers ``nu``), ``rounds`` no-grad active-set rounds,
+    then the differentiable solve: returns ``(a, nu, beta, st)``, ``a`` before the box clip."""
     rho_eff = rho if soft else 0.0
     with torch.no_grad():
-        a0d, Gd, hd, lod, hid = (_detach(x) for x in (a0, G, h, lo, hi))
-        st, nu = start(a0d, Gd, hd, lod, hid, tight, soft=soft, rho=rho)
+        a0d, Gd, hd, lod, hid = _detach_all(a0, G, h, lo, hi)
         gram = _Gram(Gd)
         for _ in range(rounds):
             a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu, gram)
@@ -505,18 +516,20 @@ class _Result:
     """The batch's solution, assembled from the stages that solved parts of it."""
 
     def __init__(self):
-        self.a = self.nu = self.beta = self.kkt_ok = None
+        self.a = self.kkt_ok = None
         self.fields = [None] * 4
 
-    def add(self, idx, a, nu, beta, st, inputs, rho_eff, soft, check: bool):
-        """Write a stage's results for the instances ``idx`` (None: all); with ``check``, return
-        the positions (within the stage) of those failing the KKT check (None if none fails)."""
-        self.a, self.nu, self.beta = _merge(self.a, idx, a), _merge(self.nu, idx, nu), _merge(self.beta, idx, beta)
+    def add(self, idx, solved, inputs, soft: bool, rho: float, check: bool):
+        """Write a stage's ``(a, nu, beta, st)`` for the instances ``idx`` (None: all) solved from
+        ``inputs``; with ``check``, return the positions (within the stage) of those failing the
+        KKT check, or None if none fails."""
+        a, nu, beta, st = solved
+        self.a = _merge(self.a, idx, a)
         self.fields = [_merge(f, idx, x) for f, x in zip(self.fields, (st.active, st.penalized, st.at_lo, st.at_hi))]
         if not check:
             return None
         with torch.no_grad():
-            ok = _kkt_ok(a, nu, beta, *_detach_all(*inputs[1:5]), inputs[5], st, rho_eff, soft)
+            ok = _kkt_ok(*_detach_all(a, nu, beta, *inputs[1:5]), inputs[5], st, rho if soft else 0.0, soft)
         self.kkt_ok = _merge(self.kkt_ok, idx, ok)
         if bool(ok.all()):
             return None
@@ -541,46 +554,44 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
     if k == 0:  # no rows: the projection is the clip to the box
         none = torch.zeros(batch, dtype=torch.bool, device=action.device)
         return clip_to_box(a0, lo, hi), h64, none, (~none if check else None)
-    rho_eff = rho if soft else 0.0
     if lo is not None and hi is not None:
         tight = (hi.detach() - lo.detach()) <= TIGHT_TOL
     else:
         tight = torch.zeros_like(a0, dtype=torch.bool)
     result = _Result()
+    inputs = (a0, G64, h64, lo, hi, tight)
     if a0.device.type not in CASCADE_DEVICES:
         # The full interior point for all: selecting unfinished instances would be a host-device sync.
-        ipm = _InteriorPoint(*_detach_all(a0, G64, h64, lo, hi), tight, soft=soft, rho=rho)
+        ipm = _InteriorPoint(*_detach_all(*inputs[:5]), tight, soft=soft, rho=rho)
         ipm.run(IPM_ITERS_SOFT if soft else IPM_ITERS)
-        inputs = (a0, G64, h64, lo, hi, tight)
-        result.add(None, *_polish(*inputs, lambda *_, **__: ipm.classification(), soft=soft, rho=rho,
-                                  rounds=PDAS_ROUNDS), inputs, rho_eff, soft, check)
+        result.add(None, _polish(*inputs, *ipm.classification(), soft=soft, rho=rho, rounds=PDAS_ROUNDS),
+                   inputs, soft, rho, check)
     else:
         # The clipped action's classification first; the instances it does not solve go to the
         # interior point, which stops at each checkpoint to polish, and goes on with the unfinished.
-        inputs = (a0, G64, h64, lo, hi, tight)
-        idx = result.add(None, *_polish(*inputs, _cold_start, soft=soft, rho=rho, rounds=COLD_PDAS_ROUNDS),
-                         inputs, rho_eff, soft, True)  # the global indices of the unfinished
+        cold = _cold_start(*inputs, soft=soft, rho=rho)
+        failed = result.add(None, _polish(*inputs, *cold, soft=soft, rho=rho, rounds=COLD_PDAS_ROUNDS),
+                            inputs, soft, rho, True)
+        idx = failed  # the global indices of the unfinished instances
         if idx is not None:
-            pick = lambda x: x[idx] if x is not None else None  # noqa: E731
-            ipm = _InteriorPoint(*_detach_all(*(pick(x) for x in (a0, G64, h64, lo, hi))), tight[idx],
-                                 soft=soft, rho=rho)
+            inputs = tuple(x[idx] if x is not None else None for x in inputs)
+            ipm = _InteriorPoint(*_detach_all(*inputs[:5]), inputs[5], soft=soft, rho=rho)
             done = 0
             checkpoints = (CHECKPOINTS_FEW_ROWS if k <= FEW_ROWS else CHECKPOINTS_MANY_ROWS)[int(soft)]
             for number, checkpoint in enumerate(checkpoints):
                 last = number == len(checkpoints) - 1
                 ipm.run(checkpoint - done, inverse=checkpoint <= FAST_IPM_ITERS)
                 done = checkpoint
-                inputs = tuple(pick(x) for x in (a0, G64, h64, lo, hi, tight))
-                failed = result.add(idx, *_polish(*inputs, lambda *_, **__: ipm.classification(), soft=soft, rho=rho,
-                                                  rounds=PDAS_ROUNDS if last else FAST_PDAS_ROUNDS),
-                                    inputs, rho_eff, soft, check or not last)
+                solved = _polish(*inputs, *ipm.classification(), soft=soft, rho=rho,
+                                 rounds=PDAS_ROUNDS if last else FAST_PDAS_ROUNDS)
+                failed = result.add(idx, solved, inputs, soft, rho, check or not last)
                 if failed is None or last:
                     break
                 ipm.keep(failed)
                 idx = idx[failed]
-    a, nu, beta, fields, kkt_ok = result.a, result.nu, result.beta, result.fields, result.kkt_ok
-    st = _State(*fields)
-    kkt_ok = kkt_ok if check else None
+                inputs = tuple(x[failed] if x is not None else None for x in inputs)
+    a, st = result.a, _State(*result.fields)
+    kkt_ok = result.kkt_ok if check else None
     safe = clip_to_box(a, lo, hi)
     if soft:
         slack = torch.where(st.penalized, (_mv(G64, safe) - h64).clamp(min=0), torch.zeros_like(h64))
