@@ -10,6 +10,12 @@ forward+backward for each backend, at several batch sizes, for 3 agents (n=6, K=
 and 10 agents (n=20, K=90), hard and soft, on problems shaped like the real ones:
 box [-1, 1], small constraint gradients, a mix of active and inactive rows, hard
 problems feasible.
+
+Section "Collector throughput": frames/s of a TorchRL ``Collector`` with the soft
+layer (each backend) against none, at 60 and 600 envs, safe and unsafe starts.
+
+Section "Differentiable layer in the actor loss": one MADDPG actor update with the
+layer inside the loss (``safety.differentiable=true``) against one without.
 """
 from __future__ import annotations
 
@@ -48,6 +54,12 @@ def realistic_problems(batch: int, n: int, k: int, seed: int = 0):
     h = torch.einsum("bkn,bn->bk", G, p) + slack
     action = (p + 0.6 * torch.randn(batch, n, generator=gen, dtype=torch.float64)).clamp(-1.3, 1.3)
     return action, G, h
+
+
+def _command(args) -> str:
+    """The command line that produced a section."""
+    return ("python -m safe_torchrl.bench.projection" + (" --quick" if args.quick else "")
+            + (f" --only {args.only}" if args.only else "") + (f" --threads {args.threads}" if args.threads != 1 else ""))
 
 
 def _time(fn, reps: int, warm_up: bool = True) -> float:
@@ -122,7 +134,7 @@ def projection_solvers(args) -> tuple[str, str]:
                           f"{cells[backend][0]:.1f} / {cells[backend][1]:.1f} us", file=sys.stderr, flush=True)
                 rows.append((agents, n, k, soft, batch, cells))
     lines = [
-        f"Command: `python -m safe_torchrl.bench.projection{' --quick' if args.quick else ''}`  ",
+        f"Command: `{_command(args)}`  ",
         f"Date: {datetime.date.today().isoformat()}; machine: {platform.machine()} {platform.processor() or platform.platform()}, "
         f"os.cpu_count()={os.cpu_count()}, torch {torch.__version__}, torch threads={threads} "
         "(batched fwd+bwd soft, us/instance, "
@@ -173,17 +185,24 @@ def _collector_fps(num_envs: int, layer, steps: int, init: str = "safe") -> tupl
     return frames / min(times[1:]), (sum(changed[1:]) / len(changed[1:]) if changed else 0.0)
 
 
-def collector_throughput(args) -> tuple[str, str]:
-    """Safe collection against unconstrained collection, 3 agents, soft layer."""
+def _small_constraint_model():
+    """A 3-agent constraint model fitted on a small random data set, and its constraints."""
     from safe_torchrl.constraints import CollisionAvoidance
     from safe_torchrl.envs import make_env
     from safe_torchrl.safety.data import collect_random_transitions
     from safe_torchrl.safety.fit import fit_constraint_model
-    from safe_torchrl.safety.layer import SafetyLayer
 
     constraint = CollisionAvoidance(3, 0.33, agent_radius=0.15)
     data = collect_random_transitions(make_env(100, max_steps=50, seed=1), 100, 50)
     model, _ = fit_constraint_model(data, constraint, epochs=2)
+    return model, constraint
+
+
+def collector_throughput(args) -> tuple[str, str]:
+    """Safe collection against unconstrained collection, 3 agents, soft layer."""
+    from safe_torchrl.safety.layer import SafetyLayer
+
+    model, constraint = _small_constraint_model()
     steps = 5 if args.quick else 20
     rows = []
     for num_envs, init in ((60, "safe"), (600, "safe"), (600, "unsafe")):
@@ -196,7 +215,7 @@ def collector_throughput(args) -> tuple[str, str]:
                   f"(none {none:.0f}), {cells[backend][1]:.1%} of actions changed", file=sys.stderr, flush=True)
         rows.append((num_envs, init, none, cells))
     lines = [
-        f"Command: `python -m safe_torchrl.bench.projection{' --quick' if args.quick else ''}`; "
+        f"Command: `{_command(args)}`; "
         f"torch threads={torch.get_num_threads()}.  ",
         "TorchRL `Collector` on navigation (3 agents), untrained MADDPG actor, `frames_per_batch` = envs x "
         f"{steps} steps, best of 3 batches after a warm-up; soft layer "
@@ -215,7 +234,64 @@ def collector_throughput(args) -> tuple[str, str]:
     return "Collector throughput", "\n".join(lines)
 
 
-SECTIONS = [projection_solvers, collector_throughput]
+def differentiable_actor_loss(args) -> tuple[str, str]:
+    """One MADDPG actor update with the differentiable soft layer inside the loss, against none."""
+    from safe_torchrl import keys
+    from safe_torchrl.envs import make_env
+    from safe_torchrl.maddpg import make_actor, make_critic, make_loss
+    from safe_torchrl.safety.layer import SafetyLayer
+
+    model, constraint = _small_constraint_model()
+    batches = (128,) if args.quick else (128, 1024)
+    reps = 1 if args.quick else 3
+    rows = []
+    for batch in batches:
+        env = make_env(batch, seed=0, init="unsafe")  # agents close together: many rows projected
+        data = env.reset()
+        gen = torch.Generator().manual_seed(0)
+        data.set(keys.ACTION, torch.rand(batch, 3, 2, generator=gen) * 2 - 1)
+        obs_dim = data[keys.OBSERVATION].shape[-1]
+        torch.manual_seed(0)
+        actor, critic = make_actor(3, obs_dim, 2, [100, 100]), make_critic(3, obs_dim, 2, [500, 500])
+        cells, changed = {}, None
+        for backend in (None, *BACKENDS):
+            projection = None
+            if backend is not None:
+                projection = SafetyLayer(model, constraint, soft=True, solver=backend, differentiable=True)
+            loss = make_loss(actor, critic, gamma=0.99, action_projection=projection)
+
+            def update():
+                value, _ = loss.loss_actor(data.clone())
+                value.backward()
+
+            cells[backend] = _time(update, reps) * 1e3
+            if projection is not None and changed is None:
+                with torch.no_grad():
+                    rows_td = data.clone()
+                    projection(rows_td)
+                changed = float((rows_td[keys.INTERVENTION] > 0).double().mean())
+            print(f"  actor loss batch {batch} {backend or 'none'}: {cells[backend]:.1f} ms", file=sys.stderr, flush=True)
+        rows.append((batch, cells, changed))
+    lines = [
+        f"Command: `{_command(args)}`; "
+        f"torch threads={torch.get_num_threads()}; best of {reps}.  ",
+        "One MADDPG actor update (`MADDPGLoss.loss_actor` and its backward; 3 agents, actors 100x100, "
+        "critics 500x500, untrained) on a batch of `init=unsafe` start states with uniform replay actions, "
+        "without a projection and with the soft layer projecting each critic's joint action "
+        "(`safety.differentiable=true`: batch x 3 projections). For scale: the share of the batch's replay "
+        "joint actions the layer changes.",
+        "",
+        "| batch | no projection ms | " + " | ".join(f"{b} ms | ratio to none" for b in BACKENDS)
+        + " | replay actions changed |",
+        "|---|---|" + "---|---|" * len(BACKENDS) + "---|",
+    ]
+    for batch, cells, changed in rows:
+        lines.append(f"| {batch} | {cells[None]:.1f} | " + " | ".join(
+            f"{cells[b]:.1f} | {cells[b] / cells[None]:.1f}x" for b in BACKENDS) + f" | {changed:.1%} |")
+    return "Differentiable layer in the actor loss", "\n".join(lines)
+
+
+SECTIONS = [projection_solvers, collector_throughput, differentiable_actor_loss]
 
 
 def write_section(title: str, body: str, path: Path = BENCHMARKS_MD) -> None:
