@@ -516,7 +516,7 @@ class _Result:
     """The batch's solution, assembled from the stages that solved parts of it."""
 
     def __init__(self):
-        self.a = self.kkt_ok = None
+        self.a = None
         self.fields = [None] * 4
 
     def add(self, idx, solved, inputs, soft: bool, rho: float, check: bool):
@@ -530,21 +530,18 @@ class _Result:
             return None
         with torch.no_grad():
             ok = _kkt_ok(*_detach_all(a, nu, beta, *inputs[1:5]), inputs[5], st, rho if soft else 0.0, soft)
-        self.kkt_ok = _merge(self.kkt_ok, idx, ok)
         if bool(ok.all()):
             return None
         return (~ok).nonzero().squeeze(1)
 
 
-def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
-    """Solve in float64; returns (action, slack, infeasible, kkt_ok), action and slack in float64.
+def _solve_full(action, G, h, *, soft, rho, low, high):
+    """Solve in float64; returns (action, slack, infeasible), action and slack in float64.
 
     On the CPU, stages run in turn, each on the instances whose result failed the KKT check
     before: the clipped action's classification, polished; then the interior point, polished
     at each of its checkpoints; the last checkpoint's results are final. Elsewhere the full
-    interior point and polish run for all. ``kkt_ok`` (a diagnostic,
-    computed only when ``check``; else None) says per instance whether the returned point
-    passed the KKT check at ``KKT_TOL``.
+    interior point and polish run for all.
     """
     a0 = action.to(_F64)
     G64, h64 = G.to(_F64), h.to(_F64)
@@ -553,7 +550,7 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
     batch, k = h.shape
     if k == 0:  # no rows: the projection is the clip to the box
         none = torch.zeros(batch, dtype=torch.bool, device=action.device)
-        return clip_to_box(a0, lo, hi), h64, none, (~none if check else None)
+        return clip_to_box(a0, lo, hi), h64, none
     if lo is not None and hi is not None:
         tight = (hi.detach() - lo.detach()) <= TIGHT_TOL
     else:
@@ -565,13 +562,13 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
         ipm = _InteriorPoint(*_detach_all(*inputs[:5]), tight, soft=soft, rho=rho)
         ipm.run(IPM_ITERS_SOFT if soft else IPM_ITERS)
         result.add(None, _polish(*inputs, *ipm.classification(), soft=soft, rho=rho, rounds=PDAS_ROUNDS),
-                   inputs, soft, rho, check)
+                   inputs, soft, rho, check=False)
     else:
         # The clipped action's classification first; the instances it does not solve go to the
         # interior point, which stops at each checkpoint to polish, and goes on with the unfinished.
         cold = _cold_start(*inputs, soft=soft, rho=rho)
         failed = result.add(None, _polish(*inputs, *cold, soft=soft, rho=rho, rounds=COLD_PDAS_ROUNDS),
-                            inputs, soft, rho, True)
+                            inputs, soft, rho, check=True)
         idx = failed  # the global indices of the unfinished instances
         if idx is not None:
             inputs = tuple(x[idx] if x is not None else None for x in inputs)
@@ -584,14 +581,13 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
                 done = checkpoint
                 solved = _polish(*inputs, *ipm.classification(), soft=soft, rho=rho,
                                  rounds=PDAS_ROUNDS if last else FAST_PDAS_ROUNDS)
-                failed = result.add(idx, solved, inputs, soft, rho, check or not last)
+                failed = result.add(idx, solved, inputs, soft, rho, check=not last)
                 if failed is None or last:
                     break
                 ipm.keep(failed)
                 idx = idx[failed]
                 inputs = tuple(x[failed] if x is not None else None for x in inputs)
     a, st = result.a, _State(*result.fields)
-    kkt_ok = result.kkt_ok if check else None
     safe = clip_to_box(a, lo, hi)
     if soft:
         slack = torch.where(st.penalized, (_mv(G64, safe) - h64).clamp(min=0), torch.zeros_like(h64))
@@ -602,8 +598,7 @@ def _solve_full(action, G, h, *, soft, rho, low, high, check: bool = False):
             violation = (_mv(G64.detach(), safe.detach()) - h64.detach()).amax(-1)
             infeasible = ~(violation <= FEASIBILITY_TOL * (1 + h64.detach().abs().amax(-1)))
         safe = torch.where(infeasible[:, None], clip_to_box(a0, lo, hi), safe)
-        kkt_ok = kkt_ok | infeasible if check else None
-    return safe, slack, infeasible, kkt_ok
+    return safe, slack, infeasible
 
 
 def _detach(x):
@@ -619,5 +614,5 @@ def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, 
 
     Returns the caller's dtype; differentiable in ``action``, ``G``, ``h``, ``low``, ``high``.
     """
-    safe, slack, infeasible, _ = _solve_full(action, G, h, soft=soft, rho=rho, low=low, high=high)
+    safe, slack, infeasible = _solve_full(action, G, h, soft=soft, rho=rho, low=low, high=high)
     return Projection(safe.to(action.dtype), slack.to(action.dtype), infeasible)
