@@ -74,21 +74,33 @@ def _time(fn, reps: int, warm_up: bool = True) -> float:
     return best
 
 
+SINGLES = 8  # batch 1 is timed on this many different problems, one call each, averaged
+
+
 def measure(backend: str, batch: int, n: int, k: int, soft: bool, reps: int, warm_up: bool = True) -> tuple[float, float]:
-    """Per-instance microseconds (forward, forward+backward) of ``project`` with ``backend``."""
-    action, G, h = realistic_problems(batch, n, k)
+    """Per-instance microseconds (forward, forward+backward) of ``project`` with ``backend``.
+
+    At batch 1 one problem would decide the number by its difficulty alone, so ``SINGLES``
+    problems are solved one call at a time and the time is their mean.
+    """
+    calls = SINGLES if batch == 1 else 1
+    action, G, h = realistic_problems(batch * calls, n, k)
+    problems = [(action[i:i + batch], G[i:i + batch], h[i:i + batch]) for i in range(0, batch * calls, batch)]
 
     def forward():
         with torch.no_grad():
-            project(action, G, h, soft=soft, low=-1.0, high=1.0, solver=backend)
+            for a, g, b in problems:
+                project(a, g, b, soft=soft, low=-1.0, high=1.0, solver=backend)
 
     def forward_backward():
-        a = action.clone().requires_grad_()
-        g = G.clone().requires_grad_()
-        out = project(a, g, h, soft=soft, low=-1.0, high=1.0, solver=backend)
-        (out.action.sum() + out.slack.sum()).backward()
+        for a, g, b in problems:
+            a = a.clone().requires_grad_()
+            g = g.clone().requires_grad_()
+            out = project(a, g, b, soft=soft, low=-1.0, high=1.0, solver=backend)
+            (out.action.sum() + out.slack.sum()).backward()
 
-    return (_time(forward, reps, warm_up) / batch * 1e6, _time(forward_backward, reps, warm_up) / batch * 1e6)
+    instances = batch * calls
+    return (_time(forward, reps, warm_up) / instances * 1e6, _time(forward_backward, reps, warm_up) / instances * 1e6)
 
 
 def best_thread_count(quick: bool, reps: int) -> tuple[int, dict]:
@@ -141,7 +153,8 @@ def projection_solvers(args) -> tuple[str, str]:
         + ", ".join(f"{t} thread{'s' if t > 1 else ''}: " + " / ".join(f"{a} agents {v:.1f}" for a, v in vals.items())
                     for t, vals in thread_timings.items())
         + f"; the faster, {threads}, is used below).  ",
-        f"Repetitions: best of {reps}{' (cvxpylayers at 10 agents and batch >= 1024: 1)' if not args.quick else ''}. "
+        f"Repetitions: best of {reps}{' (cvxpylayers at 10 agents and batch >= 1024: 1)' if not args.quick else ''}; "
+        f"batch 1 is the mean over {SINGLES} different problems, one call each. "
         "Problems: box [-1, 1], rows of norm ~0.01, about half of them active; hard ones feasible; rho = 1000.",
         "",
         "| agents (n, K) | problem | batch | batched fwd us | batched fwd+bwd us | cvxpylayers fwd us | cvxpylayers fwd+bwd us | speed-up fwd+bwd |",
