@@ -108,6 +108,8 @@ def project(
     # Non-finite instances are solved as harmless stand-ins, then flagged and given the
     # clipped action (NaNs read as 0): a NaN never reaches a solver or the env.
     finite = torch.isfinite(action).all(1) & torch.isfinite(G).all(2).all(1) & torch.isfinite(h).all(1)
+    if action.device.type == "cpu" and bool(finite.all()):  # the usual case: nothing to mask (a free check here)
+        return _solve_unsafe_only(get_solver(solver), action, G, h, soft=soft, rho=float(rho), low=low, high=high)
     safe_action = torch.where(finite[:, None], action, torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0))
     G = torch.where(finite[:, None, None], G, torch.zeros_like(G))
     h = torch.where(finite[:, None], h, torch.ones_like(h))

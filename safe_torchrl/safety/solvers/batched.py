@@ -57,6 +57,7 @@ IPM_ITERS_SOFT = 24  # soft problems: degenerate ones (near-parallel rows, caps 
 PDAS_ROUNDS = 3
 CASCADE_DEVICES = ("cpu",)  # where unfinished instances are selected (a host-device sync elsewhere)
 COLD_PDAS_ROUNDS = 1  # CPU first stage, from the clipped action: ~2/3 of the benchmark's 3-agent instances pass
+RETRY_PDAS_ROUNDS = 1  # then (few rows only) this many more rounds, each checked, for the unfinished: 82% in all
 # CPU: the interior point stops to polish at these iteration counts (hard, soft); the last one's
 # results are final. Few rows (3 agents, K = 6): ~99.7% pass at 5. Many (10 agents, K = 90): none
 # does at 5, 60-95% at 8-10, the rest by 12-16, so an early stop there is a wasted polish.
@@ -333,6 +334,9 @@ class _State:
     def __init__(self, active, penalized, at_lo, at_hi):
         self.active, self.penalized, self.at_lo, self.at_hi = active, penalized, at_lo, at_hi
 
+    def pick(self, idx: Tensor) -> "_State":
+        return _State(self.active[idx], self.penalized[idx], self.at_lo[idx], self.at_hi[idx])
+
 
 def _classify(a, lam, beta, G, h, lo, hi, tight, rho, soft: bool) -> _State:
     """Primal-dual active-set rule: y = multiplier + violation, in unit-norm row units.
@@ -373,14 +377,18 @@ def _refine(Minv, Gn, a0f, rn, nu):
     and a rank-deficient ``Gn`` (dependent active rows) only leaves the multipliers
     non-unique, not the solution.
     """
-    x = a0f - _mtv(Gn, nu)
+    # Column vectors throughout ([B, n, 1], [B, K, 1]): each step is seven batched ops.
+    GnT = Gn.transpose(1, 2)
+    neg_Minv = -Minv
+    a0f, rn, nu = a0f.unsqueeze(-1), rn.unsqueeze(-1), nu.unsqueeze(-1)
+    x = torch.baddbmm(a0f, GnT, nu, alpha=-1.0)
     for _ in range(REFINE_STEPS):
-        rd = x - a0f + _mtv(Gn, nu)
-        rp = _mv(Gn, x) - rn
-        dx = -(Minv @ (rd + _mtv(Gn, rp) / REG).unsqueeze(-1)).squeeze(-1)
-        nu = nu + (_mv(Gn, dx) + rp) / REG
+        rp = torch.baddbmm(rn, Gn, x, beta=-1.0)  # Gn x - rn
+        w = torch.add(nu, rp, alpha=1.0 / REG)
+        dx = torch.bmm(neg_Minv, torch.baddbmm(x - a0f, GnT, w))  # -M^-1 (rd + Gn^T rp / REG)
+        nu = torch.baddbmm(w, Gn, dx, alpha=1.0 / REG)  # nu + (Gn dx + rp) / REG
         x = x + dx
-    return x, nu
+    return x.squeeze(-1), nu.squeeze(-1)
 
 
 def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor, gram: _Gram | None = None):
@@ -490,6 +498,15 @@ def _cold_start(a0, G, h, lo, hi, tight, *, soft: bool, rho: float):
         return _classify(a, nu, a0 - a, G, h, lo, hi, tight, rho if soft else 0.0, soft), nu
 
 
+def _reclassify(solved, G, h, lo, hi, tight, *, soft: bool, rho: float):
+    """The primal-dual active-set update of a solve's ``(a, nu, beta, st)``: the next round's start."""
+    a, nu, beta, st = solved
+    with torch.no_grad():
+        a, nu, beta, G, h, lo, hi = _detach_all(a, nu, beta, G, h, lo, hi)
+        return _classify(a, nu * (st.active | st.penalized), beta, G, h, lo, hi, tight,
+                         rho if soft else 0.0, soft), nu
+
+
 def _polish(a0, G, h, lo, hi, tight, st: _State, nu: Tensor, *, soft: bool, rho: float, rounds: int):
     """From the classification ``st`` (row multipliers ``nu``), ``rounds`` no-grad active-set rounds,
     then the differentiable solve: returns ``(a, nu, beta, st)``, ``a`` before the box clip."""
@@ -566,12 +583,21 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
     else:
         # The clipped action's classification first; the instances it does not solve go to the
         # interior point, which stops at each checkpoint to polish, and goes on with the unfinished.
-        cold = _cold_start(*inputs, soft=soft, rho=rho)
-        failed = result.add(None, _polish(*inputs, *cold, soft=soft, rho=rho, rounds=COLD_PDAS_ROUNDS),
-                            inputs, soft, rho, check=True)
+        solved = _polish(*inputs, *_cold_start(*inputs, soft=soft, rho=rho), soft=soft, rho=rho,
+                         rounds=COLD_PDAS_ROUNDS)
+        failed = result.add(None, solved, inputs, soft, rho, check=True)
         idx = failed  # the global indices of the unfinished instances
+        for _ in range(RETRY_PDAS_ROUNDS if k <= FEW_ROWS else 0):  # more rounds for the unfinished, each checked
+            if idx is None:
+                break
+            inputs = tuple(x[failed] if x is not None else None for x in inputs)
+            solved = (*(x[failed] for x in solved[:3]), solved[3].pick(failed))
+            solved = _polish(*inputs, *_reclassify(solved, *inputs[1:], soft=soft, rho=rho), soft=soft, rho=rho,
+                             rounds=0)
+            failed = result.add(idx, solved, inputs, soft, rho, check=True)
+            idx = idx[failed] if failed is not None else None
         if idx is not None:
-            inputs = tuple(x[idx] if x is not None else None for x in inputs)
+            inputs = tuple(x[failed] if x is not None else None for x in inputs)
             ipm = _InteriorPoint(*_detach_all(*inputs[:5]), inputs[5], soft=soft, rho=rho)
             done = 0
             checkpoints = (CHECKPOINTS_FEW_ROWS if k <= FEW_ROWS else CHECKPOINTS_MANY_ROWS)[int(soft)]
