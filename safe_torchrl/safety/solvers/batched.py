@@ -391,7 +391,7 @@ def _refine(Minv, Gn, a0f, rn, nu):
     return x.squeeze(-1), nu.squeeze(-1)
 
 
-def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor, gram: _Gram | None = None):
+def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor):
     """Exact solution of the projection with the classification ``st`` held as equalities.
 
     Returns ``(a, nu, beta, aux)``: the point [B, n], the multipliers of the rows in the
@@ -399,29 +399,27 @@ def _equality_solve(a0, G, h, lo, hi, st: _State, rho: float, nu0: Tensor, gram:
     box multipliers [B, n] (0 on free coordinates up to round-off) and what the backward
     reuses.
     """
-    fixed = st.at_lo | st.at_hi
-    free = (~fixed).to(_F64)
+    free = (~(st.at_lo | st.at_hi)).to(_F64)
     bnd = _bound_values(st.at_lo, st.at_hi, lo, hi)
     pen = st.penalized.to(_F64)
-    a0e = a0 - rho / 2 * _mtv(G, pen) if rho else a0
+    a0e = torch.baddbmm(a0.unsqueeze(-2), pen.unsqueeze(-2), G, alpha=-rho / 2).squeeze(-2) if rho else a0
     Gf = G * free.unsqueeze(-2)
     free_norms = torch.linalg.vector_norm(Gf, dim=-1)
     active = st.active & (free_norms > 0)  # a row with no free coordinate left cannot be an equality
-    scale = torch.where(active, 1.0 / torch.where(free_norms > 0, free_norms, torch.ones_like(free_norms)), torch.zeros_like(free_norms))
+    scale = torch.where(active, free_norms, torch.inf).reciprocal()  # 0 on the other rows
     Gn = Gf * scale.unsqueeze(-1)
     rn = (h - _mv(G, bnd)) * scale
     n = a0.shape[-1]
     eye = torch.eye(n, dtype=_F64, device=a0.device)
-    gram = gram if gram is not None else _Gram(G)
-    M = eye + gram(scale * scale) * (free.unsqueeze(-1) * free.unsqueeze(-2)) / REG
+    M = torch.baddbmm(eye, Gn.transpose(1, 2), Gn, alpha=1.0 / REG)  # I + Gn^T Gn / REG
     if n <= SMALL_N:
         Minv = torch.linalg.inv_ex(M)[0]
     else:
         Minv = torch.cholesky_inverse(torch.linalg.cholesky_ex(M)[0])
-    nun0 = torch.where(active, torch.nan_to_num(nu0) / torch.where(scale > 0, scale, torch.ones_like(scale)), torch.zeros_like(scale))
+    nun0 = torch.where(active, torch.nan_to_num(nu0) * free_norms, 0.0)
     x, nun = _refine(Minv, Gn, a0e * free, rn, nun0)
-    a = x * free + bnd
-    nu = nun * scale + rho / 2 * pen
+    a = torch.addcmul(bnd, x, free)
+    nu = nun * scale + rho / 2 * pen if rho else nun * scale
     beta = a0 - a - _mtv(G, nu)
     aux = (Minv, Gn, scale, free, active, pen)
     return a, nu, beta, aux
@@ -431,8 +429,8 @@ class _ActiveSetProjection(torch.autograd.Function):
     """The polish's last equality solve, with the KKT system's implicit derivative as backward."""
 
     @staticmethod
-    def forward(ctx, a0, G, h, lo, hi, st, rho, nu0, gram):
-        a, nu, beta, aux = _equality_solve(a0, G, h, lo, hi, st, rho, nu0, gram)
+    def forward(ctx, a0, G, h, lo, hi, st, rho, nu0):
+        a, nu, beta, aux = _equality_solve(a0, G, h, lo, hi, st, rho, nu0)
         Minv, Gn, scale, free, active, pen = aux
         ctx.save_for_backward(Minv, Gn, scale, free, active, pen, a, nu, G)
         ctx.rho = rho
@@ -459,7 +457,7 @@ class _ActiveSetProjection(torch.autograd.Function):
         at_lo, at_hi = ctx.box
         grad_lo = torch.where(at_lo, w_box, torch.zeros_like(w_box)) if ctx.needs_input_grad[3] else None
         grad_hi = torch.where(at_hi, w_box, torch.zeros_like(w_box)) if ctx.needs_input_grad[4] else None
-        return grad_a0, grad_G, grad_h, grad_lo, grad_hi, None, None, None, None
+        return grad_a0, grad_G, grad_h, grad_lo, grad_hi, None, None, None
 
 
 # --------------------------------------------------------------------------- entry point
@@ -513,14 +511,13 @@ def _polish(a0, G, h, lo, hi, tight, st: _State, nu: Tensor, *, soft: bool, rho:
     rho_eff = rho if soft else 0.0
     with torch.no_grad():
         a0d, Gd, hd, lod, hid = _detach_all(a0, G, h, lo, hi)
-        gram = _Gram(Gd)
         for _ in range(rounds):
-            a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu, gram)
+            a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu)
             st = _classify(a_p, nu * (st.active | st.penalized), beta, Gd, hd, lod, hid, tight, rho_eff, soft)
     if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in (a0, G, h, lo, hi)):
-        a, nu, beta = _ActiveSetProjection.apply(a0, G, h, lo, hi, st, rho_eff, nu, gram)
+        a, nu, beta = _ActiveSetProjection.apply(a0, G, h, lo, hi, st, rho_eff, nu)
     else:  # the same solve without the autograd.Function's cost (a collector's case)
-        a, nu, beta, _ = _equality_solve(a0, G, h, lo, hi, st, rho_eff, nu, gram)
+        a, nu, beta, _ = _equality_solve(a0, G, h, lo, hi, st, rho_eff, nu)
     return a, nu, beta, st
 
 
