@@ -98,23 +98,6 @@ def _row_norms(G: Tensor) -> Tensor:
 # --------------------------------------------------------------------------- small dense algebra
 
 SMALL_N = 8  # up to this action size, the fast pass solves its SPD systems by an explicit batched inverse
-GRAM_CACHE_ELEMENTS = 1 << 22  # outer products G_k G_k^T are cached when B*K*n*n is at most this
-
-
-class _Gram:
-    """``G^T diag(w) G`` for many ``w``: cached outer products when small, bmm otherwise."""
-
-    def __init__(self, G: Tensor):
-        B, K, n = G.shape
-        self.G, self.shape = G, (B, n, n)
-        self.outer = None
-        if n <= SMALL_N and B * K * n * n <= GRAM_CACHE_ELEMENTS:
-            self.outer = (G.unsqueeze(-1) * G.unsqueeze(-2)).reshape(B, K, n * n)
-
-    def __call__(self, w: Tensor) -> Tensor:
-        if self.outer is not None:
-            return (w.unsqueeze(-1) * self.outer).sum(1).reshape(self.shape)
-        return self.G.transpose(1, 2) @ (w.unsqueeze(-1) * self.G)
 
 
 class _SPD:
@@ -169,7 +152,6 @@ class _InteriorPoint:
         hin = torch.where(tight, torch.ones_like(a0), hi) if hi is not None else None
         self.half_rho = rho * self.norms / 2  # the penalty of a row scaled by 1/norm scales by norm
         self.problem = [a0n, Gn, hn, lon, hin]
-        self.gram = _Gram(Gn)
         B, K, n = Gn.shape
         self.o2 = K
         self.o3 = self.o2 + (K if soft else 0)
@@ -226,7 +208,6 @@ class _InteriorPoint:
         self.problem = [pick(x) for x in self.problem]
         self.fixed_val, self.norms, self.half_rho = pick(self.fixed_val), pick(self.norms), pick(self.half_rho)
         self.a, self.sz, self.rp = pick(self.a), pick(self.sz), pick(self.rp)
-        self.gram = _Gram(self.problem[1])
 
     def classification(self) -> tuple["_State", Tensor]:
         """The current point's classification and row multipliers, in the original units."""
@@ -270,8 +251,8 @@ class _InteriorPoint:
                 dbox = W[:, o4:m] + 1.0
             else:
                 dbox = 1.0
-            M = self.gram(weff)
-            M.diagonal(dim1=-2, dim2=-1).add_(dbox)
+            dbox = dbox if torch.is_tensor(dbox) else torch.full_like(a, dbox)
+            M = torch.baddbmm(torch.diag_embed(dbox), G.transpose(1, 2), weff.unsqueeze(-1) * G)  # diag + G^T W G
             fac = _SPD(M, inverse)
             d = a0 - a
             Wrp = W * rp
