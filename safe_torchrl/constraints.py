@@ -7,6 +7,7 @@ c_j(x) <= C_j this is c_j = -d_ij and C_j = -margin.
 """
 from __future__ import annotations
 
+import functools
 from typing import Protocol
 
 import torch
@@ -15,8 +16,9 @@ from torch import Tensor
 POSITION = slice(0, 2)  # where an agent's position sits in its observation
 
 
+@functools.lru_cache(maxsize=None)
 def ordered_pairs(n_agents: int) -> tuple[Tensor, Tensor]:
-    """Indices (i, j) of all ordered pairs i != j, in row-major order."""
+    """Indices (i, j) of all ordered pairs i != j, in row-major order (cached: do not modify)."""
     i, j = torch.meshgrid(torch.arange(n_agents), torch.arange(n_agents), indexing="ij")
     off_diagonal = i != j
     return i[off_diagonal], j[off_diagonal]
