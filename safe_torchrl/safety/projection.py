@@ -15,7 +15,8 @@ is feasible and ``rho`` exceeds the largest Lagrange multiplier (exact penalty).
 A hard instance that is infeasible, or that the solver fails on, returns its
 unprojected action clipped to the box and is flagged in ``infeasible``; so is an
 instance with a non-finite input (NaNs read as 0). The call never raises for a
-bad instance.
+bad instance. On the CPU an instance whose clipped action already satisfies every
+row strictly is returned as that clip, without reaching the backend.
 """
 from __future__ import annotations
 
@@ -131,13 +132,12 @@ def _solve_unsafe_only(solve, action, G, h, *, soft, rho, low, high) -> Projecti
     """
     if action.device.type != "cpu":
         return solve(action, G, h, soft=soft, rho=rho, low=low, high=high)
+    safe = clip_to_box(action, low, high)
     with torch.no_grad():
-        clipped = clip_to_box(action.detach(), low, high)
-        unsafe = ~(torch.bmm(G.detach(), clipped.unsqueeze(-1)).squeeze(-1) < h.detach()).all(1)
+        unsafe = ~(torch.bmm(G.detach(), safe.detach().unsqueeze(-1)).squeeze(-1) < h.detach()).all(1)
     if bool(unsafe.all()):
         return solve(action, G, h, soft=soft, rho=rho, low=low, high=high)
     batch, k = h.shape
-    safe = clip_to_box(action, low, high)
     slack = action.new_zeros(batch, k)
     infeasible = torch.zeros(batch, dtype=torch.bool)
     if not bool(unsafe.any()):

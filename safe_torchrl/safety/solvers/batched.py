@@ -141,7 +141,7 @@ class _InteriorPoint:
     """
 
     def __init__(self, a0, G, h, lo, hi, tight, *, soft: bool, rho: float):
-        self.orig = [a0, G, h, lo, hi, tight]
+        self.orig = (G, h, lo, hi, tight)  # what classification() reads
         self.soft, self.rho = soft, rho
         self.fixed_val = torch.where(tight, lo, torch.zeros_like(a0)) if lo is not None else torch.zeros_like(a0)
         Gw = G * (~tight).to(_F64).unsqueeze(-2)
@@ -203,15 +203,13 @@ class _InteriorPoint:
 
     def keep(self, idx: Tensor) -> None:
         """Narrow every per-instance tensor to the instances ``idx``."""
-        pick = lambda x: x[idx] if x is not None else None  # noqa: E731
-        self.orig = [pick(x) for x in self.orig]
-        self.problem = [pick(x) for x in self.problem]
-        self.fixed_val, self.norms, self.half_rho = pick(self.fixed_val), pick(self.norms), pick(self.half_rho)
-        self.a, self.sz, self.rp = pick(self.a), pick(self.sz), pick(self.rp)
+        self.orig, self.problem = _pick(self.orig, idx), _pick(self.problem, idx)
+        self.fixed_val, self.norms, self.half_rho = _pick((self.fixed_val, self.norms, self.half_rho), idx)
+        self.a, self.sz, self.rp = _pick((self.a, self.sz, self.rp), idx)
 
     def classification(self) -> tuple["_State", Tensor]:
         """The current point's classification and row multipliers, in the original units."""
-        a0, G, h, lo, hi, tight = self.orig
+        G, h, lo, hi, tight = self.orig
         z = self.sz[:, self.m:]
         box = torch.zeros_like(self.a)
         if lo is not None:
@@ -494,7 +492,7 @@ def _polish(a0, G, h, lo, hi, tight, st: _State, nu: Tensor, *, soft: bool, rho:
         a0d, Gd, hd, lod, hid = _detach_all(a0, G, h, lo, hi)
         for _ in range(rounds):
             a_p, nu, beta, _ = _equality_solve(a0d, Gd, hd, lod, hid, st, rho_eff, nu)
-            st = _classify(a_p, nu * (st.active | st.penalized), beta, Gd, hd, lod, hid, tight, rho_eff, soft)
+            st, nu = _reclassify((a_p, nu, beta, st), Gd, hd, lod, hid, tight, soft=soft, rho=rho)
     if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in (a0, G, h, lo, hi)):
         a, nu, beta = _ActiveSetProjection.apply(a0, G, h, lo, hi, st, rho_eff, nu)
     else:  # the same solve without the autograd.Function's cost (a collector's case)
@@ -534,9 +532,9 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
     """Solve in float64; returns (action, slack, infeasible), action and slack in float64.
 
     On the CPU, stages run in turn, each on the instances whose result failed the KKT check
-    before: the clipped action's classification, polished; then the interior point, polished
-    at each of its checkpoints; the last checkpoint's results are final. Elsewhere the full
-    interior point and polish run for all.
+    before: the clipped action's classification, polished; (few rows) one more active-set
+    round; then the interior point, polished at each of its checkpoints; the last
+    checkpoint's results are final. Elsewhere the full interior point and polish run for all.
     """
     a0 = action.to(_F64)
     G64, h64 = G.to(_F64), h.to(_F64)
@@ -559,8 +557,9 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
         result.add(None, _polish(*inputs, *ipm.classification(), soft=soft, rho=rho, rounds=PDAS_ROUNDS),
                    inputs, soft, rho, check=False)
     else:
-        # The clipped action's classification first; the instances it does not solve go to the
-        # interior point, which stops at each checkpoint to polish, and goes on with the unfinished.
+        # The clipped action's classification first, then one more round; the instances these do
+        # not solve go to the interior point, which stops at each checkpoint to polish, and goes
+        # on with the unfinished.
         solved = _polish(*inputs, *_cold_start(*inputs, soft=soft, rho=rho), soft=soft, rho=rho,
                          rounds=COLD_PDAS_ROUNDS)
         failed = result.add(None, solved, inputs, soft, rho, check=True)
@@ -568,14 +567,14 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
         for _ in range(RETRY_PDAS_ROUNDS if k <= FEW_ROWS else 0):  # more rounds for the unfinished, each checked
             if idx is None:
                 break
-            inputs = tuple(x[failed] if x is not None else None for x in inputs)
-            solved = (*(x[failed] for x in solved[:3]), solved[3].pick(failed))
+            inputs = _pick(inputs, failed)
+            solved = (*_pick(solved[:3], failed), solved[3].pick(failed))
             solved = _polish(*inputs, *_reclassify(solved, *inputs[1:], soft=soft, rho=rho), soft=soft, rho=rho,
                              rounds=0)
             failed = result.add(idx, solved, inputs, soft, rho, check=True)
             idx = idx[failed] if failed is not None else None
         if idx is not None:
-            inputs = tuple(x[failed] if x is not None else None for x in inputs)
+            inputs = _pick(inputs, failed)
             ipm = _InteriorPoint(*_detach_all(*inputs[:5]), inputs[5], soft=soft, rho=rho)
             done = 0
             checkpoints = (CHECKPOINTS_FEW_ROWS if k <= FEW_ROWS else CHECKPOINTS_MANY_ROWS)[int(soft)]
@@ -590,7 +589,7 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
                     break
                 ipm.keep(failed)
                 idx = idx[failed]
-                inputs = tuple(x[failed] if x is not None else None for x in inputs)
+                inputs = _pick(inputs, failed)
     a, st = result.a, _State(*result.fields)
     safe = clip_to_box(a, lo, hi)
     if soft:
@@ -607,6 +606,11 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
 
 def _detach(x):
     return x.detach() if x is not None else None
+
+
+def _pick(xs, idx: Tensor) -> tuple:
+    """Rows ``idx`` of each tensor in ``xs`` (None stays None)."""
+    return tuple(x[idx] if x is not None else None for x in xs)
 
 
 def _detach_all(*xs):
