@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import logging
 
-import torch
 from omegaconf import DictConfig, OmegaConf
 
 from safe_torchrl.config import as_str
@@ -17,6 +16,7 @@ from safe_torchrl.safety.data import collect_random_transitions
 from safe_torchrl.safety.fit import fit_constraint_model
 from safe_torchrl.safety.layer import SafetyLayer
 from safe_torchrl.safety.store import cached_constraint_model
+from safe_torchrl.seeding import rng_preserved, seed_everything
 
 log = logging.getLogger(__name__)
 
@@ -56,11 +56,12 @@ def constraint_model(cfg: DictConfig):
     m = cfg.safety.model
 
     def fit():
-        env = make_env(m.num_envs, max_steps=m.steps_per_episode, seed=m.seed,
-                       **{**env_kwargs(cfg.env), "init": "safe", "disturbance": 0.0})
-        torch.manual_seed(m.seed)
-        data = collect_random_transitions(env, m.episodes, m.steps_per_episode)
-        env.close()
+        with rng_preserved():  # the fit's own streams (m.seed); the run's are left as they were
+            seed_everything(m.seed)
+            env = make_env(m.num_envs, max_steps=m.steps_per_episode, seed=m.seed,
+                           **{**env_kwargs(cfg.env), "init": "safe", "disturbance": 0.0})
+            data = collect_random_transitions(env, m.episodes, m.steps_per_episode)
+            env.close()
         log.info("constraint model: %d random-policy transitions collected", len(data))
         return fit_constraint_model(data, build_constraint(cfg), hidden=m.hidden, drift=m.drift, lr=m.lr,
                                     batch_size=m.batch_size, epochs=m.epochs, val_fraction=m.val_fraction,

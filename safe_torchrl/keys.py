@@ -10,6 +10,9 @@ TERMINATED = (AGENTS, "terminated")
 # reported by the scenario every step as an info entry.
 EXECUTED_ACTION = (AGENTS, "info", "executed_action")
 
+# Written by the exploration noise (before clipping), for telemetry.
+EXPLORATION_NOISE = (AGENTS, "exploration_noise")
+
 # Written by the safety layer.
 RAW_ACTION = (AGENTS, "raw_action")  # the action before projection
 SAFETY = "safety"

@@ -1,6 +1,6 @@
 """MADDPG from TorchRL parts: per-agent tanh actors, per-agent centralized critics,
-Ornstein-Uhlenbeck exploration, and TorchRL's ``DDPGLoss`` extended to MADDPG's
-actor update.
+and TorchRL's ``DDPGLoss`` extended to MADDPG's actor update (the exploration
+noise is :mod:`safe_torchrl.exploration`).
 """
 from __future__ import annotations
 
@@ -10,8 +10,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
-from torchrl.data import Composite
-from torchrl.modules import MultiAgentMLP, OrnsteinUhlenbeckProcessModule
+from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl import keys
@@ -126,15 +125,3 @@ def make_loss(actor: TensorDictModule, critic: TensorDictModule, *, gamma: float
                   terminated=keys.TERMINATED)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     return loss
-
-
-def make_exploration(actor_spec: Composite, *, theta: float, sigma_init: float, sigma_end: float,
-                     annealing_frames: int, device="cpu") -> OrnsteinUhlenbeckProcessModule:
-    """OU noise on the joint action, sigma annealed linearly sigma_init -> sigma_end over
-    ``annealing_frames`` (TorchRL's eps scales the process; call ``.step(frames)``),
-    clipped to the action bounds."""
-    return OrnsteinUhlenbeckProcessModule(
-        spec=actor_spec.clone(), eps_init=1.0, eps_end=sigma_end / sigma_init if sigma_init > 0 else 0.0,
-        annealing_num_steps=max(1, annealing_frames), theta=theta, sigma=sigma_init, action_key=keys.ACTION,
-        device=device, safe=True,
-    )

@@ -102,9 +102,27 @@ def summarize(episodes: Episodes, prefix: str) -> dict[str, float]:
 
 def batch_rates(batch: TensorDictBase) -> dict[str, float]:
     """Step-level safety-layer rates over a batch."""
-    tel = safety_telemetry(batch.to("cpu"))
-    return {
-        "intervention_rate": tel["intervened"].float().mean().item(),
-        "slack_mean": tel["slack"].float().mean().item(),
-        "infeasible_step_rate": tel["infeasible"].float().mean().item(),
-    }
+    return StepRates().add(batch).rates()
+
+
+@dataclass
+class StepRates:
+    """Step-level safety-layer rates accumulated over batches (every env step counts once)."""
+
+    steps: int = 0
+    intervened: int = 0
+    infeasible: int = 0
+    slack: float = 0.0
+
+    def add(self, batch: TensorDictBase) -> "StepRates":
+        tel = safety_telemetry(batch.to("cpu"))
+        self.steps += batch.numel()
+        self.intervened += int(tel["intervened"].sum())
+        self.infeasible += int(tel["infeasible"].sum())
+        self.slack += float(tel["slack"].double().sum())
+        return self
+
+    def rates(self) -> dict[str, float]:
+        steps = max(self.steps, 1)
+        return {"intervention_rate": self.intervened / steps, "slack_mean": self.slack / steps,
+                "infeasible_step_rate": self.infeasible / steps}

@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import subprocess
 import time
 import traceback
 from pathlib import Path
@@ -22,7 +24,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
-from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.envs import InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import get_logger
@@ -31,17 +33,22 @@ from tqdm import tqdm
 from safe_torchrl import keys
 from safe_torchrl.builders import build_env, build_safety_layer, constraint_model, constraint_model_config
 from safe_torchrl.config import as_str, validate
-from safe_torchrl.maddpg import make_actor, make_critic, make_exploration, make_loss
-from safe_torchrl.metrics import EpisodeTracker, Episodes, batch_rates, summarize
+from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
+from safe_torchrl.maddpg import make_actor, make_critic, make_loss
+from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, batch_rates, summarize
 from safe_torchrl.plots import plot_training
 from safe_torchrl.safety.store import save_constraint_model
+from safe_torchrl.seeding import rng_preserved, seed_everything
 
 log = logging.getLogger(__name__)
 
 
 def executed_transitions(batch: TensorDictBase) -> TensorDictBase:
     """The batch as the replay buffer stores it: the action the env executed (after
-    the safety layer and the disturbance), done flags per agent, flattened."""
+    the safety layer and the disturbance), done flags per agent, flattened.
+
+    TD(0) bootstraps unless ``terminated`` (every agent at its goal); a time-out is
+    ``truncated`` only, so the last step of a timed-out episode still bootstraps."""
     batch = batch.clone(False)
     batch.set(keys.ACTION, batch.get(("next", *keys.EXECUTED_ACTION)))
     agent_shape = batch.get(("next", *keys.REWARD)).shape
@@ -60,15 +67,17 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
-        torch.manual_seed(cfg.seed)
+        # The one seeding block. Everything below draws from these streams, except the
+        # constraint-model fit and the test phase, which run under rng_preserved().
+        seed_everything(cfg.seed)
         self.device = torch.device(cfg.device)
         self.strategy = as_str(cfg.safety.strategy)
         env_cfg, algo = cfg.env, cfg.algo
         self.iterations = math.ceil(cfg.episodes / env_cfg.num_envs)
         self.frames_per_batch = env_cfg.num_envs * env_cfg.max_steps
 
-        self.env = TransformedEnv(build_env(cfg, num_envs=env_cfg.num_envs, seed=cfg.seed, device=cfg.device),
-                                  InitTracker())
+        self.env = build_env(cfg, num_envs=env_cfg.num_envs, seed=cfg.seed, device=cfg.device).append_transform(
+            InitTracker())
         obs_dim = self.env.observation_spec[keys.OBSERVATION].shape[-1]
         act_dim = self.env.full_action_spec[keys.ACTION].shape[-1]
         n = env_cfg.n_agents
@@ -85,10 +94,8 @@ class Trainer:
                 projection = build_safety_layer(cfg, model, differentiable=True)
             log.info("constraint model %s (%s)", self.model_path, "reused" if reused else "fitted")
 
-        self.exploration = make_exploration(
-            self.env.full_action_spec, theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
-            sigma_end=algo.ou_sigma_end, annealing_frames=self.iterations * self.frames_per_batch,
-            device=self.device)
+        self.exploration = OrnsteinUhlenbeckNoise(theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
+                                                  sigma_end=algo.ou_sigma_end, annealing_steps=self.iterations)
         explore = [self.actor, self.exploration] + ([self.safety_layer] if self.safety_layer else [])
         self.policy = TensorDictSequential(*explore)
         self.loss = make_loss(self.actor, self.critic, gamma=algo.gamma, action_projection=projection)
@@ -101,6 +108,7 @@ class Trainer:
         self.logger = get_logger(as_str(cfg.logger), logger_name=str(self.run_dir), experiment_name="log")
         self.history: list[dict] = []
         self.faults = {"nonfinite_updates": 0}
+        self.train_rates = StepRates()
 
     # -- training -------------------------------------------------------------
     def update(self) -> dict[str, float]:
@@ -139,13 +147,17 @@ class Trainer:
         all_episodes = Episodes()
         bar = tqdm(total=self.iterations, desc=f"{self.strategy} MADDPG", disable=not cfg.progress)
         try:
+            self.exploration.anneal(0)
             for iteration, batch in enumerate(collector):
                 episodes = tracker.update(batch)
                 all_episodes.extend(episodes)
+                self.train_rates.add(batch)
                 self.buffer.extend(executed_transitions(batch))
                 losses = self.update()
-                self.exploration.step(batch.numel())
+                sigma = self.exploration.sigma
+                self.exploration.anneal(iteration + 1)  # sigma for the next batch
                 row = {"iteration": iteration, "frames": (iteration + 1) * self.frames_per_batch,
+                       "train/exploration_sigma": sigma,
                        **summarize(episodes, "train"), **{f"train/{k}": v for k, v in batch_rates(batch).items()},
                        "train/collisions_cumulative": sum(all_episodes.collisions),
                        "train/episodes_cumulative": len(all_episodes),
@@ -169,19 +181,23 @@ class Trainer:
 
     # -- test ------------------------------------------------------------------
     @torch.no_grad()
-    def test(self) -> Episodes:
-        """``test_episodes`` episodes in parallel, no exploration noise, safety layer on."""
+    def test(self) -> tuple[Episodes, StepRates]:
+        """``test_episodes`` episodes in parallel, no exploration noise, safety layer on.
+
+        Runs on its own streams (seed + 10000) under rng_preserved(): the test phase
+        neither depends on nor changes the training streams."""
         cfg = self.cfg
         if cfg.test_episodes == 0:
-            return Episodes()
-        env = build_env(cfg, num_envs=cfg.test_episodes, seed=cfg.seed + 10_000, device=cfg.device)
-        policy = TensorDictSequential(self.actor, *([self.safety_layer] if self.safety_layer else []))
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
-        tracker = EpisodeTracker(cfg.test_episodes, cfg.env.agent_radius)
-        episodes = tracker.update(rollout)
-        env.close()
-        return episodes
+            return Episodes(), StepRates()
+        with rng_preserved():
+            seed_everything(cfg.seed + 10_000)
+            env = build_env(cfg, num_envs=cfg.test_episodes, seed=cfg.seed + 10_000, device=cfg.device)
+            policy = TensorDictSequential(self.actor, *([self.safety_layer] if self.safety_layer else []))
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
+            env.close()
+        episodes = EpisodeTracker(cfg.test_episodes, cfg.env.agent_radius).update(rollout)
+        return episodes, StepRates().add(rollout)
 
     # -- outputs ---------------------------------------------------------------
     def save_weights(self) -> None:
@@ -195,19 +211,25 @@ class Trainer:
 def train(cfg: DictConfig, run_dir: str | Path) -> dict:
     """Train, test and write every output to ``run_dir``; returns the metrics dict.
 
-    metrics.json is written whatever happens: on an exception it records the
-    status, the error and what was measured before it, then the error propagates.
+    metrics.json is written whatever happens, and first: on an exception it records
+    the status, the error and what was measured before it, then the error
+    propagates. Weights and plots are saved after it; a failure to save either is
+    recorded in metrics.json (``save_errors``) instead of losing the metrics.
     """
     start = time.time()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    metrics: dict = {"status": "started", "config": OmegaConf.to_container(cfg, resolve=True)}
+    metrics: dict = {"status": "started", "config": OmegaConf.to_container(cfg, resolve=True),
+                     "code": code_version()}
     trainer = None
     try:
         trainer = Trainer(cfg, run_dir)
         train_episodes = trainer.train()
-        test_episodes = trainer.test()
+        test_episodes, test_rates = trainer.test()
         metrics.update(summarize(train_episodes, "train"), **summarize(test_episodes, "test"))
+        metrics.update({f"train/{k}": v for k, v in trainer.train_rates.rates().items()})
+        if test_rates.steps:
+            metrics.update({f"test/{k}": v for k, v in test_rates.rates().items()})
         if trainer.fit_report is not None:
             metrics["constraint_model"] = {"path": str(trainer.model_path), **trainer.fit_report.as_dict()}
         metrics["status"] = "completed"
@@ -221,11 +243,42 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict:
         if trainer is not None:
             metrics["faults"] = dict(trainer.faults)
             metrics["iterations"] = trainer.history
-            trainer.save_weights()
+        write_metrics(metrics, run_dir)
+        if trainer is not None:
+            savers = {"weights": trainer.save_weights}
             if trainer.history:
-                plot_training(trainer.history, run_dir)
-        with open(run_dir / "metrics.json", "w") as f:
-            json.dump(metrics, f, indent=2, default=float)
+                savers["plots"] = lambda: plot_training(trainer.history, run_dir)
+            save_errors = {}
+            for name, save in savers.items():
+                try:
+                    save()
+                except Exception as error:  # noqa: BLE001 - recorded in metrics.json, the run's numbers stay
+                    save_errors[name] = "".join(traceback.format_exception_only(type(error), error)).strip()
+                    log.error("saving %s failed: %s", name, save_errors[name])
+            if save_errors:
+                metrics["save_errors"] = save_errors
+                write_metrics(metrics, run_dir)
     log.info("done in %.1fs: %s", metrics["wall_time_s"],
              {k: v for k, v in metrics.items() if k.startswith(("train/", "test/"))})
     return metrics
+
+
+def code_version() -> dict:
+    """The git commit of the code that ran (and whether it had uncommitted changes), if known."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip() != ""
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit or None, "dirty": dirty if commit else None}
+
+
+def write_metrics(metrics: dict, run_dir: Path) -> None:
+    """metrics.json, atomically (a reader never sees half a file)."""
+    tmp = run_dir / "metrics.json.tmp"
+    with open(tmp, "w") as f:
+        json.dump(metrics, f, indent=2, default=float)
+    os.replace(tmp, run_dir / "metrics.json")

@@ -152,3 +152,37 @@ def test_bad_arguments_name_the_value(kwargs, needle):
     num_envs = kwargs.pop("num_envs", 2)
     with pytest.raises(ValueError, match=needle.replace("(", r"\(").replace(".", r"\.")):
         make_env(num_envs, **kwargs)
+
+
+def test_time_out_is_truncation_not_termination():
+    """At the horizon VMAS would say `terminated`; TorchRL's convention is `truncated` only."""
+    env = make_env(3, max_steps=5, seed=0)
+    rollout = env.rollout(5, break_when_any_done=False)
+    flags = {k: rollout.get(("next", k)).squeeze(-1) for k in ("done", "terminated", "truncated")}
+    assert not flags["terminated"].any()  # no agent is at its goal
+    assert flags["truncated"][:, 4].all() and not flags["truncated"][:, :4].any()
+    assert torch.equal(flags["done"], flags["terminated"] | flags["truncated"])
+    env.close()
+
+
+def _scenario(env):
+    return env.base_env._env.scenario
+
+
+def test_every_agent_at_its_goal_terminates():
+    env = make_env(4, max_steps=50, seed=0)
+    td = env.reset()
+    agents = _scenario(env).world.agents
+    for i, agent in enumerate(agents):  # goals far apart, so no contact force moves anyone
+        agent.goal.set_pos(torch.tensor([0.8 * i - 0.8, 0.0]).expand(4, 2), batch_index=None)
+        # every agent on its goal, but the last one in env 2 and 3
+        pos = agent.goal.state.pos.clone()
+        if i == len(agents) - 1:
+            pos[2:] += 0.5
+        agent.set_pos(pos, batch_index=None)
+    td.set(keys.ACTION, torch.zeros(4, 3, 2))  # at rest, so nobody moves
+    nxt = env.step(td).get("next")
+    assert nxt.get("terminated").squeeze(-1).tolist() == [True, True, False, False]
+    assert not nxt.get("truncated").any()
+    assert nxt.get("done").squeeze(-1).tolist() == [True, True, False, False]
+    env.close()

@@ -148,3 +148,36 @@ def test_differentiable_projection_reaches_the_actors_and_keeps_isolation():
     after = _actor_grads(through, data)
     for name in g_through:
         torch.testing.assert_close(g_through[name][0], after[name][0])
+
+
+def test_time_out_bootstraps_and_termination_does_not():
+    """On the real env, through the trainer's replay layout: a step that ends an episode at
+    the horizon (truncated) bootstraps from Q'(x'); a step that reaches every goal does not."""
+    from safe_torchrl.envs import make_env
+    from safe_torchrl.trainer import executed_transitions
+
+    env = make_env(2, max_steps=1, seed=0)  # every first step is a time-out
+    td = env.reset()
+    for i, agent in enumerate(env.base_env._env.scenario.world.agents):  # env 0: every agent on its goal
+        goal = torch.tensor([0.8 * i - 0.8, 0.0])  # goals far apart: no contact force moves anyone
+        agent.goal.set_pos(goal, batch_index=0)
+        agent.set_pos(goal, batch_index=0)
+    td.set(keys.ACTION, torch.zeros(2, N, ACT))
+    step = env.step(td)
+    assert step.get(("next", "terminated")).squeeze(-1).tolist() == [True, False]
+    assert step.get(("next", "truncated")).squeeze(-1).tolist() == [True, True]
+    data = executed_transitions(step.unsqueeze(1))
+    assert data.get(("next", *keys.TERMINATED)).squeeze(-1).tolist() == [[True] * N, [False] * N]
+
+    actor, critic = _parts()
+    loss = make_loss(actor, critic, gamma=0.9)
+    _, meta = loss.loss_value(data)
+    with loss.target_actor_network_params.to_module(loss.actor_network):
+        next_td = loss.actor_network(data.get("next").clone())
+    with loss.target_value_network_params.to_module(loss.value_network):
+        next_q = loss.value_network(next_td).get(STATE_ACTION_VALUE).squeeze(-1)
+    reward = data.get(("next", *keys.REWARD)).squeeze(-1)
+    torch.testing.assert_close(meta["target_value"][0], reward[0])  # terminated: no bootstrap
+    torch.testing.assert_close(meta["target_value"][1], reward[1] + 0.9 * next_q[1])  # time-out: bootstrap
+    assert next_q[1].abs().min() > 1e-4  # the bootstrap term is really there
+    env.close()

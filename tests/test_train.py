@@ -6,7 +6,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from safe_torchrl.config import register_configs, validate
@@ -134,3 +136,58 @@ def test_report_builds_the_table_and_plots_from_runs(tmp_path):
                   for s in (0, 1)]
     assert f"{sum(collisions) / 2:.4g} (" in text  # mean with a confidence interval over the two seeds
     assert [p.name for p in plot_cases(groups, tmp_path / "figures")] == ["training_UI.png"]
+
+
+def _run_metrics(metrics: dict) -> dict:
+    """What a run measured: every train/ and test/ metric and the per-iteration history."""
+    history = [{k: v for k, v in row.items()} for row in metrics["iterations"]]
+    return {**{k: v for k, v in metrics.items() if k.startswith(("train/", "test/"))}, "iterations": history}
+
+
+def test_same_seed_gives_identical_metrics_with_a_cold_or_a_warm_cache(tmp_path):
+    cfg = _cfg("safety=hard", "seed=1", "env.init=unsafe", cache=tmp_path / "cache")
+    cold = train(cfg, tmp_path / "cold")
+    warm = train(cfg, tmp_path / "warm")
+    assert _run_metrics(cold) == _run_metrics(warm)
+    assert cold["train/intervention_rate"] > 0  # the layer acted, so the model mattered
+
+
+def _first_batch(seed: int, cache: Path, run_dir: Path):
+    from torchrl.collectors import Collector
+
+    from safe_torchrl.trainer import Trainer
+
+    trainer = Trainer(_cfg("safety=hard", f"seed={seed}", cache=cache), run_dir)  # cold cache: the fit runs here
+    collector = Collector(trainer.env, trainer.policy, frames_per_batch=trainer.frames_per_batch,
+                          total_frames=trainer.frames_per_batch)
+    batch = next(iter(collector))
+    collector.shutdown()
+    return batch
+
+
+def test_different_seeds_give_different_resets_and_noise_with_a_cold_cache(tmp_path):
+    from safe_torchrl import keys
+
+    one = _first_batch(1, tmp_path / "cache1", tmp_path / "r1")
+    two = _first_batch(2, tmp_path / "cache2", tmp_path / "r2")
+    again = _first_batch(1, tmp_path / "cache1", tmp_path / "r1b")  # warm now
+    assert not torch.equal(one.get(keys.OBSERVATION)[:, 0], two.get(keys.OBSERVATION)[:, 0])
+    assert not torch.equal(one.get(keys.EXPLORATION_NOISE), two.get(keys.EXPLORATION_NOISE))
+    for key in (keys.OBSERVATION, keys.EXPLORATION_NOISE, keys.ACTION):
+        assert torch.equal(one.get(key), again.get(key)), key
+
+
+def test_the_fit_leaves_every_global_stream_as_it_found_it(tmp_path):
+    from safe_torchrl.builders import constraint_model
+    from safe_torchrl.seeding import get_rng_state, seed_everything
+
+    cfg = _cfg("safety=soft", cache=tmp_path / "cache")
+    seed_everything(5)
+    before = get_rng_state()
+    constraint_model(cfg)  # cold: collects D and fits
+    constraint_model(cfg)  # warm: loads (builds a model, whose init draws)
+    after = get_rng_state()
+    assert torch.equal(before["torch"], after["torch"])
+    assert torch.equal(before["vmas"][0], after["vmas"][0]) and before["vmas"][2] == after["vmas"][2]
+    assert before["random"] == after["random"]
+    assert all(np.array_equal(a, b) for a, b in zip(before["numpy"][1:2], after["numpy"][1:2]))

@@ -11,10 +11,17 @@ disturbance added to the executed action.
 
 Every step the scenario reports the action it applied (after the disturbance,
 in action units) as the info entry ``executed_action``.
+
+Done flags follow TorchRL's convention ``done = terminated | truncated``:
+``terminated`` only when every agent is within ``goal_tolerance`` of its goal
+(the scenario's ``done``), ``truncated`` only at the ``max_steps`` horizon
+(TorchRL's ``StepCounter``). VMAS's own ``max_steps`` would report the horizon
+as a termination, so the TD target would stop bootstrapping at every time-out.
 """
 from __future__ import annotations
 
 import torch
+from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.libs.vmas import VmasEnv
 from vmas.scenarios import navigation
 from vmas.simulator.core import Agent, Landmark, Sphere, World
@@ -131,23 +138,26 @@ def make_env(
     collision_penalty: float = 0.2,
     goal_tolerance: float = 0.02,
     safe_separation: float = 0.51,
-) -> VmasEnv:
-    """TorchRL ``VmasEnv`` on :class:`SafeNavigation`, ``num_envs`` vectorized.
+) -> TransformedEnv:
+    """TorchRL ``VmasEnv`` on :class:`SafeNavigation`, ``num_envs`` vectorized, with a
+    ``StepCounter`` that truncates episodes at ``max_steps``.
 
     ``init`` is ``"safe"`` or ``"unsafe"`` (the UI case study); ``disturbance=d``
     adds i.i.d. uniform noise in [-d, d] to every executed action dimension every
     step, after the safety layer and past the action bounds (the ED case study).
     All agents form the group ``"agents"``; actions are bounded to [-1, 1].
+    ``("next", "terminated")`` means every agent reached its goal;
+    ``("next", "truncated")`` means the horizon; ``("next", "done")`` is either.
     """
     if num_envs < 1:
         raise ValueError(f"make_env: num_envs={num_envs}; it must be >= 1.")
     if max_steps < 1:
         raise ValueError(f"make_env: max_steps={max_steps}; it must be >= 1.")
-    return VmasEnv(
+    env = VmasEnv(
         scenario=SafeNavigation(),
         num_envs=num_envs,
         continuous_actions=True,
-        max_steps=max_steps,
+        max_steps=None,  # the horizon is StepCounter's truncation, not a VMAS termination
         device=device,
         seed=seed,
         n_agents=n_agents,
@@ -160,3 +170,4 @@ def make_env(
         goal_tolerance=goal_tolerance,
         safe_separation=safe_separation,
     )
+    return TransformedEnv(env, StepCounter(max_steps))

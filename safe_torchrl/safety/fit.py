@@ -10,6 +10,7 @@ from torch import Tensor
 from safe_torchrl.constraints import CollisionAvoidance
 from safe_torchrl.safety.data import Transitions
 from safe_torchrl.safety.model import ConstraintModel, constraint_loss
+from safe_torchrl.seeding import rng_preserved
 
 log = logging.getLogger(__name__)
 
@@ -72,13 +73,21 @@ def fit_constraint_model(
     seed: int = 0,
 ) -> tuple[ConstraintModel, FitReport]:
     """Fit one sensitivity network per constraint with Adam on Eq. (2) (paper values
-    as defaults) and report the validation error."""
+    as defaults) and report the validation error.
+
+    The fit draws only from its own streams (``seed``) and leaves every global
+    random stream as it found it (:func:`safe_torchrl.seeding.rng_preserved`)."""
     if not 0 <= val_fraction < 1:
         raise ValueError(f"fit_constraint_model: val_fraction={val_fraction}; it must be in [0, 1).")
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"fit_constraint_model: epochs={epochs} and batch_size={batch_size} must be >= 1.")
-    generator = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
+    with rng_preserved():
+        torch.manual_seed(seed)
+        return _fit(data, constraint, hidden=hidden, drift=drift, lr=lr, batch_size=batch_size, epochs=epochs,
+                    val_fraction=val_fraction, tol=tol, generator=torch.Generator().manual_seed(seed))
+
+
+def _fit(data, constraint, *, hidden, drift, lr, batch_size, epochs, val_fraction, tol, generator):
     train, val = data.split(val_fraction, generator)
     model = ConstraintModel(data.state.shape[1], data.action.shape[1], constraint.num_constraints,
                             hidden=hidden, drift=drift)

@@ -1,18 +1,27 @@
 """Saving, loading and caching fitted constraint models with the config they were fitted for.
 
 A model file holds the weights, the model's shape, the full fit config and the
-fit report. ``cached_constraint_model`` keys the cache on a hash of that config,
-so a run with the same env and model config reuses the file and a changed
-config can never pick up a stale one; the stored config is compared again on
-load. A file lock lets the parallel jobs of a sweep share one fit.
+fit report. ``cached_constraint_model`` keys the cache on a hash of that config
+plus a file-format version and the versions of the code the fit depends on
+(safe_torchrl, torch, torchrl, tensordict, vmas, and a hash of the fit's own
+source), so a run with the same env and
+model config on the same code reuses the file and anything else refits; the
+stored key is compared again on load. A file lock lets the parallel jobs of a
+sweep share one fit. A cached file that cannot be read (truncated, garbage,
+empty) or holds non-finite numbers is logged with its path, moved aside and
+refitted under the lock; a fit that gives non-finite numbers is refused.
 """
 from __future__ import annotations
 
 import fcntl
 import hashlib
+import importlib.util
 import json
 import logging
+import math
 import os
+import time
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Callable
 
@@ -20,8 +29,59 @@ import torch
 
 from safe_torchrl.safety.fit import FitReport
 from safe_torchrl.safety.model import ConstraintModel
+from safe_torchrl.seeding import rng_preserved
 
 log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 2  # bump when the file layout or the fit's meaning changes
+FIT_DEPENDENCIES = ("safe_torchrl", "torch", "torchrl", "tensordict", "vmas")
+
+
+class DamagedModelFile(ValueError):
+    """A saved constraint model that cannot be used: unreadable, incomplete or non-finite."""
+
+
+def dependency_versions() -> dict[str, str]:
+    """The installed versions of the packages a fit's result depends on."""
+    versions = {}
+    for name in FIT_DEPENDENCIES:
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = "unknown"
+    return versions
+
+
+# The modules whose code decides what a fit returns (data collection, signals, model, fit).
+FIT_MODULES = ("safe_torchrl.envs.navigation", "safe_torchrl.constraints", "safe_torchrl.safety.data",
+               "safe_torchrl.safety.model", "safe_torchrl.safety.fit", "safe_torchrl.seeding", "safe_torchrl.builders")
+
+
+def code_digest() -> str:
+    """A hash of the source of ``FIT_MODULES``: an edited fit pipeline never reuses an old model."""
+    digest = hashlib.sha256()
+    for name in FIT_MODULES:
+        spec = importlib.util.find_spec(name)
+        digest.update(Path(spec.origin).read_bytes() if spec and spec.origin else name.encode())
+    return digest.hexdigest()[:16]
+
+
+def cache_entry(config: dict) -> dict:
+    """What a cached model is keyed on: the fit config, the format and the code versions."""
+    return {"format": FORMAT_VERSION, "versions": dependency_versions(), "code": code_digest(), "fit": config}
+
+
+def check_finite(model: ConstraintModel, report: FitReport | None, source: str) -> None:
+    """Refuse non-finite weights or a non-finite fit report, naming ``source``."""
+    bad = [name for name, value in model.state_dict().items() if not torch.isfinite(value).all()]
+    if report is not None:
+        bad += [f"report.{k}" for k, v in report.as_dict().items()
+                if isinstance(v, float) and not math.isfinite(v)]
+        bad += ["report.val_mse_per_constraint"] * any(not math.isfinite(v) for v in report.val_mse_per_constraint)
+    if bad:
+        raise DamagedModelFile(
+            f"constraint model from {source} has non-finite values in {bad}: the fit diverged or the file is "
+            "damaged. Lower safety.model.lr, check the env settings (e.g. env.u_multiplier), or delete the file.")
 
 
 def config_key(config: dict) -> str:
@@ -44,16 +104,27 @@ def save_constraint_model(path: str | os.PathLike, model: ConstraintModel, confi
 def load_constraint_model(path: str | os.PathLike, expected_config: dict | None = None
                           ) -> tuple[ConstraintModel, dict, FitReport | None]:
     """Load a saved model; with ``expected_config``, refuse one fitted for another config."""
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    stored = payload["config"]
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        stored, shape, state_dict, report_dict = (payload["config"], payload["model"], payload["state_dict"],
+                                                  payload["report"])
+    except Exception as error:  # noqa: BLE001 - any unreadable file is reported the same way
+        raise DamagedModelFile(f"constraint model file {path} cannot be read ({type(error).__name__}: "
+                               f"{str(error).splitlines()[0] if str(error) else 'empty'}); delete it or refit") from error
     if expected_config is not None and json.dumps(stored, sort_keys=True, default=str) != json.dumps(
             expected_config, sort_keys=True, default=str):
         raise ValueError(f"constraint model {path} was fitted for another config:\n stored  {stored}\n "
                          f"wanted  {expected_config}")
-    model = ConstraintModel(**payload["model"])
-    model.load_state_dict(payload["state_dict"])
+    try:
+        with rng_preserved():  # the constructor's random init would shift the caller's torch stream
+            model = ConstraintModel(**shape)
+        model.load_state_dict(state_dict)
+        report = FitReport(**report_dict) if report_dict is not None else None
+    except Exception as error:  # noqa: BLE001
+        raise DamagedModelFile(f"constraint model file {path} is incomplete ({type(error).__name__}: {error})"
+                               ) from error
     model.requires_grad_(False)
-    report = FitReport(**payload["report"]) if payload["report"] is not None else None
+    check_finite(model, report, str(path))
     return model, stored, report
 
 
@@ -62,18 +133,26 @@ def cached_constraint_model(config: dict, cache_dir: str | os.PathLike,
                             ) -> tuple[ConstraintModel, FitReport | None, Path, bool]:
     """The model for ``config`` from ``cache_dir``, fitting (and storing) it first if absent.
 
-    Returns (model, report, path, reused).
+    Returns (model, report, path, reused). A damaged cached file is moved aside
+    (``<name>.damaged-<time>``) and refitted; a non-finite fit raises.
     """
     cache_dir = Path(cache_dir).expanduser()
     cache_dir.mkdir(parents=True, exist_ok=True)
-    path = cache_dir / f"constraint_model-{config_key(config)}.pt"
+    entry = cache_entry(config)
+    path = cache_dir / f"constraint_model-{config_key(entry)}.pt"
     with open(path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # a second job of a sweep waits here, then reuses
         if path.exists():
-            model, _, report = load_constraint_model(path, expected_config=config)
-            log.info("constraint model reused from %s", path)
-            return model, report, path, True
+            try:
+                model, _, report = load_constraint_model(path, expected_config=entry)
+                log.info("constraint model reused from %s", path)
+                return model, report, path, True
+            except DamagedModelFile as error:
+                aside = path.with_name(f"{path.name}.damaged-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
+                os.replace(path, aside)
+                log.warning("%s; moved it to %s and refitting", error, aside)
         model, report = fit()
-        save_constraint_model(path, model, config, report)
+        check_finite(model, report, "the fit")
+        save_constraint_model(path, model, entry, report)
         log.info("constraint model fitted and stored in %s", path)
         return model, report, path, False
