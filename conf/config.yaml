@@ -8,6 +8,9 @@ defaults:
   - _self_
 
 hydra:
+  callbacks:
+    validate:  # every run and every sweep point is validated before anything runs
+      _target_: safe_torchrl.config.ValidateOnStart
   job:
     chdir: false
   run:

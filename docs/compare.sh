@@ -1,9 +1,20 @@
 #!/bin/bash
-# The strategy comparison of docs/RESULTS.md: one seed, 2000 episodes (experiment=default),
-# unsafe initialization (UI, margin 0.35 as in the paper's UI runs) and exogenous disturbance (ED).
+# The comparison of docs/RESULTS.md: none / hard / soft MADDPG, 5 seeds each, at
+# experiment=default (2000 episodes) in three cases: nominal (safe init, no
+# disturbance), UI (unsafe init, margin 0.35 as in the paper's UI runs) and ED
+# (disturbance 1.0); then one seed of each strategy at paper scale (8000 episodes,
+# the paper's 5000-episode constraint-model fit). Two joblib jobs, one torch thread
+# each. Then the report over every run directory.
 set -e
 cd "$(dirname "$0")/.."
 export SAFE_TORCHRL_CACHE=${SAFE_TORCHRL_CACHE:-$PWD/.cache/models}
-.venv/bin/python train.py -m env.init=unsafe safety.margin=0.35 safety=none,hard,soft seed=0 progress=false hydra.sweep.dir=multirun/ui
-.venv/bin/python train.py -m env.disturbance=1.0 safety=none,hard,soft seed=0 progress=false hydra.sweep.dir=multirun/ed
-.venv/bin/python -m safe_torchrl.report multirun/ui multirun/ed --out docs/results_table.md --plots docs/figures
+PY=${PY:-.venv/bin/python}
+OUT=${OUT:-multirun/results}
+SWEEP="-m hydra/launcher=joblib hydra.launcher.n_jobs=2 progress=false threads=1"
+SEEDS=0,1,2,3,4
+$PY train.py $SWEEP safety=none,hard,soft seed=$SEEDS hydra.sweep.dir=$OUT/nominal
+$PY train.py $SWEEP env.init=unsafe safety.margin=0.35 safety=none,hard,soft seed=$SEEDS hydra.sweep.dir=$OUT/ui
+$PY train.py $SWEEP env.disturbance=1.0 safety=none,hard,soft seed=$SEEDS hydra.sweep.dir=$OUT/ed
+$PY train.py $SWEEP experiment=paper_ui safety=none,hard,soft seed=0 hydra.sweep.dir=$OUT/paper_ui
+$PY train.py $SWEEP experiment=paper_ed safety=none,hard,soft seed=0 hydra.sweep.dir=$OUT/paper_ed
+$PY -m safe_torchrl.report $OUT --out docs/results_table.md --plots docs/figures

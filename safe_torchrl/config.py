@@ -7,11 +7,15 @@ and how to fix it.
 """
 from __future__ import annotations
 
+import importlib.util
+import math
+import sys
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 
@@ -29,6 +33,10 @@ class Strategy(str, Enum):
 class Solver(str, Enum):
     batched = "batched"
     cvxpylayers = "cvxpylayers"
+
+
+class AlgoName(str, Enum):
+    maddpg = "maddpg"
 
 
 class LoggerName(str, Enum):
@@ -87,7 +95,7 @@ class SafetyConfig:
 class AlgoConfig:
     """MADDPG with the values of the authors' code (REFERENCE.md)."""
 
-    name: str = "maddpg"
+    name: AlgoName = AlgoName.maddpg
     actor_hidden: list[int] = field(default_factory=lambda: [100, 100])
     critic_hidden: list[int] = field(default_factory=lambda: [500, 500])
     actor_lr: float = 1e-4
@@ -131,17 +139,80 @@ def _check(ok: bool, key: str, value: Any, rule: str) -> None:
         raise ValueError(f"config: {key}={value!r} is invalid: {rule}")
 
 
+# Python packages the optional loggers need.
+LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb"}
+
+
+def _leaves(node: Any, prefix: str = ""):
+    """(dotted key, value) of every leaf of a plain container."""
+    if isinstance(node, dict):
+        for key, value in node.items():
+            yield from _leaves(value, f"{prefix}{key}.")
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            yield from _leaves(value, f"{prefix}{i}.")
+    else:
+        yield prefix.rstrip("."), node
+
+
+def unknown_keys(cfg: DictConfig) -> list[str]:
+    """Keys of ``cfg`` (outside ``hydra``) that the schema does not define, e.g. added with ``+``."""
+    schema = OmegaConf.structured(ConfigSchema)
+
+    def walk(node, reference, prefix):
+        for key in node:
+            if prefix == "" and key == "hydra":
+                continue
+            if key not in reference:
+                yield f"{prefix}{key}"
+            elif OmegaConf.is_dict(node[key]) and OmegaConf.is_dict(reference[key]):
+                yield from walk(node[key], reference[key], f"{prefix}{key}.")
+
+    return list(walk(cfg, schema, ""))
+
+
+def _check_device(device: str) -> None:
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"config: device={device!r} is invalid: it is not a torch device; use 'cpu' or "
+                         "'cuda[:i]'") from None
+    _check(parsed.type in ("cpu", "cuda"), "device", device, "use 'cpu' or 'cuda[:i]'")
+    if parsed.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        _check(count > 0, "device", device, "torch sees no CUDA device here; use device=cpu")
+        _check(parsed.index is None or parsed.index < count, "device", device,
+               f"torch sees {count} CUDA device(s); use an index below {count}")
+
+
 def validate(cfg: DictConfig | ConfigSchema) -> None:
     """Range and cross-field checks; raises ValueError naming the key, the value and the fix."""
     if not isinstance(cfg, DictConfig):
         cfg = OmegaConf.structured(cfg)
+    extra = unknown_keys(cfg)
+    if extra:
+        raise ValueError(f"config: {', '.join(extra)} is not a key of the schema (added with '+'?): check the "
+                         "spelling against `python train.py --cfg job`, or drop it")
+    plain = {key: OmegaConf.to_container(cfg[key], resolve=True, enum_to_str=True) if OmegaConf.is_config(cfg[key])
+             else cfg[key] for key in cfg if key != "hydra"}
+    for key, value in _leaves(plain):
+        _check(not (isinstance(value, float) and not math.isfinite(value)), key, value,
+               "every number must be finite")
     env, safety, algo = cfg.env, cfg.safety, cfg.algo
+    _check(cfg.seed >= 0, "seed", cfg.seed, "use a seed >= 0")
     _check(env.n_agents >= 2, "env.n_agents", env.n_agents, "at least 2 agents are needed")
     _check(env.disturbance >= 0, "env.disturbance", env.disturbance, "use a disturbance bound >= 0")
     _check(env.max_steps >= 1, "env.max_steps", env.max_steps, "episodes need at least 1 step")
     _check(env.num_envs >= 1, "env.num_envs", env.num_envs, "use at least 1 parallel env")
     _check(env.agent_radius > 0, "env.agent_radius", env.agent_radius, "the radius must be > 0")
     _check(env.max_speed > 0, "env.max_speed", env.max_speed, "the speed cap must be > 0")
+    _check(env.u_multiplier > 0, "env.u_multiplier", env.u_multiplier,
+           "the control authority must be > 0 (the paper uses 5)")
+    _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
+    _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
+    _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
     _check(safety.rho > 0, "safety.rho", safety.rho, "the soft penalty weight must be > 0 (the paper uses 1000)")
     _check(safety.margin >= 2 * env.agent_radius, "safety.margin", safety.margin,
            f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
@@ -149,6 +220,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     model = safety.model
     for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "batch_size", "epochs"):
         _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
+    _check(model.lr > 0, "safety.model.lr", model.lr, "a learning rate must be > 0 (the paper uses 5e-4)")
+    _check(model.seed >= 0, "safety.model.seed", model.seed, "use a seed >= 0")
     _check(0 <= model.val_fraction < 1, "safety.model.val_fraction", model.val_fraction, "it must be in [0, 1)")
     _check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
     _check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
@@ -161,12 +234,60 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     for key in ("actor_hidden", "critic_hidden"):
         _check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
                "give at least one hidden layer width, each >= 1")
+    _check(algo.max_grad_norm is None or algo.max_grad_norm > 0, "algo.max_grad_norm", algo.max_grad_norm,
+           "use a norm > 0, or null for no clipping")
+    _check(0 < algo.ou_theta <= 1, "algo.ou_theta", algo.ou_theta, "the OU mean reversion must be in (0, 1]")
+    _check(algo.ou_sigma_init >= 0, "algo.ou_sigma_init", algo.ou_sigma_init, "it must be >= 0")
     _check(0 <= algo.ou_sigma_end <= algo.ou_sigma_init, "algo.ou_sigma_end", algo.ou_sigma_end,
            f"it must be in [0, algo.ou_sigma_init={algo.ou_sigma_init}]")
     _check(cfg.episodes >= 1, "episodes", cfg.episodes, "train for at least 1 episode")
     _check(cfg.test_episodes >= 0, "test_episodes", cfg.test_episodes, "it must be >= 0")
     _check(cfg.threads >= 0, "threads", cfg.threads, "use 0 (torch default) or a positive thread count")
-    _check(str(cfg.device).split(":")[0] in ("cpu", "cuda"), "device", cfg.device, "use 'cpu' or 'cuda[:i]'")
+    logger = as_str(cfg.logger)
+    package = LOGGER_PACKAGES.get(logger)
+    _check(package is None or importlib.util.find_spec(package) is not None, "logger", logger,
+           f"the package {package!r} is not installed; pip install {package}, or use logger=csv")
+    _check_device(str(cfg.device))
+
+
+class ValidateOnStart(Callback):
+    """Hydra callback (``hydra.callbacks`` in conf/config.yaml): validate before anything runs.
+
+    A single run is checked before Hydra creates its run directory, so a refused
+    run leaves none. A sweep composes and checks *every* point before the first
+    job is launched (locally or on a cluster launcher), and names each bad point.
+    """
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        try:
+            validate(config)
+        except ValueError as error:
+            _refuse(str(error))
+
+    def on_multirun_start(self, config: DictConfig, config_name: str | None = None, **kwargs: Any) -> None:
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+        from hydra.core.global_hydra import GlobalHydra
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+        from hydra.types import RunMode
+
+        hydra = GlobalHydra.instance().hydra
+        arguments = [f"{k}={v}" for k, v in (OmegaConf.select(config, "hydra.sweeper.params") or {}).items()]
+        arguments += list(config.hydra.overrides.task)
+        overrides = OverridesParser.create(config_loader=hydra.config_loader).parse_overrides(arguments)
+        errors = []
+        for batch in BasicSweeper.split_arguments(overrides, None):
+            for point in batch:
+                try:
+                    validate(hydra.compose_config(config_name, point, run_mode=RunMode.RUN))
+                except ValueError as error:
+                    errors.append(f"  point {' '.join(point)}: {error}")
+        if errors:
+            _refuse(f"{len(errors)} sweep point(s) refused, no job started:\n" + "\n".join(errors))
+
+
+def _refuse(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 def as_str(value) -> str:

@@ -1,9 +1,14 @@
 """Collect the metrics.json files of finished runs into the paper's Table 1 shape.
 
-    python -m safe_torchrl.report multirun/2026-12-13 [--out docs/RESULTS.md]
+    python -m safe_torchrl.report multirun/results [more dirs or run dirs] [--out table.md] [--plots figures/]
 
-Rows are (case study, strategy); each cell is the mean over seeds with a 95%
-confidence interval mean +- sem * t(0.975, n-1), as in the paper.
+Runs are pooled only when they differ in nothing but the seed: every config
+setting (except the purely operational ``progress``, ``logger``, ``threads`` and
+the cache location) and the code commit must match, otherwise they form separate
+groups. The report lists the groups it made (with the settings that tell them
+apart), counts distinct seeds, and names every failed run it skipped and every
+path that held no run. Each cell is the mean over seeds with a 95% confidence
+interval mean +- sem * t(0.975, n-1), as in the paper.
 """
 from __future__ import annotations
 
@@ -11,7 +16,8 @@ import argparse
 import json
 import math
 import statistics
-from collections import defaultdict
+import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 # t(0.975, dof) for dof 1..30; beyond that the normal quantile.
@@ -21,8 +27,12 @@ _T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 
 COLUMNS = [("train/reward_mean", "reward (training)"), ("train/collisions_total", "collisions, training"),
            ("test/collisions_total", "collisions, test"),
            ("train/infeasible_episode_fraction", "infeasible episodes, training"),
-           ("test/reward_mean", "reward (test)")]
+           ("train/intervention_rate", "intervention rate, training"),
+           ("test/reward_mean", "reward (test)"), ("wall_time_s", "wall time (s)")]
 STRATEGY_ORDER = {"none": 0, "hard": 1, "soft": 2}
+METHOD = {"none": "MADDPG", "hard": "hard MADDPG", "soft": "soft MADDPG"}
+# Settings that do not change what a run computes; every other one separates groups.
+OPERATIONAL = {"seed", "progress", "logger", "threads", "safety.model.cache_dir"}
 
 
 def case_study(config: dict) -> str:
@@ -32,7 +42,7 @@ def case_study(config: dict) -> str:
         parts.append("UI")
     if env["disturbance"] > 0:
         parts.append(f"ED(d={env['disturbance']:g})")
-    return "+".join(parts) or "safe init"
+    return "+".join(parts) or "nominal"
 
 
 def mean_ci(values: list[float]) -> str:
@@ -45,32 +55,129 @@ def mean_ci(values: list[float]) -> str:
     return f"{m:.4g} ({m - half:.4g}, {m + half:.4g})"
 
 
-def collect(root: Path) -> dict[tuple[str, str], list[dict]]:
-    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
-    for path in sorted(root.rglob("metrics.json")):
-        metrics = json.loads(path.read_text())
-        if metrics.get("status") != "completed":
-            continue
-        config = metrics["config"]
-        groups[(case_study(config), config["safety"]["strategy"])].append(metrics)
-    return groups
+def _flatten(node, prefix: str = "") -> dict[str, str]:
+    if isinstance(node, dict):
+        out = {}
+        for key, value in node.items():
+            out.update(_flatten(value, f"{prefix}{key}."))
+        return out
+    return {prefix.rstrip("."): json.dumps(node)}
 
 
-def table(groups: dict[tuple[str, str], list[dict]]) -> str:
-    header = "| case | method | seeds | episodes | " + " | ".join(name for _, name in COLUMNS) + " |"
-    lines = [header, "|" + "---|" * (4 + len(COLUMNS))]
-    for (case, strategy) in sorted(groups, key=lambda k: (k[0], STRATEGY_ORDER.get(k[1], 9))):
-        runs = groups[(case, strategy)]
-        cells = [mean_ci([r[key] for r in runs if key in r]) if any(key in r for r in runs) else "-"
+def settings(metrics: dict) -> dict[str, str]:
+    """What identifies a run's meaning: its config without the seed and operational keys, and its commit."""
+    flat = {k: v for k, v in _flatten(metrics["config"]).items() if k not in OPERATIONAL}
+    flat["code.commit"] = json.dumps((metrics.get("code") or {}).get("commit"))
+    return flat
+
+
+@dataclass
+class Group:
+    """Runs that differ only in the seed."""
+
+    settings: dict[str, str]
+    runs: list[dict] = field(default_factory=list)
+    paths: list[Path] = field(default_factory=list)
+    label: str = ""  # the settings that tell this group apart from the others, filled by collect()
+
+    @property
+    def config(self) -> dict:
+        return self.runs[0]["config"]
+
+    @property
+    def case(self) -> str:
+        return case_study(self.config)
+
+    @property
+    def strategy(self) -> str:
+        return self.config["safety"]["strategy"]
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted({r["config"]["seed"] for r in self.runs})
+
+
+@dataclass
+class Collection:
+    groups: list[Group]
+    skipped: list[str]  # failed or unreadable runs, and paths without any run, with the reason
+
+
+def _metrics_files(root: Path) -> list[Path]:
+    if root.is_file() and root.name == "metrics.json":
+        return [root]
+    return sorted(root.rglob("metrics.json")) if root.is_dir() else []
+
+
+def collect(roots: list[Path] | Path) -> Collection:
+    """Every run under ``roots``, grouped by all settings but the seed."""
+    roots = [roots] if isinstance(roots, Path) else list(roots)
+    by_key: dict[tuple, Group] = {}
+    skipped: list[str] = []
+    for root in roots:
+        files = _metrics_files(Path(root))
+        if not files:
+            skipped.append(f"{root}: no metrics.json found")
+        for path in files:
+            try:
+                metrics = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError) as error:
+                skipped.append(f"{path}: unreadable ({error})")
+                continue
+            if metrics.get("status") != "completed":
+                skipped.append(f"{path}: status {metrics.get('status')!r} ({metrics.get('error', 'no error recorded')})")
+                continue
+            s = settings(metrics)
+            group = by_key.setdefault(tuple(sorted(s.items())), Group(s))
+            group.runs.append(metrics)
+            group.paths.append(path.parent)
+    groups = sorted(by_key.values(), key=lambda g: (g.case, STRATEGY_ORDER.get(g.strategy, 9)))
+    _label(groups)
+    return Collection(groups, skipped)
+
+
+def _label(groups: list[Group]) -> None:
+    """Label each group by the settings that differ between groups of the same case and strategy."""
+    for group in groups:
+        peers = [g for g in groups if (g.case, g.strategy) == (group.case, group.strategy)]
+        keys = sorted({k for g in peers for k in set(g.settings) | set(group.settings)
+                       if g.settings.get(k) != group.settings.get(k)})
+        group.label = ", ".join(f"{k}={json.loads(group.settings[k]) if k in group.settings else '-'}"
+                                for k in keys)
+
+
+def table(collection: Collection) -> str:
+    header = "| case | method | settings | seeds | episodes | " + " | ".join(name for _, name in COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (5 + len(COLUMNS))]
+    for group in collection.groups:
+        cells = [mean_ci([r[key] for r in group.runs if key in r]) if any(key in r for r in group.runs) else "-"
                  for key, _ in COLUMNS]
-        method = {"none": "MADDPG", "hard": "hard MADDPG", "soft": "soft MADDPG"}.get(strategy, strategy)
-        lines.append(f"| {case} | {method} | {len(runs)} | {runs[0]['train/episodes']} | " + " | ".join(cells) + " |")
+        method = METHOD.get(group.strategy, group.strategy)
+        lines.append(f"| {group.case} | {method} | {group.label or '-'} | {len(group.seeds)} | "
+                     f"{group.runs[0]['train/episodes']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def plot_cases(groups: dict[tuple[str, str], list[dict]], out_dir: Path) -> list[Path]:
-    """Per case study: mean episode reward and cumulative collisions over training, one line per
-    strategy (first seed's run; the mean over seeds when the schedules match)."""
+def describe(collection: Collection) -> str:
+    """Which groups were made (runs, distinct seeds, directories), and what was skipped."""
+    lines = [f"{len(collection.groups)} group(s):"]
+    for group in collection.groups:
+        seeds = group.seeds
+        dup = f", {len(group.runs) - len(seeds)} duplicate seed run(s)" if len(group.runs) > len(seeds) else ""
+        lines.append(f"- {group.case} / {METHOD.get(group.strategy, group.strategy)}"
+                     f"{' [' + group.label + ']' if group.label else ''}: {len(group.runs)} run(s), "
+                     f"{len(seeds)} distinct seed(s) {seeds}{dup}; "
+                     f"commit {json.loads(group.settings['code.commit'])}")
+    if collection.skipped:
+        lines.append(f"skipped {len(collection.skipped)}:")
+        lines.extend(f"- {reason}" for reason in collection.skipped)
+    return "\n".join(lines)
+
+
+def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[Path]:
+    """Per case study: mean episode reward (moving average over ``window`` iterations) and
+    cumulative collisions over training, one line per group, mean over seeds with a band of
+    +- one standard deviation."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -78,49 +185,61 @@ def plot_cases(groups: dict[tuple[str, str], list[dict]], out_dir: Path) -> list
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for case in sorted({c for c, _ in groups}):
+    for case in sorted({g.case for g in collection.groups}):
         fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-        for strategy in sorted({s for c, s in groups if c == case}, key=lambda s: STRATEGY_ORDER.get(s, 9)):
-            runs = groups[(case, strategy)]
-            histories = [r["iterations"] for r in runs]
+        for group in [g for g in collection.groups if g.case == case]:
+            histories = [r["iterations"] for r in group.runs]
             length = min(len(h) for h in histories)
             episodes = [row["train/episodes_cumulative"] for row in histories[0][:length]]
-            for ax, key in zip(axes, ("train/reward_mean", "train/collisions_cumulative")):
-                values = [statistics.fmean(h[i].get(key, float("nan")) for h in histories) for i in range(length)]
-                ax.plot(episodes, values, label=f"{strategy} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
-        for ax, label in zip(axes, ("mean episode reward", "cumulative collisions")):
+            name = METHOD.get(group.strategy, group.strategy) + (f" [{group.label}]" if group.label else "")
+            for ax, key, smooth in zip(axes, ("train/reward_mean", "train/collisions_cumulative"), (True, False)):
+                series = [[h[i].get(key, float("nan")) for i in range(length)] for h in histories]
+                if smooth:
+                    series = [_moving_average(s, window) for s in series]
+                mean = [statistics.fmean(col) for col in zip(*series)]
+                line, = ax.plot(episodes, mean, label=f"{name} ({len(group.seeds)} seeds)")
+                if len(series) > 1:
+                    sd = [statistics.stdev(col) for col in zip(*series)]
+                    ax.fill_between(episodes, [m - s for m, s in zip(mean, sd)], [m + s for m, s in zip(mean, sd)],
+                                    color=line.get_color(), alpha=0.2)
+        for ax, label in zip(axes, (f"mean episode reward (moving average, {window} iterations)",
+                                    "cumulative collisions")):
             ax.set_xlabel("training episodes")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
-            ax.legend()
-        fig.suptitle(case)
+            ax.legend(fontsize=8)
+        axes[1].set_yscale("symlog", linthresh=100)
+        fig.suptitle(f"{case}: mean over seeds, band = +-1 std")
         fig.tight_layout()
-        path = out_dir / f"training_{case.replace('(', '_').replace(')', '').replace('=', '').replace('+', '_').replace(' ', '_')}.png"
+        slug = case.replace("(", "_").replace(")", "").replace("=", "").replace("+", "_").replace(" ", "_")
+        path = out_dir / f"training_{slug}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
         written.append(path)
     return written
 
 
-def main() -> None:
+def _moving_average(values: list[float], window: int) -> list[float]:
+    return [statistics.fmean(values[max(0, i - window + 1): i + 1]) for i in range(len(values))]
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("roots", nargs="+", type=Path, help="directories holding run directories")
+    parser.add_argument("roots", nargs="+", type=Path, help="run directories, or directories holding them")
     parser.add_argument("--out", type=Path, help="also write the table to this markdown file")
     parser.add_argument("--plots", type=Path, help="also write per-case training plots into this folder")
-    args = parser.parse_args()
-    groups: dict = defaultdict(list)
-    for root in args.roots:
-        for key, runs in collect(root).items():
-            groups[key].extend(runs)
-    if not groups:
+    args = parser.parse_args(argv)
+    collection = collect(args.roots)
+    print(describe(collection), file=sys.stderr)
+    if not collection.groups:
         raise SystemExit(f"no completed runs (metrics.json with status 'completed') under {args.roots}")
-    text = table(groups)
+    text = table(collection)
     print(text)
     if args.out:
         args.out.write_text(text + "\n")
     if args.plots:
-        for path in plot_cases(groups, args.plots):
-            print(f"wrote {path}")
+        for path in plot_cases(collection, args.plots):
+            print(f"wrote {path}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -160,3 +160,71 @@ def test_cache_reuses_and_refits_on_a_changed_config(tmp_path, random_transition
     # and the original one is still there, untouched
     assert cached_constraint_model(config, tmp_path, fit(3))[3] is True
     assert calls == [1, 2]
+
+
+def _cache_file(tmp_path):
+    return next(p for p in tmp_path.glob("constraint_model-*.pt"))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty", "nan_weights"])
+def test_a_damaged_cache_file_is_moved_aside_and_refitted(tmp_path, random_transitions, constraint, damage,
+                                                         caplog):
+    calls = []
+
+    def fit():
+        calls.append(1)
+        return fit_constraint_model(random_transitions, constraint, epochs=1, lr=3e-3, seed=0)
+
+    config = {"epochs": 1}
+    model, _, path, _ = cached_constraint_model(config, tmp_path, fit)
+    blob = path.read_bytes()
+    if damage == "truncated":
+        path.write_bytes(blob[: len(blob) // 2])
+    elif damage == "garbage":
+        path.write_bytes(b"not a torch file" * 10)
+    elif damage == "empty":
+        path.write_bytes(b"")
+    else:
+        bad = ConstraintModel(**model.config())
+        with torch.no_grad():
+            bad.w1.fill_(float("nan"))
+        payload = torch.load(path, weights_only=True)
+        save_constraint_model(path, bad, payload["config"], None)
+    with caplog.at_level("WARNING"):
+        again, _, path2, reused = cached_constraint_model(config, tmp_path, fit)
+    assert (reused, len(calls)) == (False, 2)  # refitted under the lock
+    assert path2 == path and str(path) in caplog.text
+    assert "weights_only" not in caplog.text
+    assert len(list(tmp_path.glob("*.damaged-*"))) == 1  # kept aside for inspection
+    assert all(torch.isfinite(p).all() for p in again.parameters())
+    assert cached_constraint_model(config, tmp_path, fit)[3] is True  # the refit is reused
+
+
+def test_a_non_finite_fit_is_refused(tmp_path, random_transitions, constraint):
+    def fit():
+        model, report = fit_constraint_model(random_transitions, constraint, epochs=1, lr=3e-3, seed=0)
+        with torch.no_grad():
+            model.b2.fill_(float("inf"))
+        return model, report
+
+    with pytest.raises(ValueError, match="non-finite"):
+        cached_constraint_model({"epochs": 1}, tmp_path, fit)
+    assert not list(tmp_path.glob("constraint_model-*.pt"))  # nothing cached
+
+
+def test_the_cache_key_holds_the_format_and_library_versions(tmp_path, random_transitions, constraint,
+                                                             monkeypatch):
+    from safe_torchrl.safety import store
+
+    def fit():
+        return fit_constraint_model(random_transitions, constraint, epochs=1, lr=3e-3, seed=0)
+
+    _, _, path, _ = cached_constraint_model({"epochs": 1}, tmp_path, fit)
+    entry = torch.load(path, weights_only=True)["config"]
+    assert entry["format"] == store.FORMAT_VERSION and entry["versions"]["torch"] == torch.__version__
+    assert set(entry["versions"]) == set(store.FIT_DEPENDENCIES) and entry["code"] == store.code_digest()
+    monkeypatch.setattr(store, "dependency_versions", lambda: {**entry["versions"], "vmas": "0.0.1"})
+    _, _, other, reused = cached_constraint_model({"epochs": 1}, tmp_path, fit)
+    assert other != path and not reused  # another library version never reuses the model
+    monkeypatch.setattr(store, "FORMAT_VERSION", store.FORMAT_VERSION + 1)
+    assert cached_constraint_model({"epochs": 1}, tmp_path, fit)[2] not in (path, other)

@@ -322,3 +322,4 @@ def test_already_safe_actions_pass_through_with_the_clip_gradient(solver):
         assert torch.equal(g.grad, torch.zeros_like(g.grad))
         alone = project(action[unsafe], G[unsafe], h[unsafe], soft=soft, low=-1.0, high=1.0, solver=solver)
         torch.testing.assert_close(result.action[unsafe].detach(), alone.action, rtol=0, atol=1e-12)
+

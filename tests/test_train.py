@@ -2,6 +2,7 @@
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +44,24 @@ def test_smoke_run_writes_every_output(strategy, tmp_path):
         assert math.isfinite(stored[key]), key
     assert stored["train/episodes"] == 8 and stored["test/episodes"] == 4
     assert metrics["train/collisions_total"] == stored["train/collisions_total"]
+    for phase in ("train", "test"):  # the README's step-rate metrics are top-level keys
+        for name in ("intervention_rate", "slack_mean", "infeasible_step_rate"):
+            assert 0 <= stored[f"{phase}/{name}"] < math.inf, (phase, name)
+    assert stored["code"]["commit"] is None or len(stored["code"]["commit"]) == 40
+
+
+def test_a_failing_weight_save_keeps_metrics_and_plots(tmp_path, monkeypatch):
+    from safe_torchrl import trainer as trainer_module
+
+    def broken_save(obj, path, *args, **kwargs):
+        raise OSError(f"disk full while writing {path}")
+
+    monkeypatch.setattr(trainer_module.torch, "save", broken_save)
+    metrics = train(_cfg("safety=none", cache=tmp_path / "cache"), tmp_path / "run")
+    stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert stored["status"] == "completed" and "train/reward_mean" in stored
+    assert "disk full" in stored["save_errors"]["weights"] and metrics["save_errors"] == stored["save_errors"]
+    assert (tmp_path / "run" / "reward.png").exists()  # the plots were still written
 
 
 def test_differentiable_safety_trains_end_to_end(tmp_path):
@@ -89,15 +108,57 @@ def _cli(*args, cache, cwd=ROOT, timeout=240):
     ("safety=medium", "medium"),
     ("env.init=sideways", "sideways"),
     ("safety.rho=-1", "safety.rho=-1"),
+    ("safety.rho=inf", "safety.rho=inf"),
     ("safety.margin=0.1", "safety.margin=0.1"),
     ("env.n_agents=1", "env.n_agents=1"),
     ("safety.solver=qp", "qp"),
+    ("algo.name=ippo", "ippo"),
+    ("+safety.foo=1", "safety.foo"),
 ])
 def test_wrong_override_fails_at_start_up_with_a_clear_message(override, message, tmp_path):
     out = _cli("experiment=smoke", override, f"hydra.run.dir={tmp_path}/run", cache=tmp_path / "cache")
     assert out.returncode != 0
     assert message in out.stderr + out.stdout
-    assert not (tmp_path / "run" / "actor.pt").exists()  # failed before any compute
+    assert not (tmp_path / "run").exists()  # refused before Hydra made the run directory
+    assert not (tmp_path / "cache").exists()  # and before any compute
+
+
+@pytest.mark.parametrize("override, key", [
+    ("safety.rho=inf", "safety.rho=inf"),
+    ("env.disturbance=inf", "env.disturbance=inf"),
+    ("env.max_speed=nan", "env.max_speed=nan"),
+    ("algo.max_grad_norm=0", "algo.max_grad_norm=0"),
+    ("algo.max_grad_norm=-1", "algo.max_grad_norm=-1"),
+    ("safety.model.lr=0", "safety.model.lr=0"),
+    ("seed=-1", "seed=-1"),
+    ("env.u_multiplier=0", "env.u_multiplier=0"),
+    ("env.goal_tolerance=-0.1", "env.goal_tolerance=-0.1"),
+    ("algo.ou_theta=0", "algo.ou_theta=0"),
+    ("device=cuda:7", "device='cuda:7'"),
+    ("device=tpu", "device='tpu'"),
+])
+def test_validate_refuses_bad_values_by_name(override, key):
+    with pytest.raises(ValueError, match=re.escape(key)):
+        validate(_cfg(override))
+
+
+def test_validate_refuses_a_logger_whose_package_is_missing(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(ValueError, match="logger='wandb'.*pip install wandb"):
+        validate(_cfg("logger=wandb"))
+
+
+def test_a_bad_sweep_point_is_refused_before_any_job_starts(tmp_path):
+    out = _cli("-m", "experiment=smoke", "safety=none,soft", "env.disturbance=0.5,inf",
+               f"hydra.sweep.dir={tmp_path}/sweep", cache=tmp_path / "cache")
+    assert out.returncode != 0
+    text = out.stderr + out.stdout
+    assert "2 sweep point(s) refused" in text
+    assert "safety=none env.disturbance=inf" in text and "safety=soft env.disturbance=inf" in text
+    assert not (tmp_path / "sweep").exists()  # not one job ran, good ones included
 
 
 def test_joblib_sweep_runs_two_jobs(tmp_path):
@@ -122,20 +183,43 @@ def test_presets_compose_and_validate():
 
 
 def test_report_builds_the_table_and_plots_from_runs(tmp_path):
-    from safe_torchrl.report import collect, plot_cases, table
+    from safe_torchrl.report import collect, describe, plot_cases, table
 
     for strategy in ("none", "soft"):
         for seed in (0, 1):
             train(_cfg(f"safety={strategy}", "env.init=unsafe", f"seed={seed}", cache=tmp_path / "cache"),
                   tmp_path / "runs" / f"{strategy}{seed}")
-    groups = collect(tmp_path / "runs")
-    assert sorted(groups) == [("UI", "none"), ("UI", "soft")]
-    text = table(groups)
-    assert "| UI | MADDPG | 2 |" in text and "| UI | soft MADDPG | 2 |" in text
+    collection = collect(tmp_path / "runs")
+    assert [(g.case, g.strategy, g.seeds) for g in collection.groups] == [("UI", "none", [0, 1]),
+                                                                          ("UI", "soft", [0, 1])]
+    text = table(collection)
+    assert "| UI | MADDPG | - | 2 |" in text and "| UI | soft MADDPG | - | 2 |" in text
     collisions = [json.loads((tmp_path / "runs" / f"none{s}" / "metrics.json").read_text())["train/collisions_total"]
                   for s in (0, 1)]
     assert f"{sum(collisions) / 2:.4g} (" in text  # mean with a confidence interval over the two seeds
-    assert [p.name for p in plot_cases(groups, tmp_path / "figures")] == ["training_UI.png"]
+    assert [p.name for p in plot_cases(collection, tmp_path / "figures")] == ["training_UI.png"]
+    assert "2 distinct seed(s) [0, 1]" in describe(collection)
+
+
+def test_report_never_pools_runs_that_differ_and_names_what_it_skipped(tmp_path):
+    from safe_torchrl.report import collect, describe, table
+
+    runs = tmp_path / "runs"
+    train(_cfg("safety=soft", "seed=0", cache=tmp_path / "cache"), runs / "a")
+    train(_cfg("safety=soft", "seed=1", cache=tmp_path / "cache"), runs / "b")
+    train(_cfg("safety=soft", "seed=0", "safety.model.drift=true", cache=tmp_path / "cache"), runs / "c")
+    train(_cfg("safety=soft", "seed=0", "safety.margin=0.4", cache=tmp_path / "cache"), runs / "d")
+    (runs / "e").mkdir()
+    (runs / "e" / "metrics.json").write_text(json.dumps({"status": "failed", "error": "boom"}))
+    collection = collect([runs, tmp_path / "missing"])
+    sizes = sorted((len(g.runs), g.label) for g in collection.groups)
+    assert [n for n, _ in sizes] == [1, 1, 2]  # a and b pool (they differ in the seed only); c, d alone
+    labels = " ".join(label for _, label in sizes)
+    assert "safety.model.drift=True" in labels and "safety.margin=0.4" in labels
+    text, summary = table(collection), describe(collection)
+    assert "| 2 |" in text and summary.count("distinct seed") == 3
+    assert f"{runs / 'e' / 'metrics.json'}: status 'failed' (boom)" in summary
+    assert f"{tmp_path / 'missing'}: no metrics.json found" in summary
 
 
 def _run_metrics(metrics: dict) -> dict:

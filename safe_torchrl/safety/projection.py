@@ -15,11 +15,14 @@ is feasible and ``rho`` exceeds the largest Lagrange multiplier (exact penalty).
 A hard instance that is infeasible, or that the solver fails on, returns its
 unprojected action clipped to the box and is flagged in ``infeasible``; so is an
 instance with a non-finite input (NaNs read as 0). The call never raises for a
-bad instance. On the CPU an instance whose clipped action already satisfies every
-row strictly is returned as that clip, without reaching the backend.
+bad instance. Every backend checks its answer (:func:`rows_satisfied`): a result that
+violates its rows or is not finite is flagged, never returned as solved. On the CPU an
+instance whose clipped action already satisfies every row strictly is returned as that
+clip, without reaching the backend.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -30,16 +33,42 @@ from safe_torchrl.safety.solvers import SOLVER_NAMES, get_solver
 
 class Projection(NamedTuple):
     """Result of :func:`project`: the safe action [B, n], the slack [B, K] (zeros
-    for hard) and a per-instance infeasible flag [B] (always False for soft)."""
+    for hard) and a per-instance infeasible flag [B]: hard, no feasible action (or not solved);
+    soft, only where the backend could not solve the instance (its result failed the check)."""
 
     action: Tensor
     slack: Tensor
     infeasible: Tensor
 
 
+FEASIBILITY_TOL = 1e-7  # in the units of unit-norm rows, relative to 1 + |h_k| / ||G_k||
+
+
+def rows_satisfied(G: Tensor, h: Tensor, action: Tensor, slack: Tensor | None = None) -> Tensor:
+    """Per instance: ``action`` (finite) meets every row of ``G a <= h (+ slack)`` to the tolerance
+    the backends share. Scale-invariant: row k, divided by its norm, may be violated by
+    ``FEASIBILITY_TOL * (1 + |h_k| / ||G_k||)`` (a zero row by ``FEASIBILITY_TOL * (1 + |h_k|)``).
+    [B] bool."""
+    with torch.no_grad():
+        G, h, action = G.detach().double(), h.detach().double(), action.detach().double()
+        violation = torch.bmm(G, action.unsqueeze(-1)).squeeze(-1) - h
+        if slack is not None:
+            violation = violation - slack.detach().double()
+        norms = torch.linalg.vector_norm(G, dim=-1)
+        norms = torch.where(norms > 0, norms, torch.ones_like(norms))
+        ok = (violation / norms <= FEASIBILITY_TOL * (1 + h.abs() / norms)).all(-1)
+        return ok & torch.isfinite(action).all(-1)
+
+
 def _as_bound(bound, name: str, batch: int, n: int, like: Tensor) -> Tensor | None:
     if bound is None:
         return None
+    if not torch.is_tensor(bound) or bound.device.type == "cpu":  # on CUDA this check would be a sync
+        values = torch.as_tensor(bound, dtype=torch.float64)
+        bad = values.flatten()[~torch.isfinite(values.flatten())]
+        if bad.numel():
+            raise ValueError(f"project: `{name}` has a non-finite value ({bad[0].item()}); give finite bounds, "
+                             f"or {name}=None for no bound on that side.")
     bound = torch.as_tensor(bound, dtype=like.dtype, device=like.device)
     if bound.ndim == 0:
         bound = bound.expand(n)
@@ -60,18 +89,19 @@ def project(
     rho: float = 1000.0,
     low=None,
     high=None,
-    solver: str = "cvxpylayers",
+    solver: str = "batched",
 ) -> Projection:
     """Project ``action`` onto the linearized safe set ``G a <= h`` (see module doc).
 
     Args:
-        action: proposed actions [B, n].
+        action: proposed actions [B, n]. ``action``, ``G`` and ``h`` may mix float32 and
+            float64: all three are promoted to the wider dtype, which the result has.
         G: constraint rows [B, K, n].
         h: constraint bounds [B, K].
         soft: solve the slack-penalized problem instead of the hard one.
         rho: L1 penalty weight of the soft problem (> 0); ignored when hard.
-        low, high: action box, shape [n], [B, n] or scalar; None = unbounded.
-        solver: backend name, one of ``SOLVER_NAMES``.
+        low, high: action box, shape [n], [B, n] or scalar, finite; None = unbounded.
+        solver: backend name, one of ``SOLVER_NAMES`` (default ``"batched"``).
 
     Returns:
         :class:`Projection` ``(action, slack, infeasible)``, differentiable with
@@ -80,13 +110,14 @@ def project(
     Example:
         >>> a = torch.tensor([[1.0, 0.0]])
         >>> G = torch.tensor([[[1.0, 0.0]]]); h = torch.tensor([[0.5]])
-        >>> project(a, G, h, soft=False).action  # doctest: +SKIP
+        >>> project(a, G, h, soft=False).action
         tensor([[0.5000, 0.0000]])
     """
     if solver not in SOLVER_NAMES:
         raise ValueError(f"project: unknown solver {solver!r}; choose one of {sorted(SOLVER_NAMES)}.")
-    if not rho > 0:
-        raise ValueError(f"project: rho must be > 0 (the soft problem's L1 penalty weight), got {rho}.")
+    if not (rho > 0 and math.isfinite(rho)):
+        raise ValueError(f"project: rho={rho}; the soft problem's L1 penalty weight must be finite and > 0.")
+    action, G, h = _common_dtype(action, G, h)
     if action.ndim != 2:
         raise ValueError(f"project: `action` must be [B, n], got shape {tuple(action.shape)}.")
     batch, n = action.shape
@@ -120,6 +151,18 @@ def project(
         torch.where(finite[:, None], result.slack, torch.zeros_like(result.slack)),
         result.infeasible | ~finite,
     )
+
+
+def _common_dtype(action: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``action``, ``G`` and ``h`` in their promoted floating dtype (float32 with float64 -> float64)."""
+    for name, x in (("action", action), ("G", G), ("h", h)):
+        if not torch.is_tensor(x):
+            raise TypeError(f"project: `{name}` must be a torch.Tensor, got {type(x).__name__}.")
+        if not x.is_floating_point():
+            raise TypeError(f"project: `{name}` has dtype {x.dtype}; give a floating-point tensor "
+                            "(float32 or float64).")
+    dtype = torch.promote_types(torch.promote_types(action.dtype, G.dtype), h.dtype)
+    return action.to(dtype), G.to(dtype), h.to(dtype)
 
 
 def _solve_unsafe_only(solve, action, G, h, *, soft, rho, low, high) -> Projection:

@@ -109,8 +109,11 @@ def load_constraint_model(path: str | os.PathLike, expected_config: dict | None 
         stored, shape, state_dict, report_dict = (payload["config"], payload["model"], payload["state_dict"],
                                                   payload["report"])
     except Exception as error:  # noqa: BLE001 - any unreadable file is reported the same way
-        raise DamagedModelFile(f"constraint model file {path} cannot be read ({type(error).__name__}: "
-                               f"{str(error).splitlines()[0] if str(error) else 'empty'}); delete it or refit") from error
+        # torch's own message would suggest weights_only=False, which is unsafe: name the failure only.
+        size = Path(path).stat().st_size if Path(path).exists() else 0
+        raise DamagedModelFile(f"constraint model file {path} ({size} bytes) cannot be read as a saved "
+                               f"model ({type(error).__name__}): it is truncated, empty or not a model file"
+                               ) from None
     if expected_config is not None and json.dumps(stored, sort_keys=True, default=str) != json.dumps(
             expected_config, sort_keys=True, default=str):
         raise ValueError(f"constraint model {path} was fitted for another config:\n stored  {stored}\n "

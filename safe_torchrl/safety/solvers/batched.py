@@ -35,7 +35,7 @@ Where the classifications come from depends on the device:
   instance, then ``PDAS_ROUNDS`` rounds; nothing in the forward syncs.
 
 A hard instance is flagged infeasible exactly when the polished point, clipped to
-the box, still violates some row by more than ``FEASIBILITY_TOL * (1 + max|h|)``,
+the box, still violates some row by more than ``FEASIBILITY_TOL * (1 + max|h|)`` (:func:`~safe_torchrl.safety.projection.rows_satisfied`),
 the same rule as the cvxpylayers backend's phase-1 check; since a clipped point can
 do no better than the smallest achievable violation, a problem infeasible by more
 than that tolerance is always flagged. Flagged instances return their action clipped
@@ -50,7 +50,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_torchrl.safety.projection import Projection, clip_to_box
+from safe_torchrl.safety.projection import Projection, clip_to_box, rows_satisfied
 
 IPM_ITERS = 12  # hard problems (converge in ~8 from the gap-clamped start; margin for degenerate ones)
 IPM_ITERS_SOFT = 24  # soft problems: degenerate ones (near-parallel rows, caps 1e1..1e5) need ~20-22
@@ -72,7 +72,6 @@ MU_MIN = 1e-15  # an instance whose complementarity gap is below this stops movi
 REG = 1e-7  # regularization of the polish's KKT system; refinement removes its bias
 KKT_TOL = 1e-9  # tolerance of the optimality check, in the units of unit-norm rows
 TIGHT_TOL = 1e-12  # a coordinate with high - low <= this is fixed at low
-FEASIBILITY_TOL = 1e-7  # same rule as the cvxpylayers backend's phase-1 check
 STEP_TO_BOUNDARY = 0.99
 S0_MIN = 1.0  # hard start: slacks below this start here, with a primal residual
 
@@ -597,9 +596,7 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
         infeasible = torch.zeros(batch, dtype=torch.bool, device=action.device)
     else:
         slack = torch.zeros_like(h64)
-        with torch.no_grad():
-            violation = (_mv(G64.detach(), safe.detach()) - h64.detach()).amax(-1)
-            infeasible = ~(violation <= FEASIBILITY_TOL * (1 + h64.detach().abs().amax(-1)))
+        infeasible = ~rows_satisfied(G64, h64, safe)
         safe = torch.where(infeasible[:, None], clip_to_box(a0, lo, hi), safe)
     return safe, slack, infeasible
 

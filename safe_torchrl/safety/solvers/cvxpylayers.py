@@ -6,6 +6,14 @@ because a single infeasible instance makes the whole cvxpylayers batch raise;
 infeasible instances are replaced by a trivially feasible stand-in problem,
 solved with the rest, and then given their clipped unprojected action. Should the
 batch still fail, instances are solved one by one and the failures flagged.
+
+Every instance is solved in an equivalent, well-scaled form: each row of
+``G a <= h`` divided by its norm (the soft penalty reweighted per row so the
+problem is unchanged), and the objective ``||a - a0||^2`` divided by
+``s = max(1, max|a0|)``, i.e. ``||a||^2 / s - 2 (a0 / s) . a``. Without this,
+actions of 1e6-1e10 or rows scaled by 1e+-30 came back wrong from Clarabel.
+The answer is then checked (:func:`~safe_torchrl.safety.projection.rows_satisfied`)
+and an instance that fails is flagged.
 """
 from __future__ import annotations
 
@@ -17,11 +25,10 @@ import torch
 from cvxpylayers.torch import CvxpyLayer
 from torch import Tensor
 
-from safe_torchrl.safety.projection import Projection, clip_to_box
+from safe_torchrl.safety.projection import FEASIBILITY_TOL, Projection, clip_to_box, rows_satisfied
 
 SOLVER = None  # diffcp, which solves with the method in SOLVER_ARGS
 SOLVER_ARGS = {"solve_method": "Clarabel", "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8}
-FEASIBILITY_TOL = 1e-7
 
 
 def _box_params(n: int, box_low: bool, box_high: bool):
@@ -31,21 +38,23 @@ def _box_params(n: int, box_low: bool, box_high: bool):
 
 
 @functools.lru_cache(maxsize=64)
-def _projection_layer(n: int, k: int, soft: bool, box_low: bool, box_high: bool, rho: float) -> CvxpyLayer:
+def _projection_layer(n: int, k: int, soft: bool, box_low: bool, box_high: bool) -> CvxpyLayer:
+    """Parameters (a0 / s, 1 / s, G_unit, h_unit[, row penalty weights], low, high); see the module doc."""
     a = cp.Variable(n)
-    a0, G, h = cp.Parameter(n), cp.Parameter((k, n)), cp.Parameter(k)
+    a0_scaled, inv_scale = cp.Parameter(n), cp.Parameter(nonneg=True)
+    G, h = cp.Parameter((k, n)), cp.Parameter(k)
     low, high = _box_params(n, box_low, box_high)
     box = ([a >= low] if box_low else []) + ([a <= high] if box_high else [])
+    objective = inv_scale * cp.sum_squares(a) - 2 * a0_scaled @ a
     if soft:
-        eps = cp.Variable(k)
-        objective = cp.sum_squares(a - a0) + rho * cp.sum(eps)
+        eps, weights = cp.Variable(k), cp.Parameter(k, nonneg=True)
+        objective = objective + weights @ eps
         constraints = [G @ a <= h + eps, eps >= 0] + box
-        variables = [a, eps]
+        variables, params = [a, eps], [a0_scaled, inv_scale, G, h, weights]
     else:
-        objective = cp.sum_squares(a - a0)
         constraints = [G @ a <= h] + box
-        variables = [a]
-    params = [a0, G, h] + [p for p in (low, high) if p is not None]
+        variables, params = [a], [a0_scaled, inv_scale, G, h]
+    params += [p for p in (low, high) if p is not None]
     problem = cp.Problem(cp.Minimize(objective), constraints)
     return CvxpyLayer(problem, parameters=params, variables=variables, solver=SOLVER, solver_args=SOLVER_ARGS)
 
@@ -89,24 +98,41 @@ def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, 
     a0, Gd, hd = action.double(), G.double(), h.double()
     lowd = low.double() if low is not None else None
     highd = high.double() if high is not None else None
-    layer = _projection_layer(n, k, soft, low is not None, high is not None, rho if soft else 0.0)
+    # The well-scaled equivalent problem (module doc): unit rows, objective divided by s.
+    norms = torch.linalg.vector_norm(Gd.detach(), dim=-1)
+    norms = torch.where(norms > 0, norms, torch.ones_like(norms))
+    G_unit, h_unit = Gd / norms[..., None], hd / norms
+    scale = a0.detach().abs().amax(-1).clamp_min(1.0)
+    layer = _projection_layer(n, k, soft, low is not None, high is not None)
     fallback = clip_to_box(a0, lowd, highd)
     infeasible = torch.zeros(batch, dtype=torch.bool, device=action.device)
+    h_solve = h_unit
     if not soft:
-        infeasible = _infeasible(Gd, hd, lowd, highd).to(action.device)
+        infeasible = _infeasible(G_unit, h_unit, lowd, highd).to(action.device)
         if infeasible.any():
             # A feasible stand-in (the clipped action satisfies it) keeps the batch solvable.
-            stand_in = torch.einsum("bkn,bn->bk", Gd, fallback).detach() + 1.0
-            hd = torch.where(infeasible[:, None], stand_in, hd)
-    params = [a0, Gd, hd] + _bounds(lowd, highd)
+            stand_in = torch.einsum("bkn,bn->bk", G_unit, fallback).detach() + 1.0
+            h_solve = torch.where(infeasible[:, None], stand_in, h_unit)
+    params = [a0 / scale[:, None], 1.0 / scale, G_unit, h_solve]
+    if soft:
+        params.append(rho * norms / scale[:, None])
+    params += _bounds(lowd, highd)
     try:
         out = _solve_layer(layer, params)
     except Exception:  # noqa: BLE001 - any solver failure is handled per instance
         out, failed = _solve_one_by_one(layer, params, soft, k)
         infeasible = infeasible | failed.to(action.device)
     safe = clip_to_box(out[0], lowd, highd)
+    slack = (out[1].clamp_min(0.0) * norms if soft
+             else torch.zeros(batch, k, dtype=torch.float64, device=action.device))
+    # The answer is checked like the batched backend's: an instance whose result is not
+    # finite or violates its rows (the slack included) is flagged as not solved.
+    unsolved = ~rows_satisfied(Gd, hd, torch.nan_to_num(safe, nan=float("inf")), slack if soft else None)
+    infeasible = infeasible | unsolved | ~torch.isfinite(slack).all(-1)
     safe = torch.where(infeasible[:, None], fallback, safe)
-    slack = out[1].clamp_min(0.0) if soft else torch.zeros(batch, k, dtype=torch.float64, device=action.device)
+    if soft:  # a flagged soft instance keeps the box's clip, with the slack that makes its rows hold
+        fallback_slack = (torch.einsum("bkn,bn->bk", Gd, fallback) - hd).clamp_min(0.0)
+        slack = torch.where(infeasible[:, None], fallback_slack.detach(), slack)
     return Projection(safe.to(dtype), slack.to(dtype), infeasible)
 
 
