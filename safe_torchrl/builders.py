@@ -73,5 +73,5 @@ def constraint_model(cfg: DictConfig):
 def build_safety_layer(cfg: DictConfig, model, *, differentiable: bool = False) -> SafetyLayer:
     s = cfg.safety
     return SafetyLayer(model, build_constraint(cfg), soft=as_str(s.strategy) == "soft",
-                       rho=s.rho, solver=as_str(s.solver),
+                       rho=s.rho, solver=as_str(s.solver), decay=s.decay,
                        differentiable=differentiable)

@@ -87,6 +87,7 @@ class SafetyConfig:
     margin: float = 0.33
     rho: float = 1000.0
     solver: Solver = Solver.batched
+    decay: float = 1.0  # share of the gap to the margin one step may close; 1 = the paper's constraint
     differentiable: bool = False  # also project inside the actor loss
     model: ConstraintModelConfig = field(default_factory=ConstraintModelConfig)
 
@@ -217,6 +218,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(safety.margin >= 2 * env.agent_radius, "safety.margin", safety.margin,
            f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
            f"set safety.margin >= {2 * env.agent_radius}")
+    _check(0 < safety.decay <= 1, "safety.decay", safety.decay,
+           "the barrier decay must be in (0, 1] (1 is the paper's one-step constraint)")
     model = safety.model
     for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "batch_size", "epochs"):
         _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")

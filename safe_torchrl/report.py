@@ -146,12 +146,36 @@ def _label(groups: list[Group]) -> None:
                                 for k in keys)
 
 
+def baseline(collection: Collection, group: Group) -> Group | None:
+    """The unconstrained group run with the same settings outside ``safety.*`` (same case,
+    schedule, algorithm and commit), if there is one."""
+    def outside_safety(g: Group) -> dict:
+        return {k: v for k, v in g.settings.items() if not k.startswith("safety.")}
+
+    for other in collection.groups:
+        if other.strategy == "none" and outside_safety(other) == outside_safety(group):
+            return other
+    return None
+
+
+def _mean(group: Group, key: str) -> float | None:
+    values = [r[key] for r in group.runs if key in r]
+    return statistics.fmean(values) if values else None
+
+
 def table(collection: Collection) -> str:
-    header = "| case | method | settings | seeds | episodes | " + " | ".join(name for _, name in COLUMNS) + " |"
-    lines = [header, "|" + "---|" * (5 + len(COLUMNS))]
+    """The results table: mean (95% CI) over seeds per group, plus training collisions and wall
+    time relative to the matching unconstrained group (ratio of the means)."""
+    names = [name for _, name in COLUMNS] + ["collisions, training, vs MADDPG", "wall time vs MADDPG"]
+    header = "| case | method | settings | seeds | episodes | " + " | ".join(names) + " |"
+    lines = [header, "|" + "---|" * (5 + len(names))]
     for group in collection.groups:
         cells = [mean_ci([r[key] for r in group.runs if key in r]) if any(key in r for r in group.runs) else "-"
                  for key, _ in COLUMNS]
+        base = baseline(collection, group)
+        for key, fmt in (("train/collisions_total", "{:.2%}"), ("wall_time_s", "{:.2f}x")):
+            num, den = _mean(group, key), _mean(base, key) if base else None
+            cells.append(fmt.format(num / den) if num is not None and den else "-")
         method = METHOD.get(group.strategy, group.strategy)
         lines.append(f"| {group.case} | {method} | {group.label or '-'} | {len(group.seeds)} | "
                      f"{group.runs[0]['train/episodes']} | " + " | ".join(cells) + " |")

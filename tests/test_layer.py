@@ -186,3 +186,52 @@ def test_bad_solver_and_mismatch(constraint):
         SafetyLayer(constant_model(known_g()), constraint, solver="osqp")
     with pytest.raises(ValueError, match="12"):
         SafetyLayer(constant_model(known_g()), CollisionAvoidance(4, MARGIN))
+
+
+def test_decay_one_is_the_papers_rows_and_smaller_decay_scales_the_gap():
+    """h = decay * (C - c(x)) - drift: decay 1 gives the paper's rows bit for bit; at the margin
+    (c = C) every decay gives -drift; inside it (d < m) the row asks for a recovery of
+    decay * (m - d), not all of it."""
+    from safe_torchrl.safety.model import ConstraintModel
+
+    torch.manual_seed(0)
+    model = ConstraintModel(6, 6, 6, drift=True)
+    state = torch.randn(5, 6)
+    margin = 0.33
+    distance = torch.tensor([0.5, 0.33, 0.2, 0.1, 0.33])[:, None].expand(5, 6)
+    signal, bound = -distance, -margin
+    g1, h1 = model.linearized_constraints(state, signal, bound)
+    _, drift = model(state)
+    assert torch.equal(h1, bound - signal - drift)
+    assert torch.equal(model.linearized_constraints(state, signal, bound, 1.0)[1], h1)
+    for decay in (0.1, 0.3, 0.5):
+        g, h = model.linearized_constraints(state, signal, bound, decay)
+        assert torch.equal(g, g1)
+        torch.testing.assert_close(h, decay * (distance - margin) - drift)
+        torch.testing.assert_close(h[1], -drift[1])  # at the margin: hold the gap, whatever the decay
+        assert (h[2:4] + drift[2:4] < 0).all()  # inside: a recovery is asked for ...
+        assert (h[2:4] + drift[2:4] > (distance - margin)[2:4]).all()  # ... smaller than the whole excess
+
+
+def test_layer_refuses_a_decay_outside_0_1(fitted_model, constraint):
+    model, _ = fitted_model
+    for decay in (0.0, 1.5):
+        with pytest.raises(ValueError, match=f"decay={decay}"):
+            SafetyLayer(model, constraint, decay=decay)
+
+
+def test_layer_projects_onto_the_decayed_rows(fitted_model, constraint):
+    from tensordict import TensorDict
+
+    from safe_torchrl.safety import project
+
+    model, _ = fitted_model
+    torch.manual_seed(1)
+    obs = torch.randn(8, N_AGENTS, 10) * 0.3
+    raw = torch.rand(8, N_AGENTS, 2) * 2 - 1
+    layer = SafetyLayer(model, constraint, soft=False, decay=0.3)
+    out = layer(TensorDict({keys.OBSERVATION: obs, keys.ACTION: raw}, [8]))
+    state = obs.reshape(8, -1)
+    G, h = model.linearized_constraints(state, constraint.signal(obs), constraint.bound, 0.3)
+    ref = project(raw.reshape(8, -1), G, h, soft=False, low=-1.0, high=1.0)
+    torch.testing.assert_close(out.get(keys.ACTION).reshape(8, -1), ref.action)

@@ -134,6 +134,8 @@ def test_wrong_override_fails_at_start_up_with_a_clear_message(override, message
     ("env.u_multiplier=0", "env.u_multiplier=0"),
     ("env.goal_tolerance=-0.1", "env.goal_tolerance=-0.1"),
     ("algo.ou_theta=0", "algo.ou_theta=0"),
+    ("safety.decay=0", "safety.decay=0"),
+    ("safety.decay=1.5", "safety.decay=1.5"),
     ("device=cuda:7", "device='cuda:7'"),
     ("device=tpu", "device='tpu'"),
 ])

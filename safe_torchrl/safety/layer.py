@@ -42,6 +42,8 @@ class SafetyLayer(TensorDictModuleBase):
         rho: the soft problem's penalty weight (> 0).
         low, high: the per-dimension action box (the env's bounds).
         solver: projection backend, see :func:`safe_torchrl.safety.project`.
+        decay: the share of the gap to the bound the next step may close, in (0, 1]
+            (:meth:`ConstraintModel.linearized_constraints`); 1 is the paper's constraint.
         differentiable: keep the autograd graph from the safe action back to the
             raw action (for a loss through the projection); otherwise the raw
             action is detached before projecting.
@@ -53,7 +55,7 @@ class SafetyLayer(TensorDictModuleBase):
 
     def __init__(self, model: ConstraintModel, constraint: ConstraintSignals, *, soft: bool = True,
                  rho: float = 1000.0, low: float = -1.0, high: float = 1.0, solver: str = "batched",
-                 differentiable: bool = False, observation_key=keys.OBSERVATION, action_key=keys.ACTION,
+                 decay: float = 1.0, differentiable: bool = False, observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
         super().__init__()
@@ -61,6 +63,8 @@ class SafetyLayer(TensorDictModuleBase):
             raise ValueError(f"SafetyLayer: rho={rho}; the soft penalty weight must be > 0 (the paper uses 1000).")
         if solver not in SOLVER_NAMES:
             raise ValueError(f"SafetyLayer: unknown solver {solver!r}; choose one of {sorted(SOLVER_NAMES)}.")
+        if not 0 < decay <= 1:
+            raise ValueError(f"SafetyLayer: decay={decay}; it must be in (0, 1] (1 is the paper's constraint).")
         if not low < high:
             raise ValueError(f"SafetyLayer: the action box low={low}, high={high} is empty.")
         if model.num_constraints != constraint.num_constraints:
@@ -69,7 +73,7 @@ class SafetyLayer(TensorDictModuleBase):
         self.model = model.requires_grad_(False)
         self.constraint = constraint
         self.soft, self.rho, self.low, self.high = soft, float(rho), float(low), float(high)
-        self.solver, self.differentiable = solver, differentiable
+        self.solver, self.differentiable, self.decay = solver, differentiable, float(decay)
         self.observation_key, self.action_key = observation_key, action_key
         self.raw_action_key, self.slack_key = raw_action_key, slack_key
         self.infeasible_key, self.intervention_key = infeasible_key, intervention_key
@@ -86,7 +90,7 @@ class SafetyLayer(TensorDictModuleBase):
             action = action.detach()
         with torch.no_grad():
             signal = self.constraint.signal(observation).reshape(state.shape[0], -1)
-            G, h = self.model.linearized_constraints(state, signal, self.constraint.bound)
+            G, h = self.model.linearized_constraints(state, signal, self.constraint.bound, self.decay)
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=self.low, high=self.high, solver=self.solver)
         safe = result.action.reshape(raw.shape)

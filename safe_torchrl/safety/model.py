@@ -57,10 +57,22 @@ class ConstraintModel(nn.Module):
         g, drift = self(state)
         return signal + drift + torch.einsum("bkn,bn->bk", g, action)
 
-    def linearized_constraints(self, state: Tensor, signal: Tensor, bound) -> tuple[Tensor, Tensor]:
-        """(G, h) of the projection's ``G a <= h`` from c(x) + h(x) + g(x)^T a <= C."""
+    def linearized_constraints(self, state: Tensor, signal: Tensor, bound, decay: float = 1.0
+                               ) -> tuple[Tensor, Tensor]:
+        """(G, h) of the projection's ``G a <= h``: the predicted next signal may close at most the
+        share ``decay`` of the current gap to the bound,
+
+            c(x) + h(x) + g(x)^T a <= C + (1 - decay) (c(x) - C),  i.e.  G = g, h = decay (C - c) - h(x).
+
+        ``decay = 1`` is the paper's one-step condition c(x') <= C. ``decay`` in (0, 1) is a
+        discrete-time control-barrier condition: far from the bound it slows the approach
+        early; past the bound (c > C) it asks for a recovery of ``decay`` times the excess
+        instead of all of it in one step.
+        """
         g, drift = self(state)
-        return g, bound - signal - drift
+        if decay == 1.0:
+            return g, bound - signal - drift
+        return g, decay * (bound - signal) - drift
 
     def config(self) -> dict:
         return {"state_dim": self.state_dim, "action_dim": self.action_dim,
