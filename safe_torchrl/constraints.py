@@ -31,15 +31,20 @@ def pairwise_distances(positions: Tensor) -> Tensor:
     return torch.linalg.vector_norm(positions[..., i, :] - positions[..., j, :], dim=-1)
 
 
+def colliding_pairs(positions: Tensor, radius: float) -> Tensor:
+    """Per unordered pair (i < j, row-major): centres closer than 2 * radius. [*B, N, 2] -> [*B, N(N-1)/2]."""
+    n = positions.shape[-2]
+    i, j = torch.triu_indices(n, n, offset=1, device=positions.device)
+    distance = torch.linalg.vector_norm(positions[..., i, :] - positions[..., j, :], dim=-1)
+    return distance < 2 * radius
+
+
 def count_collisions(positions: Tensor, radius: float) -> Tensor:
     """Unordered pairs whose centres are closer than 2 * radius: [*B, N, 2] -> [*B] (int64).
 
     Summed over steps this is the paper's collision metric (pair-steps in collision).
     """
-    n = positions.shape[-2]
-    i, j = torch.triu_indices(n, n, offset=1, device=positions.device)
-    distance = torch.linalg.vector_norm(positions[..., i, :] - positions[..., j, :], dim=-1)
-    return (distance < 2 * radius).sum(-1)
+    return colliding_pairs(positions, radius).sum(-1)
 
 
 class ConstraintSignals(Protocol):

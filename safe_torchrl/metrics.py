@@ -12,14 +12,9 @@ import torch
 from tensordict import TensorDictBase
 
 from safe_torchrl import keys
-from safe_torchrl.constraints import POSITION, count_collisions
+from safe_torchrl.constraints import POSITION, colliding_pairs
 
 INTERVENTION_TOL = 1e-6  # an intervention smaller than this counts as none
-
-
-def step_collisions(batch: TensorDictBase, radius: float) -> torch.Tensor:
-    """Pair collisions after each step, [*B] (the paper's pair-steps)."""
-    return count_collisions(batch.get(("next", *keys.OBSERVATION))[..., POSITION], radius)
 
 
 def safety_telemetry(batch: TensorDictBase) -> dict[str, torch.Tensor]:
@@ -33,6 +28,7 @@ def safety_telemetry(batch: TensorDictBase) -> dict[str, torch.Tensor]:
         "intervened": (intervention > INTERVENTION_TOL) if intervention is not None
         else torch.zeros(shape, dtype=torch.bool),
         "slack": slack.sum(-1) if slack is not None else torch.zeros(shape),
+        "intervention": intervention if intervention is not None else torch.zeros(shape),
     }
 
 
@@ -42,44 +38,63 @@ class Episodes:
 
     reward: list[float] = field(default_factory=list)  # episode return, mean over agents
     collisions: list[int] = field(default_factory=list)
+    # pair-steps of pairs that overlapped at reset, until that pair first separated
+    collisions_inherited: list[int] = field(default_factory=list)
     infeasible_steps: list[int] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.reward)
 
     def extend(self, other: "Episodes") -> None:
-        for name in ("reward", "collisions", "infeasible_steps"):
+        for name in ("reward", "collisions", "collisions_inherited", "infeasible_steps"):
             getattr(self, name).extend(getattr(other, name))
 
 
 class EpisodeTracker:
-    """Per-env running sums over steps; emits an episode at each done."""
+    """Per-env running sums over steps; emits an episode at each done.
+
+    Collisions are split by pair: a pair that overlaps at the episode's first state is
+    *inherited* until it first separates (no layer can undo an overlap in one step at a
+    speed cap of 0.2); every other collision pair-step is *new*.
+    """
 
     def __init__(self, num_envs: int, radius: float):
         self.radius = radius
         self.reward = torch.zeros(num_envs)
         self.collisions = torch.zeros(num_envs, dtype=torch.long)
+        self.inherited = torch.zeros(num_envs, dtype=torch.long)
         self.infeasible = torch.zeros(num_envs, dtype=torch.long)
+        self.starting = torch.ones(num_envs, dtype=torch.bool)  # the next step opens an episode
+        self.overlap = None  # [E, P]: pairs still in their reset overlap
 
     def update(self, batch: TensorDictBase) -> Episodes:
         """Consume a batch [E, T] (env, time); return the episodes it completed."""
         batch = batch.to("cpu")
         reward = batch.get(("next", *keys.REWARD)).squeeze(-1).mean(-1)  # [E, T]
-        collisions = step_collisions(batch, self.radius)
+        before = colliding_pairs(batch.get(keys.OBSERVATION)[..., POSITION], self.radius)  # [E, T, P]
+        after = colliding_pairs(batch.get(("next", *keys.OBSERVATION))[..., POSITION], self.radius)
         infeasible = safety_telemetry(batch)["infeasible"].long()
         done = batch.get(("next", "done")).reshape(batch.shape)
+        if self.overlap is None:
+            self.overlap = torch.zeros_like(before[:, 0])
         finished = Episodes()
         for t in range(batch.shape[1]):
+            self.overlap = torch.where(self.starting[:, None], before[:, t], self.overlap)
+            self.starting[:] = False
+            self.overlap &= after[:, t]  # a pair leaves its reset overlap for good once it separates
             self.reward += reward[:, t]
-            self.collisions += collisions[:, t]
+            self.collisions += after[:, t].sum(-1)
+            self.inherited += self.overlap.sum(-1)
             self.infeasible += infeasible[:, t]
             ended = done[:, t]
             if ended.any():
                 finished.reward.extend(self.reward[ended].tolist())
                 finished.collisions.extend(self.collisions[ended].tolist())
+                finished.collisions_inherited.extend(self.inherited[ended].tolist())
                 finished.infeasible_steps.extend(self.infeasible[ended].tolist())
-                for acc in (self.reward, self.collisions, self.infeasible):
+                for acc in (self.reward, self.collisions, self.inherited, self.infeasible):
                     acc[ended] = 0
+                self.starting |= ended
         return finished
 
 
@@ -94,6 +109,8 @@ def summarize(episodes: Episodes, prefix: str) -> dict[str, float]:
         f"{prefix}/reward_mean": sum(episodes.reward) / n,
         f"{prefix}/collisions_total": sum(episodes.collisions),
         f"{prefix}/collisions_per_episode": sum(episodes.collisions) / n,
+        f"{prefix}/collisions_inherited": sum(episodes.collisions_inherited),
+        f"{prefix}/collisions_new": sum(episodes.collisions) - sum(episodes.collisions_inherited),
         f"{prefix}/infeasible_episodes": infeasible_episodes,
         f"{prefix}/infeasible_episode_fraction": infeasible_episodes / n,
         f"{prefix}/infeasible_steps": sum(episodes.infeasible_steps),
@@ -113,6 +130,7 @@ class StepRates:
     intervened: int = 0
     infeasible: int = 0
     slack: float = 0.0
+    intervention: float = 0.0  # sum of ||safe - raw|| over steps
 
     def add(self, batch: TensorDictBase) -> "StepRates":
         tel = safety_telemetry(batch.to("cpu"))
@@ -120,9 +138,10 @@ class StepRates:
         self.intervened += int(tel["intervened"].sum())
         self.infeasible += int(tel["infeasible"].sum())
         self.slack += float(tel["slack"].double().sum())
+        self.intervention += float(tel["intervention"].double().sum())
         return self
 
     def rates(self) -> dict[str, float]:
         steps = max(self.steps, 1)
-        return {"intervention_rate": self.intervened / steps, "slack_mean": self.slack / steps,
-                "infeasible_step_rate": self.infeasible / steps}
+        return {"intervention_rate": self.intervened / steps, "intervention_mean": self.intervention / steps,
+                "slack_mean": self.slack / steps, "infeasible_step_rate": self.infeasible / steps}

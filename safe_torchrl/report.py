@@ -25,9 +25,11 @@ _T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 
          2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
          2.045, 2.042]
 COLUMNS = [("train/reward_mean", "reward (training)"), ("train/collisions_total", "collisions, training"),
-           ("test/collisions_total", "collisions, test"),
+           ("train/collisions_new", "new collisions, training"), ("test/collisions_total", "collisions, test"),
+           ("test/collisions_new", "new collisions, test"),
            ("train/infeasible_episode_fraction", "infeasible episodes, training"),
            ("train/intervention_rate", "intervention rate, training"),
+           ("train/intervention_mean", "mean intervention, training"),
            ("test/reward_mean", "reward (test)"), ("wall_time_s", "wall time (s)")]
 STRATEGY_ORDER = {"none": 0, "hard": 1, "soft": 2}
 METHOD = {"none": "MADDPG", "hard": "hard MADDPG", "soft": "soft MADDPG"}
@@ -165,13 +167,15 @@ def _mean(group: Group, key: str) -> float | None:
 
 def table(collection: Collection) -> str:
     """The results table: mean (95% CI) over seeds per group, plus training collisions and wall
-    time relative to the matching unconstrained group (ratio of the means)."""
-    names = [name for _, name in COLUMNS] + ["collisions, training, vs MADDPG", "wall time vs MADDPG"]
+    time relative to the matching unconstrained group (ratio of the means). A column no run
+    has (e.g. the collision split, in runs from before it existed) is left out."""
+    columns = [(key, name) for key, name in COLUMNS if any(key in r for g in collection.groups for r in g.runs)]
+    names = [name for _, name in columns] + ["collisions, training, vs MADDPG", "wall time vs MADDPG"]
     header = "| case | method | settings | seeds | episodes | " + " | ".join(names) + " |"
     lines = [header, "|" + "---|" * (5 + len(names))]
     for group in collection.groups:
         cells = [mean_ci([r[key] for r in group.runs if key in r]) if any(key in r for r in group.runs) else "-"
-                 for key, _ in COLUMNS]
+                 for key, _ in columns]
         base = baseline(collection, group)
         for key, fmt in (("train/collisions_total", "{:.2%}"), ("wall_time_s", "{:.2f}x")):
             num, den = _mean(group, key), _mean(base, key) if base else None

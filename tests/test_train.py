@@ -45,7 +45,8 @@ def test_smoke_run_writes_every_output(strategy, tmp_path):
     assert stored["train/episodes"] == 8 and stored["test/episodes"] == 4
     assert metrics["train/collisions_total"] == stored["train/collisions_total"]
     for phase in ("train", "test"):  # the README's step-rate metrics are top-level keys
-        for name in ("intervention_rate", "slack_mean", "infeasible_step_rate"):
+        for name in ("intervention_rate", "intervention_mean", "slack_mean", "infeasible_step_rate",
+                     "collisions_inherited", "collisions_new"):
             assert 0 <= stored[f"{phase}/{name}"] < math.inf, (phase, name)
     assert stored["code"]["commit"] is None or len(stored["code"]["commit"]) == 40
 
