@@ -215,7 +215,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
     _check(safety.rho > 0, "safety.rho", safety.rho, "the soft penalty weight must be > 0 (the paper uses 1000)")
-    _check(safety.margin >= 2 * env.agent_radius, "safety.margin", safety.margin,
+    _check(as_str(safety.strategy) == "none" or safety.margin >= 2 * env.agent_radius, "safety.margin",
+           safety.margin,
            f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
            f"set safety.margin >= {2 * env.agent_radius}")
     _check(0 < safety.decay <= 1, "safety.decay", safety.decay,

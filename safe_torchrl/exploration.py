@@ -38,9 +38,10 @@ def ou_step_std(t: int, theta: float, sigma: float) -> float:
 
 
 def linear_schedule(start: float, end: float, index: int, count: int) -> float:
-    """``start`` at index 0, ``end`` at index ``count - 1`` and after, linear between."""
+    """``start`` at index 0, ``end`` at index ``count - 1`` and after, linear between (a
+    schedule of one step stays at ``start``)."""
     if count <= 1:
-        return end
+        return start
     return start + (end - start) * min(index, count - 1) / (count - 1)
 
 
@@ -62,7 +63,7 @@ class OrnsteinUhlenbeckNoise(TensorDictModuleBase):
 
     def __init__(self, *, theta: float = 0.15, mu: float = 0.0, sigma_init: float = 0.7, sigma_end: float = 0.05,
                  annealing_steps: int = 1, low: float = -1.0, high: float = 1.0, action_key=keys.ACTION,
-                 is_init_key="is_init", noise_key=keys.EXPLORATION_NOISE):
+                 is_init_key="is_init", noise_key=keys.EXPLORATION_NOISE, device=None):
         super().__init__()
         if not 0 < theta <= 1:
             raise ValueError(f"OrnsteinUhlenbeckNoise: theta={theta}; it must be in (0, 1] (dt = 1 per step).")
@@ -81,7 +82,9 @@ class OrnsteinUhlenbeckNoise(TensorDictModuleBase):
         self.in_keys = [action_key, is_init_key]
         self.out_keys = [action_key, noise_key]
         self.sigma = self.sigma_init
-        self.register_buffer("state", torch.zeros(0), persistent=True)
+        # On the policy's device: a TorchRL collector deep-copies a policy with a buffer on another
+        # device, and the copy would never see anneal().
+        self.register_buffer("state", torch.zeros(0, device=device), persistent=True)
 
     def anneal(self, index: int) -> float:
         """Set sigma for annealing step ``index`` (0-based) and return it."""

@@ -95,7 +95,8 @@ class Trainer:
             log.info("constraint model %s (%s)", self.model_path, "reused" if reused else "fitted")
 
         self.exploration = OrnsteinUhlenbeckNoise(theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
-                                                  sigma_end=algo.ou_sigma_end, annealing_steps=self.iterations)
+                                                  sigma_end=algo.ou_sigma_end, annealing_steps=self.iterations,
+                                                  device=self.device)
         explore = [self.actor, self.exploration] + ([self.safety_layer] if self.safety_layer else [])
         self.policy = TensorDictSequential(*explore)
         self.loss = make_loss(self.actor, self.critic, gamma=algo.gamma, action_projection=projection)
@@ -143,6 +144,10 @@ class Trainer:
         cfg = self.cfg
         collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch,
                               total_frames=self.iterations * self.frames_per_batch, device=self.device)
+        if collector.policy is not self.policy:  # a copy would not see the noise annealing or the updates
+            collector.shutdown()
+            raise RuntimeError(f"the collector copied the policy (some parameter or buffer is not on "
+                               f"device={cfg.device}); the exploration schedule would not reach it")
         tracker = EpisodeTracker(cfg.env.num_envs, cfg.env.agent_radius)
         all_episodes = Episodes()
         bar = tqdm(total=self.iterations, desc=f"{self.strategy} MADDPG", disable=not cfg.progress)

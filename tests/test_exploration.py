@@ -57,7 +57,7 @@ def test_noise_std_per_step_in_a_collector_matches_the_closed_form():
 def test_sigma_is_annealed_linearly_once_per_iteration():
     noise = OrnsteinUhlenbeckNoise(sigma_init=0.7, sigma_end=0.05, annealing_steps=5)
     assert [round(noise.anneal(i), 6) for i in range(7)] == [0.7, 0.5375, 0.375, 0.2125, 0.05, 0.05, 0.05]
-    assert linear_schedule(0.7, 0.05, 0, 1) == 0.05
+    assert linear_schedule(0.7, 0.05, 0, 1) == 0.7  # a one-iteration run explores at sigma_init
 
 
 def test_annealed_sigma_reaches_the_collector():

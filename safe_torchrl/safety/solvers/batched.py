@@ -593,7 +593,11 @@ def _solve_full(action, G, h, *, soft, rho, low, high):
     safe = clip_to_box(a, lo, hi)
     if soft:
         slack = torch.where(st.penalized, (_mv(G64, safe) - h64).clamp(min=0), torch.zeros_like(h64))
-        infeasible = torch.zeros(batch, dtype=torch.bool, device=action.device)
+        # Checked like every backend's answer: a violated unpenalized row means not solved.
+        infeasible = ~rows_satisfied(G64, h64, safe, slack)
+        fallback = clip_to_box(a0, lo, hi)
+        safe = torch.where(infeasible[:, None], fallback, safe)
+        slack = torch.where(infeasible[:, None], (_mv(G64, fallback) - h64).clamp(min=0).detach(), slack)
     else:
         slack = torch.zeros_like(h64)
         infeasible = ~rows_satisfied(G64, h64, safe)

@@ -12,7 +12,8 @@ Every instance is solved in an equivalent, well-scaled form: each row of
 problem is unchanged), and the objective ``||a - a0||^2`` divided by
 ``s = max(1, max|a0|)``, i.e. ``||a||^2 / s - 2 (a0 / s) . a``. Without this,
 actions of 1e6-1e10 or rows scaled by 1e+-30 came back wrong from Clarabel.
-The answer is then checked (:func:`~safe_torchrl.safety.projection.rows_satisfied`)
+On ordinary problems the answers agree with a 1e-12 reference to ~1e-6 (the batched
+backend: ~1e-10), as before to within a factor of 10 either way. The answer is then checked (:func:`~safe_torchrl.safety.projection.rows_satisfied`)
 and an instance that fails is flagged.
 """
 from __future__ import annotations
@@ -45,6 +46,8 @@ def _projection_layer(n: int, k: int, soft: bool, box_low: bool, box_high: bool)
     G, h = cp.Parameter((k, n)), cp.Parameter(k)
     low, high = _box_params(n, box_low, box_high)
     box = ([a >= low] if box_low else []) + ([a <= high] if box_high else [])
+    # ||a - a0||^2 / s without its constant ||a0||^2 / s, which for huge actions would swamp
+    # Clarabel's relative gap test (the sum_squares(a - a0) form was off by ~1 at |a0| ~ 1e8).
     objective = inv_scale * cp.sum_squares(a) - 2 * a0_scaled @ a
     if soft:
         eps, weights = cp.Variable(k), cp.Parameter(k, nonneg=True)
