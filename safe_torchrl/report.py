@@ -30,7 +30,8 @@ COLUMNS = [("train/reward_mean", "reward (training)"), ("train/collisions_total"
            ("train/infeasible_episode_fraction", "infeasible episodes, training"),
            ("train/intervention_rate", "intervention rate, training"),
            ("train/intervention_mean", "mean intervention, training"),
-           ("test/reward_mean", "reward (test)"), ("wall_time_s", "wall time (s)")]
+           ("test/reward_mean", "reward (test)"), ("wall_time_s", "wall time (s)"),
+           ("timing.train_s", "training time (s)")]
 STRATEGY_ORDER = {"none": 0, "hard": 1, "soft": 2}
 METHOD = {"none": "MADDPG", "hard": "hard MADDPG", "soft": "soft MADDPG"}
 # Settings that do not change what a run computes; every other one separates groups.
@@ -160,24 +161,45 @@ def baseline(collection: Collection, group: Group) -> Group | None:
     return None
 
 
+_MISSING = object()
+
+
+def value(run: dict, key: str):
+    """A metric of a run: a top-level key (``train/reward_mean``) or a dotted path into a
+    nested entry (``timing.train_s``); ``_MISSING`` when the run has none."""
+    if key in run:
+        return run[key]
+    node = run
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
+
+
+def _values(group: Group, key: str) -> list[float]:
+    return [v for v in (value(r, key) for r in group.runs) if v is not _MISSING]
+
+
 def _mean(group: Group, key: str) -> float | None:
-    values = [r[key] for r in group.runs if key in r]
+    values = _values(group, key)
     return statistics.fmean(values) if values else None
 
 
 def table(collection: Collection) -> str:
-    """The results table: mean (95% CI) over seeds per group, plus training collisions and wall
-    time relative to the matching unconstrained group (ratio of the means). A column no run
-    has (e.g. the collision split, in runs from before it existed) is left out."""
-    columns = [(key, name) for key, name in COLUMNS if any(key in r for g in collection.groups for r in g.runs)]
-    names = [name for _, name in columns] + ["collisions, training, vs MADDPG", "wall time vs MADDPG"]
+    """The results table: mean (95% CI) over seeds per group, plus training collisions and time
+    (training time where the runs record it, else wall time) relative to the matching
+    unconstrained group (ratio of the means). A column no run has (e.g. the collision split,
+    in runs from before it existed) is left out."""
+    columns = [(key, name) for key, name in COLUMNS if any(_values(g, key) for g in collection.groups)]
+    names = [name for _, name in columns] + ["collisions, training, vs MADDPG", "time vs MADDPG"]
     header = "| case | method | settings | seeds | episodes | " + " | ".join(names) + " |"
     lines = [header, "|" + "---|" * (5 + len(names))]
     for group in collection.groups:
-        cells = [mean_ci([r[key] for r in group.runs if key in r]) if any(key in r for r in group.runs) else "-"
-                 for key, _ in columns]
+        cells = [mean_ci(_values(group, key)) if _values(group, key) else "-" for key, _ in columns]
         base = baseline(collection, group)
-        for key, fmt in (("train/collisions_total", "{:.2%}"), ("wall_time_s", "{:.2f}x")):
+        time_key = "timing.train_s" if any(key == "timing.train_s" for key, _ in columns) else "wall_time_s"
+        for key, fmt in (("train/collisions_total", "{:.2%}"), (time_key, "{:.2f}x")):
             num, den = _mean(group, key), _mean(base, key) if base else None
             cells.append(fmt.format(num / den) if num is not None and den else "-")
         method = METHOD.get(group.strategy, group.strategy)

@@ -216,7 +216,9 @@ class Trainer:
 def train(cfg: DictConfig, run_dir: str | Path) -> dict:
     """Train, test and write every output to ``run_dir``; returns the metrics dict.
 
-    metrics.json is written whatever happens, and first: on an exception it records
+    ``wall_time_s`` is the whole call; ``timing`` splits it into ``setup_s`` (building
+    everything, including fitting or waiting for the constraint model), ``train_s`` and
+    ``test_s``. metrics.json is written whatever happens, and first: on an exception it records
     the status, the error and what was measured before it, then the error
     propagates. Weights and plots are saved after it; a failure to save either is
     recorded in metrics.json (``save_errors``) instead of losing the metrics.
@@ -227,10 +229,14 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict:
     metrics: dict = {"status": "started", "config": OmegaConf.to_container(cfg, resolve=True),
                      "code": code_version()}
     trainer = None
+    timing: dict[str, float] = {}
     try:
         trainer = Trainer(cfg, run_dir)
+        timing["setup_s"] = time.time() - start  # includes fitting (or waiting for) the constraint model
         train_episodes = trainer.train()
+        timing["train_s"] = time.time() - start - timing["setup_s"]
         test_episodes, test_rates = trainer.test()
+        timing["test_s"] = time.time() - start - timing["setup_s"] - timing["train_s"]
         metrics.update(summarize(train_episodes, "train"), **summarize(test_episodes, "test"))
         metrics.update({f"train/{k}": v for k, v in trainer.train_rates.rates().items()})
         if test_rates.steps:
@@ -245,6 +251,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict:
         raise
     finally:
         metrics["wall_time_s"] = time.time() - start
+        metrics["timing"] = timing
         if trainer is not None:
             metrics["faults"] = dict(trainer.faults)
             metrics["iterations"] = trainer.history

@@ -49,6 +49,8 @@ def test_smoke_run_writes_every_output(strategy, tmp_path):
                      "collisions_inherited", "collisions_new"):
             assert 0 <= stored[f"{phase}/{name}"] < math.inf, (phase, name)
     assert stored["code"]["commit"] is None or len(stored["code"]["commit"]) == 40
+    timing = stored["timing"]
+    assert set(timing) == {"setup_s", "train_s", "test_s"} and sum(timing.values()) <= stored["wall_time_s"]
 
 
 def test_a_failing_weight_save_keeps_metrics_and_plots(tmp_path, monkeypatch):
