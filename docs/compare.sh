@@ -17,4 +17,7 @@ $PY train.py $SWEEP env.init=unsafe safety.margin=0.35 safety=none,hard,soft see
 $PY train.py $SWEEP env.disturbance=1.0 safety=none,hard,soft seed=$SEEDS hydra.sweep.dir=$OUT/ed
 $PY train.py $SWEEP experiment=paper_ui safety=none,hard,soft seed=0 hydra.sweep.dir=$OUT/paper_ui
 $PY train.py $SWEEP experiment=paper_ed safety=none,hard,soft seed=0 hydra.sweep.dir=$OUT/paper_ed
-$PY -m safe_torchrl.report $OUT --out docs/results_table.md --plots docs/figures
+# The tables and figures of docs/RESULTS.md (the committed copies of these runs' metrics.json
+# and overrides are under docs/runs/; the report reads either).
+$PY -m safe_torchrl.report $OUT/nominal $OUT/ui $OUT/ed --out docs/results_table.md --plots docs/figures
+$PY -m safe_torchrl.report $OUT/paper_ui $OUT/paper_ed --out docs/results_table_paper.md --plots docs/figures/paper

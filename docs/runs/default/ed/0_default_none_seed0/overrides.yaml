@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- env.disturbance=1.0
+- safety=none
+- seed=0

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env.init=unsafe
+- safety.margin=0.35
+- safety=hard
+- seed=2
