@@ -247,7 +247,8 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
                 if smooth:
                     series = [_moving_average(s, window) for s in series]
                 mean = [statistics.fmean(col) for col in zip(*series)]
-                line, = ax.plot(episodes, mean, label=f"{name} ({len(group.seeds)} seeds)")
+                seeds = len(group.seeds)
+                line, = ax.plot(episodes, mean, label=f"{name} ({seeds} seed{'s' if seeds > 1 else ''})")
                 if len(series) > 1:
                     sd = [statistics.stdev(col) for col in zip(*series)]
                     ax.fill_between(episodes, [m - s for m, s in zip(mean, sd)], [m + s for m, s in zip(mean, sd)],
@@ -259,7 +260,8 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
         axes[1].set_yscale("symlog", linthresh=100)
-        fig.suptitle(f"{case}: mean over seeds, band = +-1 std")
+        several = any(len(g.seeds) > 1 for g in collection.groups if g.case == case)
+        fig.suptitle(f"{case}: mean over seeds, band = +-1 std" if several else f"{case}: one seed")
         fig.tight_layout()
         slug = case.replace("(", "_").replace(")", "").replace("=", "").replace("+", "_").replace(" ", "_")
         path = out_dir / f"training_{slug}.png"
