@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- safety.model.drift=True
+- safety.decay=0.5
+- safety=soft
+- seed=100
+- env.disturbance=1.0

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety.model.drift=True
+- safety.decay=0.3
+- safety=soft
+- seed=100

@@ -1,0 +1,8 @@
+- progress=False
+- threads=1
+- safety.model.drift=True
+- safety.decay=0.1
+- safety=hard
+- seed=100
+- env.init=unsafe
+- safety.margin=0.35
