@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- safety.model.drift=True
+- seed=102
+- safety=soft
+- safety.decay=0.5
+- env.disturbance=1.0

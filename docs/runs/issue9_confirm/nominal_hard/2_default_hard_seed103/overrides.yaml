@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety.model.drift=True
+- seed=103
+- safety=hard
+- safety.decay=0.3

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety.model.drift=True
+- seed=101
+- safety=soft
+- safety.decay=0.5

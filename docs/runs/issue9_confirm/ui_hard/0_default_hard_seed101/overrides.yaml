@@ -1,0 +1,8 @@
+- progress=False
+- threads=1
+- safety.model.drift=True
+- seed=101
+- safety=hard
+- safety.decay=0.3
+- env.init=unsafe
+- safety.margin=0.35

@@ -1,0 +1,8 @@
+- progress=False
+- threads=1
+- safety.model.drift=True
+- seed=103
+- safety=soft
+- safety.decay=0.5
+- env.init=unsafe
+- safety.margin=0.35
