@@ -91,10 +91,6 @@ class OrnsteinUhlenbeckNoise(TensorDictModuleBase):
         self.sigma = linear_schedule(self.sigma_init, self.sigma_end, index, self.annealing_steps)
         return self.sigma
 
-    def reset_state(self) -> None:
-        """Forget the process (every env starts again from zero)."""
-        self.state = torch.zeros(0, device=self.state.device)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if exploration_type() not in (ExplorationType.RANDOM, None):
             return tensordict
@@ -105,7 +101,7 @@ class OrnsteinUhlenbeckNoise(TensorDictModuleBase):
         state = self.state
         if is_init is not None:  # [*B, 1] -> broadcast over agents and dims
             restart = is_init.reshape(*is_init.shape[:-1], *([1] * (action.ndim - is_init.ndim + 1)))
-            state = torch.where(restart, torch.zeros_like(state), state)
+            state = torch.where(restart, torch.zeros_like(state), state)  # (randn_like below follows its layout)
         state = state + self.theta * (self.mu - state) + self.sigma * torch.randn_like(state)
         self.state = state
         tensordict.set(self.noise_key, state)

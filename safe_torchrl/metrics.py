@@ -117,11 +117,6 @@ def summarize(episodes: Episodes, prefix: str) -> dict[str, float]:
     }
 
 
-def batch_rates(batch: TensorDictBase) -> dict[str, float]:
-    """Step-level safety-layer rates over a batch."""
-    return StepRates().add(batch).rates()
-
-
 @dataclass
 class StepRates:
     """Step-level safety-layer rates accumulated over batches (every env step counts once)."""
@@ -139,6 +134,15 @@ class StepRates:
         self.infeasible += int(tel["infeasible"].sum())
         self.slack += float(tel["slack"].double().sum())
         self.intervention += float(tel["intervention"].double().sum())
+        return self
+
+    def merge(self, other: "StepRates") -> "StepRates":
+        """Add another accumulator's counts (e.g. one batch's) to this one."""
+        self.steps += other.steps
+        self.intervened += other.intervened
+        self.infeasible += other.infeasible
+        self.slack += other.slack
+        self.intervention += other.intervention
         return self
 
     def rates(self) -> dict[str, float]:

@@ -69,13 +69,8 @@ def seed_everything(seed: int) -> None:
     """
     if seed < 0:
         raise ValueError(f"seed_everything: seed={seed}; use a seed >= 0.")
-    with rng_preserved():
-        torch.manual_seed(seed)
-        np.random.seed(seed % 2**32)
-        random.seed(seed)
-        vmas_state = [torch.random.get_rng_state(), np.random.get_state(), random.getstate()]
-    vmas = _vmas_state()
-    vmas[0], vmas[1], vmas[2] = vmas_state
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     random.seed(seed)
+    vmas = _vmas_state()  # a copy of the freshly seeded states, as VMAS's own seed() leaves it
+    vmas[0], vmas[1], vmas[2] = torch.random.get_rng_state(), np.random.get_state(), random.getstate()

@@ -35,7 +35,7 @@ from safe_torchrl.builders import build_env, build_safety_layer, constraint_mode
 from safe_torchrl.config import as_str, validate
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.maddpg import make_actor, make_critic, make_loss
-from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, batch_rates, summarize
+from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, summarize
 from safe_torchrl.plots import plot_training
 from safe_torchrl.safety.store import save_constraint_model
 from safe_torchrl.seeding import rng_preserved, seed_everything
@@ -156,14 +156,15 @@ class Trainer:
             for iteration, batch in enumerate(collector):
                 episodes = tracker.update(batch)
                 all_episodes.extend(episodes)
-                self.train_rates.add(batch)
+                rates = StepRates().add(batch)  # this batch's step rates, once
+                self.train_rates.merge(rates)
                 self.buffer.extend(executed_transitions(batch))
                 losses = self.update()
                 sigma = self.exploration.sigma
                 self.exploration.anneal(iteration + 1)  # sigma for the next batch
                 row = {"iteration": iteration, "frames": (iteration + 1) * self.frames_per_batch,
                        "train/exploration_sigma": sigma,
-                       **summarize(episodes, "train"), **{f"train/{k}": v for k, v in batch_rates(batch).items()},
+                       **summarize(episodes, "train"), **{f"train/{k}": v for k, v in rates.rates().items()},
                        "train/collisions_cumulative": sum(all_episodes.collisions),
                        "train/episodes_cumulative": len(all_episodes),
                        **{f"train/{k}": v for k, v in losses.items()}}

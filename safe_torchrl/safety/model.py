@@ -70,9 +70,7 @@ class ConstraintModel(nn.Module):
         instead of all of it in one step.
         """
         g, drift = self(state)
-        if decay == 1.0:
-            return g, bound - signal - drift
-        return g, decay * (bound - signal) - drift
+        return g, decay * (bound - signal) - drift  # decay 1: (bound - signal) - drift, bit for bit
 
     def config(self) -> dict:
         return {"state_dim": self.state_dim, "action_dim": self.action_dim,

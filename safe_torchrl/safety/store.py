@@ -75,9 +75,10 @@ def check_finite(model: ConstraintModel, report: FitReport | None, source: str) 
     """Refuse non-finite weights or a non-finite fit report, naming ``source``."""
     bad = [name for name, value in model.state_dict().items() if not torch.isfinite(value).all()]
     if report is not None:
-        bad += [f"report.{k}" for k, v in report.as_dict().items()
-                if isinstance(v, float) and not math.isfinite(v)]
-        bad += ["report.val_mse_per_constraint"] * any(not math.isfinite(v) for v in report.val_mse_per_constraint)
+        for key, value in report.as_dict().items():
+            values = value if isinstance(value, list) else [value]
+            if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+                bad.append(f"report.{key}")
     if bad:
         raise DamagedModelFile(
             f"constraint model from {source} has non-finite values in {bad}: the fit diverged or the file is "

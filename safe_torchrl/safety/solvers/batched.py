@@ -35,8 +35,9 @@ Where the classifications come from depends on the device:
   instance, then ``PDAS_ROUNDS`` rounds; nothing in the forward syncs.
 
 A hard instance is flagged infeasible exactly when the polished point, clipped to
-the box, still violates some row by more than ``FEASIBILITY_TOL * (1 + max|h|)`` (:func:`~safe_torchrl.safety.projection.rows_satisfied`),
-the same rule as the cvxpylayers backend's phase-1 check; since a clipped point can
+the box, still fails the row check every backend shares
+(:func:`~safe_torchrl.safety.projection.rows_satisfied`: each row divided by its norm
+may be violated by ``FEASIBILITY_TOL * (1 + |h_k| / ||G_k||)``); since a clipped point can
 do no better than the smallest achievable violation, a problem infeasible by more
 than that tolerance is always flagged. Flagged instances return their action clipped
 to the box.
