@@ -88,6 +88,7 @@ class SafetyConfig:
     rho: float = 1000.0
     solver: Solver = Solver.batched
     decay: float = 1.0  # share of the gap to the margin one step may close; 1 = the paper's constraint
+    robust: bool = False  # tighten every row by the worst case of env.disturbance (robust rows)
     differentiable: bool = False  # also project inside the actor loss
     model: ConstraintModelConfig = field(default_factory=ConstraintModelConfig)
 

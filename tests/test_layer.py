@@ -235,3 +235,42 @@ def test_layer_projects_onto_the_decayed_rows(fitted_model, constraint):
     G, h = model.linearized_constraints(state, constraint.signal(obs), constraint.bound, 0.3)
     ref = project(raw.reshape(8, -1), G, h, soft=False, low=-1.0, high=1.0)
     torch.testing.assert_close(out.get(keys.ACTION).reshape(8, -1), ref.action)
+
+
+def test_robust_rows_hold_the_nominal_rows_for_every_disturbance_in_the_box(fitted_model, constraint):
+    """With ``disturbance=d`` the hard projection's answer a satisfies the nominal rows
+    G (a + w) <= h for every w with |w|_inf <= d (checked at every corner of the box, where
+    the worst case of a linear row lies); without it some corner breaks a row."""
+    import itertools
+
+    from tensordict import TensorDict
+
+    model, _ = fitted_model
+    torch.manual_seed(2)
+    obs = torch.randn(64, N_AGENTS, 10) * 0.3
+    raw = torch.rand(64, N_AGENTS, 2) * 2 - 1
+    d = 0.2
+    G, h = model.linearized_constraints(obs.reshape(64, -1), constraint.signal(obs), constraint.bound, 0.5)
+    _, h_robust = model.linearized_constraints(obs.reshape(64, -1), constraint.signal(obs), constraint.bound,
+                                               0.5, d)
+    torch.testing.assert_close(h - h_robust, d * G.abs().sum(-1))
+    corners = d * torch.tensor(list(itertools.product((-1.0, 1.0), repeat=2 * N_AGENTS)))  # [64, n]
+
+    def worst_violation(disturbance):
+        layer = SafetyLayer(model, constraint, soft=False, decay=0.5, disturbance=disturbance)
+        out = layer(TensorDict({keys.OBSERVATION: obs, keys.ACTION: raw}, [64]))
+        a = out.get(keys.ACTION).reshape(64, 1, -1) + corners  # [64, corners, n]
+        rows = torch.einsum("bkn,bcn->bck", G, a) - h[:, None]
+        return rows[~out.get(keys.INFEASIBLE)].amax(), (~out.get(keys.INFEASIBLE)).sum()
+
+    robust, feasible = worst_violation(d)
+    assert feasible >= 32 and robust <= 1e-5
+    nominal, _ = worst_violation(0.0)
+    assert nominal > 1e-3
+
+
+def test_layer_refuses_a_bad_disturbance_bound(fitted_model, constraint):
+    model, _ = fitted_model
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="disturbance=(-0.1|nan)"):
+            SafetyLayer(model, constraint, disturbance=bad)

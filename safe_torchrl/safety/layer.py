@@ -16,6 +16,8 @@ policy's action; the transform therefore records the executed action under
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -55,7 +57,8 @@ class SafetyLayer(TensorDictModuleBase):
 
     def __init__(self, model: ConstraintModel, constraint: ConstraintSignals, *, soft: bool = True,
                  rho: float = 1000.0, low: float = -1.0, high: float = 1.0, solver: str = "batched",
-                 decay: float = 1.0, differentiable: bool = False, observation_key=keys.OBSERVATION, action_key=keys.ACTION,
+                 decay: float = 1.0, disturbance: float = 0.0, differentiable: bool = False,
+                 observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
         super().__init__()
@@ -65,6 +68,9 @@ class SafetyLayer(TensorDictModuleBase):
             raise ValueError(f"SafetyLayer: unknown solver {solver!r}; choose one of {sorted(SOLVER_NAMES)}.")
         if not 0 < decay <= 1:
             raise ValueError(f"SafetyLayer: decay={decay}; it must be in (0, 1] (1 is the paper's constraint).")
+        if not (math.isfinite(disturbance) and disturbance >= 0):
+            raise ValueError(f"SafetyLayer: disturbance={disturbance}; the disturbance bound must be a finite "
+                             f"value >= 0 (0 = no robust tightening).")
         if not low < high:
             raise ValueError(f"SafetyLayer: the action box low={low}, high={high} is empty.")
         if model.num_constraints != constraint.num_constraints:
@@ -74,6 +80,7 @@ class SafetyLayer(TensorDictModuleBase):
         self.constraint = constraint
         self.soft, self.rho, self.low, self.high = soft, float(rho), float(low), float(high)
         self.solver, self.differentiable, self.decay = solver, differentiable, float(decay)
+        self.disturbance = float(disturbance)
         self.observation_key, self.action_key = observation_key, action_key
         self.raw_action_key, self.slack_key = raw_action_key, slack_key
         self.infeasible_key, self.intervention_key = infeasible_key, intervention_key
@@ -90,7 +97,8 @@ class SafetyLayer(TensorDictModuleBase):
             action = action.detach()
         with torch.no_grad():
             signal = self.constraint.signal(observation).reshape(state.shape[0], -1)
-            G, h = self.model.linearized_constraints(state, signal, self.constraint.bound, self.decay)
+            G, h = self.model.linearized_constraints(state, signal, self.constraint.bound,
+                                                         self.decay, self.disturbance)
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=self.low, high=self.high, solver=self.solver)
         safe = result.action.reshape(raw.shape)

@@ -57,20 +57,27 @@ class ConstraintModel(nn.Module):
         g, drift = self(state)
         return signal + drift + torch.einsum("bkn,bn->bk", g, action)
 
-    def linearized_constraints(self, state: Tensor, signal: Tensor, bound, decay: float = 1.0
-                               ) -> tuple[Tensor, Tensor]:
+    def linearized_constraints(self, state: Tensor, signal: Tensor, bound, decay: float = 1.0,
+                               disturbance: float = 0.0) -> tuple[Tensor, Tensor]:
         """(G, h) of the projection's ``G a <= h``: the predicted next signal may close at most the
-        share ``decay`` of the current gap to the bound,
+        share ``decay`` of the current gap to the bound, whatever a disturbance of size
+        ``disturbance`` does,
 
-            c(x) + h(x) + g(x)^T a <= C + (1 - decay) (c(x) - C),  i.e.  G = g, h = decay (C - c) - h(x).
+            c(x) + h(x) + g(x)^T (a + w) <= C + (1 - decay) (c(x) - C)  for every |w|_inf <= disturbance,
+            i.e.  G = g,  h = decay (C - c) - h(x) - disturbance * ||g||_1.
 
         ``decay = 1`` is the paper's one-step condition c(x') <= C. ``decay`` in (0, 1) is a
         discrete-time control-barrier condition: far from the bound it slows the approach
         early; past the bound (c > C) it asks for a recovery of ``decay`` times the excess
-        instead of all of it in one step.
+        instead of all of it in one step. ``disturbance > 0`` gives robust rows for a
+        disturbance added to the executed action (in action units, per dimension, as the
+        ED case study's): each row is tightened by its worst case, max_w g^T w.
         """
         g, drift = self(state)
-        return g, decay * (bound - signal) - drift  # decay 1: (bound - signal) - drift, bit for bit
+        h = decay * (bound - signal) - drift  # decay 1: (bound - signal) - drift, bit for bit
+        if disturbance > 0:
+            h = h - disturbance * g.abs().sum(-1)
+        return g, h
 
     def config(self) -> dict:
         return {"state_dim": self.state_dim, "action_dim": self.action_dim,
