@@ -89,6 +89,7 @@ class SafetyConfig:
     solver: Solver = Solver.batched
     decay: float = 1.0  # share of the gap to the margin one step may close; 1 = the paper's constraint
     robust: bool = False  # tighten every row by the worst case of env.disturbance (robust rows)
+    error_margin: float = 0.0  # distance kept in reserve for the constraint model's prediction error
     differentiable: bool = False  # also project inside the actor loss
     model: ConstraintModelConfig = field(default_factory=ConstraintModelConfig)
 
@@ -220,6 +221,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
            safety.margin,
            f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
            f"set safety.margin >= {2 * env.agent_radius}")
+    _check(0 <= safety.error_margin < safety.margin, "safety.error_margin", safety.error_margin,
+           f"the reserve for model error must be >= 0 and below the margin {safety.margin}")
     _check(0 < safety.decay <= 1, "safety.decay", safety.decay,
            "the barrier decay must be in (0, 1] (1 is the paper's one-step constraint)")
     model = safety.model

@@ -274,3 +274,26 @@ def test_layer_refuses_a_bad_disturbance_bound(fitted_model, constraint):
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="disturbance=(-0.1|nan)"):
             SafetyLayer(model, constraint, disturbance=bad)
+
+
+def test_error_margin_keeps_that_much_distance_in_reserve(fitted_model, constraint):
+    """error_margin e lowers every row's h by e: the projected action's predicted next distance
+    exceeds the decayed target by at least e (hard, feasible instances)."""
+    from tensordict import TensorDict
+
+    model, _ = fitted_model
+    torch.manual_seed(3)
+    obs = torch.randn(32, N_AGENTS, 10) * 0.3
+    raw = torch.rand(32, N_AGENTS, 2) * 2 - 1
+    state, signal = obs.reshape(32, -1), constraint.signal(obs)
+    G, h = model.linearized_constraints(state, signal, constraint.bound, 0.5)
+    _, h_reserve = model.linearized_constraints(state, signal, constraint.bound, 0.5, 0.0, 0.02)
+    torch.testing.assert_close(h - h_reserve, torch.full_like(h, 0.02))
+    out = SafetyLayer(model, constraint, soft=False, decay=0.5, error_margin=0.02)(
+        TensorDict({keys.OBSERVATION: obs, keys.ACTION: raw}, [32]))
+    feasible = ~out.get(keys.INFEASIBLE)
+    rows = torch.einsum("bkn,bn->bk", G, out.get(keys.ACTION).reshape(32, -1)) - h
+    assert feasible.sum() >= 16 and (rows[feasible] <= -0.02 + 1e-6).all()
+    for bad in (-0.01, float("inf")):
+        with pytest.raises(ValueError, match="error_margin="):
+            SafetyLayer(model, constraint, error_margin=bad)

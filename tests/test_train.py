@@ -139,6 +139,8 @@ def test_wrong_override_fails_at_start_up_with_a_clear_message(override, message
     ("algo.ou_theta=0", "algo.ou_theta=0"),
     ("safety.decay=0", "safety.decay=0"),
     ("safety.decay=1.5", "safety.decay=1.5"),
+    ("safety.error_margin=-0.01", "safety.error_margin=-0.01"),
+    ("safety.error_margin=0.4", "safety.error_margin=0.4"),
     ("device=cuda:7", "device='cuda:7'"),
     ("device=tpu", "device='tpu'"),
 ])

@@ -57,7 +57,8 @@ class SafetyLayer(TensorDictModuleBase):
 
     def __init__(self, model: ConstraintModel, constraint: ConstraintSignals, *, soft: bool = True,
                  rho: float = 1000.0, low: float = -1.0, high: float = 1.0, solver: str = "batched",
-                 decay: float = 1.0, disturbance: float = 0.0, differentiable: bool = False,
+                 decay: float = 1.0, disturbance: float = 0.0, error_margin: float = 0.0,
+                 differentiable: bool = False,
                  observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
@@ -71,6 +72,9 @@ class SafetyLayer(TensorDictModuleBase):
         if not (math.isfinite(disturbance) and disturbance >= 0):
             raise ValueError(f"SafetyLayer: disturbance={disturbance}; the disturbance bound must be a finite "
                              f"value >= 0 (0 = no robust tightening).")
+        if not (math.isfinite(error_margin) and error_margin >= 0):
+            raise ValueError(f"SafetyLayer: error_margin={error_margin}; it must be a finite value >= 0 "
+                             f"(0 = trust the model's prediction).")
         if not low < high:
             raise ValueError(f"SafetyLayer: the action box low={low}, high={high} is empty.")
         if model.num_constraints != constraint.num_constraints:
@@ -80,7 +84,7 @@ class SafetyLayer(TensorDictModuleBase):
         self.constraint = constraint
         self.soft, self.rho, self.low, self.high = soft, float(rho), float(low), float(high)
         self.solver, self.differentiable, self.decay = solver, differentiable, float(decay)
-        self.disturbance = float(disturbance)
+        self.disturbance, self.error_margin = float(disturbance), float(error_margin)
         self.observation_key, self.action_key = observation_key, action_key
         self.raw_action_key, self.slack_key = raw_action_key, slack_key
         self.infeasible_key, self.intervention_key = infeasible_key, intervention_key
@@ -98,7 +102,7 @@ class SafetyLayer(TensorDictModuleBase):
         with torch.no_grad():
             signal = self.constraint.signal(observation).reshape(state.shape[0], -1)
             G, h = self.model.linearized_constraints(state, signal, self.constraint.bound,
-                                                         self.decay, self.disturbance)
+                                                         self.decay, self.disturbance, self.error_margin)
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=self.low, high=self.high, solver=self.solver)
         safe = result.action.reshape(raw.shape)
