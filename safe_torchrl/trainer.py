@@ -186,23 +186,12 @@ class Trainer:
                 self.logger.log_scalar(name, float(value), step=step)
 
     # -- test ------------------------------------------------------------------
-    @torch.no_grad()
     def test(self) -> tuple[Episodes, StepRates]:
-        """``test_episodes`` episodes in parallel, no exploration noise, safety layer on.
-
-        Runs on its own streams (seed + 10000) under rng_preserved(): the test phase
-        neither depends on nor changes the training streams."""
-        cfg = self.cfg
-        if cfg.test_episodes == 0:
+        """``test_episodes`` episodes in parallel, no exploration noise, safety layer on."""
+        if self.cfg.test_episodes == 0:
             return Episodes(), StepRates()
-        with rng_preserved():
-            seed_everything(cfg.seed + 10_000)
-            env = build_env(cfg, num_envs=cfg.test_episodes, seed=cfg.seed + 10_000, device=cfg.device)
-            policy = TensorDictSequential(self.actor, *([self.safety_layer] if self.safety_layer else []))
-            with set_exploration_type(ExplorationType.DETERMINISTIC):
-                rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
-            env.close()
-        episodes = EpisodeTracker(cfg.test_episodes, cfg.env.agent_radius).update(rollout)
+        rollout = test_rollout(self.cfg, self.actor, self.safety_layer)
+        episodes = EpisodeTracker(self.cfg.test_episodes, self.cfg.env.agent_radius).update(rollout)
         return episodes, StepRates().add(rollout)
 
     # -- outputs ---------------------------------------------------------------
@@ -212,6 +201,24 @@ class Trainer:
         if self.safety_layer is not None:
             save_constraint_model(self.run_dir / "constraint_model.pt", self.safety_layer.model,
                                   constraint_model_config(self.cfg), self.fit_report)
+
+
+@torch.no_grad()
+def test_rollout(cfg: DictConfig, actor, safety_layer=None) -> TensorDictBase:
+    """The test phase's rollout: ``test_episodes`` episodes in parallel, no exploration noise,
+    the safety layer (if any) after the actor.
+
+    Runs on its own streams (seed + 10000) under rng_preserved(): the test phase neither
+    depends on nor changes the training streams, and a saved run's test phase can be
+    replayed from its config and weights alone."""
+    with rng_preserved():
+        seed_everything(cfg.seed + 10_000)
+        env = build_env(cfg, num_envs=cfg.test_episodes, seed=cfg.seed + 10_000, device=cfg.device)
+        policy = TensorDictSequential(actor, *([safety_layer] if safety_layer else []))
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
+        env.close()
+    return rollout
 
 
 def train(cfg: DictConfig, run_dir: str | Path) -> dict:

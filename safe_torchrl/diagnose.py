@@ -1,0 +1,127 @@
+"""Why a finished run's test episodes still collide: replay its test phase and ask the layer.
+
+    python -m safe_torchrl.diagnose <run dir> [--json out.json]
+
+Rebuilds the env, actor and safety layer from the run's ``metrics.json`` config and
+saved weights, replays the test phase exactly (same seed, same streams, so the
+collision count equals the run's ``test/collisions_total``), and sorts every new
+contact (an unordered pair at >= 2 * radius that is closer after the step) by its
+cause at the step before:
+
+- ``infeasible``: the hard QP had no solution and the clipped raw action went through;
+- ``slack``: the soft QP chose to break one of the pair's rows (slack > 1e-6);
+- ``disturbance``: the layer's action kept the predicted distance at contact or above,
+  but with the executed (disturbed) action the model itself predicts contact;
+- ``model_error``: the rows held for the action that was executed, and the pair reached
+  contact anyway: the constraint model's prediction was wrong by more than the gap.
+
+It also prints the model's prediction error for pairs near the margin, the number a
+``safety.error_margin`` should cover.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from safe_torchrl import keys
+from safe_torchrl.builders import build_constraint, build_safety_layer
+from safe_torchrl.config import ConfigSchema, as_str
+from safe_torchrl.constraints import ordered_pairs, pairwise_distances
+from safe_torchrl.maddpg import make_actor
+from safe_torchrl.safety.store import load_constraint_model
+from safe_torchrl.trainer import test_rollout
+
+CAUSES = ("infeasible", "slack", "disturbance", "model_error")
+SLACK_TOL = 1e-6
+# What a run made before these keys existed computed (not today's defaults).
+PRE_ISSUE9_SAFETY = {"robust": False, "error_margin": 0.0}
+
+
+def load_run(run_dir: Path):
+    """(config, actor, safety layer or None) of a finished run, from its own files."""
+    stored = json.loads((run_dir / "metrics.json").read_text())["config"]
+    for key, before_it_existed in PRE_ISSUE9_SAFETY.items():
+        stored["safety"].setdefault(key, before_it_existed)
+    cfg = OmegaConf.merge(OmegaConf.structured(ConfigSchema), stored)
+    layer = None
+    if as_str(cfg.safety.strategy) != "none":
+        model, _, _ = load_constraint_model(run_dir / "constraint_model.pt")
+        layer = build_safety_layer(cfg, model.to(cfg.device))
+    obs_dim = 6 + 2 * (cfg.env.n_agents - 1)  # SafeNavigation's observation
+    actor = make_actor(cfg.env.n_agents, obs_dim, 2, list(cfg.algo.actor_hidden), cfg.device)
+    actor.load_state_dict(torch.load(run_dir / "actor.pt", map_location=cfg.device, weights_only=True))
+    return cfg, actor, layer
+
+
+@torch.no_grad()
+def diagnose(run_dir: str | Path) -> dict:
+    run_dir = Path(run_dir)
+    cfg, actor, layer = load_run(run_dir)
+    rollout = test_rollout(cfg, actor, layer)
+    contact = 2 * cfg.env.agent_radius
+    obs, next_obs = rollout[keys.OBSERVATION], rollout["next", keys.OBSERVATION]
+    distance, next_distance = pairwise_distances(obs[..., :2]), pairwise_distances(next_obs[..., :2])
+    n = cfg.env.n_agents
+    i, j = ordered_pairs(n)
+    upper = (i < j).nonzero().squeeze(-1)  # each unordered pair once: its (i < j) row
+    entering = (distance[..., upper] >= contact) & (next_distance[..., upper] < contact)  # [B, T, P]
+    result = {"run": str(run_dir), "test_collisions_total": int((next_distance[..., upper] < contact).sum()),
+              "new_contacts": int(entering.sum())}
+    if layer is None:
+        return result  # no layer, no cause to sort by
+    flat = obs.reshape(*obs.shape[:2], -1)
+    g, drift = layer.model(flat.reshape(-1, flat.shape[-1]))
+    g, drift = g.reshape(*flat.shape[:2], *g.shape[1:]), drift.reshape(*flat.shape[:2], -1)
+    signal = build_constraint(cfg).signal(obs)
+
+    def predicted_distance(action):  # the model's c(x') for the joint action, as a distance
+        return -(signal + drift + torch.einsum("btkn,btn->btk", g, action.reshape(*action.shape[:2], -1)))
+
+    safe_pred = predicted_distance(rollout[keys.ACTION])
+    executed_pred = predicted_distance(rollout["next", *keys.EXECUTED_ACTION])
+    slack = rollout[keys.SLACK]
+    # A pair's two rows (i, j) and (j, i): the cause counts if either row shows it.
+    row = {(a, b): k for k, (a, b) in enumerate(zip(i.tolist(), j.tolist()))}
+    partner = torch.tensor([row[(b, a)] for a, b in zip(i.tolist(), j.tolist())])[upper]
+    both = lambda x, reduce: reduce(x[..., upper], x[..., partner])  # noqa: E731
+    infeasible = rollout[keys.INFEASIBLE][..., None].expand_as(entering)
+    slacked = both(slack, torch.maximum) > SLACK_TOL
+    disturbed = (both(safe_pred, torch.minimum) >= contact) & (both(executed_pred, torch.minimum) < contact)
+    for cause, mask in (("infeasible", infeasible), ("slack", slacked & ~infeasible),
+                        ("disturbance", disturbed & ~slacked & ~infeasible)):
+        result[cause] = int((entering & mask).sum())  # each contact gets the first cause that applies
+    result["model_error"] = result["new_contacts"] - sum(result[c] for c in CAUSES[:3])
+    near = distance < cfg.safety.margin + 0.1
+    error = (executed_pred - next_distance)[near]
+    if error.numel():
+        result["prediction_error_near_margin"] = {
+            "pairs": int(error.numel()), "mean": float(error.mean()), "std": float(error.std()),
+            "overestimate_p99": float(error.quantile(0.99)), "overestimate_max": float(error.max())}
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories (with metrics.json and weights)")
+    parser.add_argument("--json", type=Path, help="also write the results to this file")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    results = [diagnose(run) for run in args.runs]
+    for r in results:
+        err = r.get("prediction_error_near_margin", {})
+        print(f"{r['run']}: {r['test_collisions_total']} collision pair-steps, {r['new_contacts']} new contacts: "
+              + ", ".join(f"{c} {r[c]}" for c in CAUSES if c in r)
+              + (f"; prediction error near the margin: std {err['std']:.4f}, over-estimate p99 "
+                 f"{err['overestimate_p99']:.4f}, max {err['overestimate_max']:.4f}" if err else ""))
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
