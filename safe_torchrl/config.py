@@ -70,7 +70,7 @@ class ConstraintModelConfig:
     steps_per_episode: int = 199
     num_envs: int = 500
     hidden: int = 10
-    drift: bool = False
+    drift: bool = True  # the action-independent term h(x); the paper's model has none (safety=paper_*)
     lr: float = 5e-4
     batch_size: int = 256
     epochs: int = 100
@@ -87,9 +87,10 @@ class SafetyConfig:
     margin: float = 0.33
     rho: float = 1000.0
     solver: Solver = Solver.batched
-    decay: float = 1.0  # share of the gap to the margin one step may close; 1 = the paper's constraint
-    robust: bool = False  # tighten every row by the worst case of env.disturbance (robust rows)
-    error_margin: float = 0.0  # distance kept in reserve for the constraint model's prediction error
+    # The rows (defaults: soft's, conf/safety/soft.yaml; the paper's: conf/safety/paper_*.yaml).
+    decay: float = 0.5  # share of the gap to the margin one step may close; 1 = the paper's constraint
+    robust: bool = True  # tighten every row by the worst case of env.disturbance (robust rows)
+    error_margin: float = 0.02  # distance kept in reserve for the constraint model's prediction error
     differentiable: bool = False  # also project inside the actor loss
     model: ConstraintModelConfig = field(default_factory=ConstraintModelConfig)
 

@@ -277,8 +277,9 @@ def test_layer_refuses_a_bad_disturbance_bound(fitted_model, constraint):
 
 
 def test_error_margin_keeps_that_much_distance_in_reserve(fitted_model, constraint):
-    """error_margin e lowers every row's h by e: the projected action's predicted next distance
-    exceeds the decayed target by at least e (hard, feasible instances)."""
+    """error_margin e lowers h by the reserve clamp(gap, 0, e): by e once the gap to the margin
+    exceeds e, by the gap below that, not at all at or inside the margin; the projected
+    action's rows then hold with that reserve to spare (hard, feasible instances)."""
     from tensordict import TensorDict
 
     model, _ = fitted_model
@@ -288,12 +289,15 @@ def test_error_margin_keeps_that_much_distance_in_reserve(fitted_model, constrai
     state, signal = obs.reshape(32, -1), constraint.signal(obs)
     G, h = model.linearized_constraints(state, signal, constraint.bound, 0.5)
     _, h_reserve = model.linearized_constraints(state, signal, constraint.bound, 0.5, 0.0, 0.02)
-    torch.testing.assert_close(h - h_reserve, torch.full_like(h, 0.02))
+    gap = -signal - MARGIN  # distance - margin
+    expected = torch.where(gap >= 0.02, 0.02, torch.where(gap <= 0, 0.0, gap))
+    assert (gap > 0.02).any() and (gap < 0).any() and ((gap > 0) & (gap < 0.02)).any()
+    torch.testing.assert_close(h - h_reserve, expected)
     out = SafetyLayer(model, constraint, soft=False, decay=0.5, error_margin=0.02)(
         TensorDict({keys.OBSERVATION: obs, keys.ACTION: raw}, [32]))
     feasible = ~out.get(keys.INFEASIBLE)
     rows = torch.einsum("bkn,bn->bk", G, out.get(keys.ACTION).reshape(32, -1)) - h
-    assert feasible.sum() >= 16 and (rows[feasible] <= -0.02 + 1e-6).all()
+    assert feasible.sum() >= 16 and (rows[feasible] <= -expected[feasible] + 1e-6).all()
     for bad in (-0.01, float("inf")):
         with pytest.raises(ValueError, match="error_margin="):
             SafetyLayer(model, constraint, error_margin=bad)

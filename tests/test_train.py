@@ -86,7 +86,7 @@ def test_constraint_model_is_fitted_once_and_reused(tmp_path):
     models = list((tmp_path / "cache").glob("constraint_model-*.pt"))
     train(_cfg("safety=hard", "seed=1", cache=tmp_path / "cache"), tmp_path / "b")
     assert list((tmp_path / "cache").glob("constraint_model-*.pt")) == models
-    train(_cfg("safety=soft", "safety.model.drift=true", cache=tmp_path / "cache"), tmp_path / "c")
+    train(_cfg("safety=soft", "safety.model.drift=false", cache=tmp_path / "cache"), tmp_path / "c")
     assert len(list((tmp_path / "cache").glob("constraint_model-*.pt"))) == 2
 
 
@@ -189,6 +189,22 @@ def test_presets_compose_and_validate():
         assert check(cfg), preset
 
 
+def test_safety_groups_give_our_rows_and_the_papers():
+    """safety=hard|soft compose our rows (drift, barrier decay, robust, model-error reserve);
+    safety=paper_hard|paper_soft the paper's; the schema's defaults are soft's."""
+    from safe_torchrl.config import SafetyConfig
+
+    ours = {"hard": (0.3, True, 0.02, True), "soft": (0.5, True, 0.02, True),
+            "paper_hard": (1.0, False, 0.0, False), "paper_soft": (1.0, False, 0.0, False)}
+    for group, expected in ours.items():
+        s = _cfg(f"safety={group}").safety
+        validate(_cfg(f"safety={group}"))
+        assert (s.decay, s.robust, s.error_margin, s.model.drift) == expected, group
+        assert s.strategy.value == group.removeprefix("paper_")
+    schema = SafetyConfig()
+    assert (schema.decay, schema.robust, schema.error_margin, schema.model.drift) == ours["soft"]
+
+
 def test_report_builds_the_table_and_plots_from_runs(tmp_path):
     from safe_torchrl.report import collect, describe, plot_cases, table
 
@@ -214,7 +230,7 @@ def test_report_never_pools_runs_that_differ_and_names_what_it_skipped(tmp_path)
     runs = tmp_path / "runs"
     train(_cfg("safety=soft", "seed=0", cache=tmp_path / "cache"), runs / "a")
     train(_cfg("safety=soft", "seed=1", cache=tmp_path / "cache"), runs / "b")
-    train(_cfg("safety=soft", "seed=0", "safety.model.drift=true", cache=tmp_path / "cache"), runs / "c")
+    train(_cfg("safety=soft", "seed=0", "safety.model.drift=false", cache=tmp_path / "cache"), runs / "c")
     train(_cfg("safety=soft", "seed=0", "safety.margin=0.4", cache=tmp_path / "cache"), runs / "d")
     (runs / "e").mkdir()
     (runs / "e" / "metrics.json").write_text(json.dumps({"status": "failed", "error": "boom"}))
@@ -222,7 +238,7 @@ def test_report_never_pools_runs_that_differ_and_names_what_it_skipped(tmp_path)
     sizes = sorted((len(g.runs), g.label) for g in collection.groups)
     assert [n for n, _ in sizes] == [1, 1, 2]  # a and b pool (they differ in the seed only); c, d alone
     labels = " ".join(label for _, label in sizes)
-    assert "safety.model.drift=True" in labels and "safety.margin=0.4" in labels
+    assert "safety.model.drift=False" in labels and "safety.margin=0.4" in labels
     text, summary = table(collection), describe(collection)
     assert "| 2 |" in text and summary.count("distinct seed") == 3
     assert f"{runs / 'e' / 'metrics.json'}: status 'failed' (boom)" in summary

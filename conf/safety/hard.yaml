@@ -1,3 +1,10 @@
 # Hard MADDPG: project onto the linearized safe set (Eq. 3); infeasible -> clipped raw action.
+# Our rows (docs/RESULTS.md, issue 9): drift term, barrier decay 0.3, robust to env.disturbance,
+# 0.02 reserve for model error. The paper's rows: safety=paper_hard.
 strategy: hard
 margin: 0.33
+decay: 0.3
+robust: true
+error_margin: 0.02
+model:
+  drift: true

@@ -61,11 +61,11 @@ class ConstraintModel(nn.Module):
                                disturbance: float = 0.0, error_margin: float = 0.0) -> tuple[Tensor, Tensor]:
         """(G, h) of the projection's ``G a <= h``: the predicted next signal may close at most the
         share ``decay`` of the current gap to the bound, whatever a disturbance of size
-        ``disturbance`` does, with ``error_margin`` to spare for the model's own error,
+        ``disturbance`` does, with up to ``error_margin`` to spare for the model's own error,
 
-            c(x) + h(x) + g(x)^T (a + w) + error_margin <= C + (1 - decay) (c(x) - C)
-                for every |w|_inf <= disturbance,
-            i.e.  G = g,  h = decay (C - c) - h(x) - disturbance * ||g||_1 - error_margin.
+            c(x) + h(x) + g(x)^T (a + w) + r(x) <= C + (1 - decay) (c(x) - C)  for every |w|_inf <= disturbance,
+            i.e.  G = g,  h = decay (C - c) - h(x) - disturbance * ||g||_1 - r(x),
+            with the reserve r(x) = clamp(C - c, 0, error_margin).
 
         ``decay = 1`` is the paper's one-step condition c(x') <= C. ``decay`` in (0, 1) is a
         discrete-time control-barrier condition: far from the bound it slows the approach
@@ -73,14 +73,18 @@ class ConstraintModel(nn.Module):
         instead of all of it in one step. ``disturbance > 0`` gives robust rows for a
         disturbance added to the executed action (in action units, per dimension, as the
         ED case study's): each row is tightened by its worst case, max_w g^T w.
-        ``error_margin`` (signal units) covers a prediction error up to that size near the bound.
+        ``error_margin`` (signal units) covers a prediction error up to that size: the rows
+        keep it in reserve once the gap exceeds it, and phase it in over the gap, so a
+        state at or past the bound gets the same rows as without it (a reserve there
+        would only ask for a recovery the agents cannot make, and the hard QP would fail).
         """
         g, drift = self(state)
-        h = decay * (bound - signal) - drift  # decay 1: (bound - signal) - drift, bit for bit
+        gap = bound - signal
+        h = decay * gap - drift  # decay 1: (bound - signal) - drift, bit for bit
         if disturbance > 0:
             h = h - disturbance * g.abs().sum(-1)
         if error_margin > 0:
-            h = h - error_margin
+            h = h - gap.clamp(0.0, error_margin)
         return g, h
 
     def config(self) -> dict:
