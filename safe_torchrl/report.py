@@ -34,6 +34,10 @@ COLUMNS = [("train/reward_mean", "reward (training)"), ("train/collisions_total"
            ("timing.train_s", "training time (s)")]
 STRATEGY_ORDER = {"none": 0, "hard": 1, "soft": 2}
 METHOD = {"none": "MADDPG", "hard": "hard MADDPG", "soft": "soft MADDPG"}
+# Ratios of a group's mean to its unconstrained baseline's mean of the same metric.
+RATIOS = [("train/collisions_total", "collisions, training, vs MADDPG"),
+          ("train/collisions_new", "new collisions, training, vs MADDPG"),
+          ("test/collisions_new", "new collisions, test, vs MADDPG")]
 # Settings that do not change what a run computes; every other one separates groups.
 OPERATIONAL = {"seed", "progress", "logger", "threads", "safety.model.cache_dir"}
 
@@ -187,19 +191,22 @@ def _mean(group: Group, key: str) -> float | None:
 
 
 def table(collection: Collection) -> str:
-    """The results table: mean (95% CI) over seeds per group, plus training collisions and time
-    (training time where the runs record it, else wall time) relative to the matching
-    unconstrained group (ratio of the means). A column no run has (e.g. the collision split,
-    in runs from before it existed) is left out."""
+    """The results table: mean (95% CI) over seeds per group, plus collisions (all, and new
+    ones in training and test) and time (training time where the runs record it, else wall
+    time) relative to the matching unconstrained group (ratio of the means). A column no run
+    has (e.g. the collision split, in runs from before it existed) is left out."""
     columns = [(key, name) for key, name in COLUMNS if any(_values(g, key) for g in collection.groups)]
-    names = [name for _, name in columns] + ["collisions, training, vs MADDPG", "time vs MADDPG"]
+    present = {key for key, _ in columns}
+    time_key = "timing.train_s" if "timing.train_s" in present else "wall_time_s"
+    ratios = [(key, name, "{:.2%}") for key, name in RATIOS if key in present] + [(time_key, "time vs MADDPG",
+                                                                                   "{:.2f}x")]
+    names = [name for _, name in columns] + [name for _, name, _ in ratios]
     header = "| case | method | settings | seeds | episodes | " + " | ".join(names) + " |"
     lines = [header, "|" + "---|" * (5 + len(names))]
     for group in collection.groups:
         cells = [mean_ci(_values(group, key)) if _values(group, key) else "-" for key, _ in columns]
         base = baseline(collection, group)
-        time_key = "timing.train_s" if any(key == "timing.train_s" for key, _ in columns) else "wall_time_s"
-        for key, fmt in (("train/collisions_total", "{:.2%}"), (time_key, "{:.2f}x")):
+        for key, _, fmt in ratios:
             num, den = _mean(group, key), _mean(base, key) if base else None
             cells.append(fmt.format(num / den) if num is not None and den else "-")
         method = METHOD.get(group.strategy, group.strategy)
