@@ -126,6 +126,10 @@ class ConfigSchema:
     experiment: str = "default"
     episodes: int = 8000
     test_episodes: int = 100
+    # A short deterministic test during training, every test_every iterations (None: 4 points
+    # over the run; 0: none), with test_episodes_periodic episodes.
+    test_every: Optional[int] = None
+    test_episodes_periodic: int = 20
     seed: int = 0
     device: str = "cpu"
     threads: int = 1  # torch threads (0 = torch's default); 1 measured fastest here, see docs/BENCHMARKS.md
@@ -251,6 +255,9 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
            f"it must be in [0, algo.ou_sigma_init={algo.ou_sigma_init}]")
     _check(cfg.episodes >= 1, "episodes", cfg.episodes, "train for at least 1 episode")
     _check(cfg.test_episodes >= 0, "test_episodes", cfg.test_episodes, "it must be >= 0")
+    _check(cfg.test_every is None or cfg.test_every >= 0, "test_every", cfg.test_every,
+           "use a number of iterations >= 0 (0 = no periodic test), or null for 4 tests over the run")
+    _check(cfg.test_episodes_periodic >= 1, "test_episodes_periodic", cfg.test_episodes_periodic, "it must be >= 1")
     _check(cfg.threads >= 0, "threads", cfg.threads, "use 0 (torch default) or a positive thread count")
     logger = as_str(cfg.logger)
     package = LOGGER_PACKAGES.get(logger)

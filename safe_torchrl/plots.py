@@ -16,7 +16,11 @@ def plot_training(history: list[dict], run_dir: str | Path) -> None:
                               ("collisions.png", "train/collisions_cumulative", "cumulative collisions")):
         rows = [(e, row[key]) for e, row in zip(episodes, history) if key in row]
         fig, ax = plt.subplots(figsize=(6, 4))
-        ax.plot([e for e, _ in rows], [v for _, v in rows])
+        ax.plot([e for e, _ in rows], [v for _, v in rows], label="training")
+        tests = [(e, row["test/reward_mean"]) for e, row in zip(episodes, history) if "test/reward_mean" in row]
+        if key == "train/reward_mean" and tests:  # the periodic test (no noise, layer on)
+            ax.plot([e for e, _ in tests], [v for _, v in tests], "o--", label="periodic test")
+            ax.legend()
         ax.set_xlabel("training episodes")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)

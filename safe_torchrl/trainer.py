@@ -107,6 +107,7 @@ class Trainer:
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(algo.buffer_size, device=self.device),
                                              sampler=RandomSampler(), batch_size=algo.batch_size)
         self.logger = get_logger(as_str(cfg.logger), logger_name=str(self.run_dir), experiment_name="log")
+        self.logger.log_hparams(flat_config(cfg))
         self.history: list[dict] = []
         self.faults = {"nonfinite_updates": 0}
         self.train_rates = StepRates()
@@ -168,8 +169,10 @@ class Trainer:
                        "train/collisions_cumulative": sum(all_episodes.collisions),
                        "train/episodes_cumulative": len(all_episodes),
                        **{f"train/{k}": v for k, v in losses.items()}}
+                if self.periodic_test_due(iteration):
+                    row.update(self.periodic_test())
                 self.history.append(row)
-                self._log(row, iteration)
+                self._log(row, row["frames"])
                 bar.update(1)
                 bar.set_postfix(reward=f"{row.get('train/reward_mean', float('nan')):.1f}",
                                 collisions=row["train/collisions_cumulative"])
@@ -179,20 +182,35 @@ class Trainer:
         return all_episodes
 
     def _log(self, row: dict, step: int) -> None:
+        """Every scalar of ``row`` at ``step`` (collected frames, TorchRL's examples' convention)."""
         if self.logger is None:
             return
         for name, value in row.items():
-            if name != "iteration":
+            if name not in ("iteration", "frames"):
                 self.logger.log_scalar(name, float(value), step=step)
 
     # -- test ------------------------------------------------------------------
-    def test(self) -> tuple[Episodes, StepRates]:
-        """``test_episodes`` episodes in parallel, no exploration noise, safety layer on."""
-        if self.cfg.test_episodes == 0:
+    def test(self, num_episodes: int | None = None) -> tuple[Episodes, StepRates]:
+        """``num_episodes`` (default ``test_episodes``) episodes in parallel, no exploration
+        noise, safety layer on."""
+        num_episodes = self.cfg.test_episodes if num_episodes is None else num_episodes
+        if num_episodes == 0:
             return Episodes(), StepRates()
-        rollout = test_rollout(self.cfg, self.actor, self.safety_layer)
-        episodes = EpisodeTracker(self.cfg.test_episodes, self.cfg.env.agent_radius).update(rollout)
+        rollout = test_rollout(self.cfg, self.actor, self.safety_layer, num_episodes)
+        episodes = EpisodeTracker(num_episodes, self.cfg.env.agent_radius).update(rollout)
         return episodes, StepRates().add(rollout)
+
+    def periodic_test_due(self, iteration: int) -> bool:
+        every = self.cfg.test_every
+        if every is None:
+            every = math.ceil(self.iterations / 4)
+        return every > 0 and (iteration + 1) % every == 0
+
+    def periodic_test(self) -> dict[str, float]:
+        """The short test during training, as ``test/*`` metrics (its own streams: training is
+        unchanged by it)."""
+        episodes, rates = self.test(self.cfg.test_episodes_periodic)
+        return {**summarize(episodes, "test"), **{f"test/{k}": v for k, v in rates.rates().items()}}
 
     # -- outputs ---------------------------------------------------------------
     def save_weights(self) -> None:
@@ -203,17 +221,29 @@ class Trainer:
                                   constraint_model_config(self.cfg), self.fit_report)
 
 
+def flat_config(cfg: DictConfig) -> dict[str, str | int | float | bool]:
+    """The resolved config as one level of dotted keys (what every logger's log_hparams takes)."""
+    def walk(node, prefix):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                yield from walk(value, f"{prefix}{key}.")
+        else:
+            yield prefix[:-1], node if isinstance(node, (int, float, bool, str)) else str(node)
+    return dict(walk(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True), ""))
+
+
 @torch.no_grad()
-def test_rollout(cfg: DictConfig, actor, safety_layer=None) -> TensorDictBase:
-    """The test phase's rollout: ``test_episodes`` episodes in parallel, no exploration noise,
-    the safety layer (if any) after the actor.
+def test_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: int | None = None) -> TensorDictBase:
+    """The test phase's rollout: ``num_episodes`` (default ``test_episodes``) episodes in
+    parallel, no exploration noise, the safety layer (if any) after the actor.
 
     Runs on its own streams (seed + 10000) under rng_preserved(): the test phase neither
     depends on nor changes the training streams, and a saved run's test phase can be
     replayed from its config and weights alone."""
     with rng_preserved():
         seed_everything(cfg.seed + 10_000)
-        env = build_env(cfg, num_envs=cfg.test_episodes, seed=cfg.seed + 10_000, device=cfg.device)
+        num_envs = cfg.test_episodes if num_episodes is None else num_episodes
+        env = build_env(cfg, num_envs=num_envs, seed=cfg.seed + 10_000, device=cfg.device)
         policy = TensorDictSequential(actor, *([safety_layer] if safety_layer else []))
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)

@@ -298,3 +298,29 @@ def test_the_fit_leaves_every_global_stream_as_it_found_it(tmp_path):
     assert torch.equal(before["vmas"][0], after["vmas"][0]) and before["vmas"][2] == after["vmas"][2]
     assert before["random"] == after["random"]
     assert all(np.array_equal(a, b) for a, b in zip(before["numpy"][1:2], after["numpy"][1:2]))
+
+
+def test_periodic_test_metrics_are_logged_at_frame_steps_and_leave_training_unchanged(tmp_path):
+    """test_every=1: a test row in every iteration, logged at the collected-frame count; the
+    hyperparameters logged once; the training metrics equal a run without periodic tests."""
+    import csv
+
+    with_tests = train(_cfg("safety=soft", "env.init=unsafe", "test_every=1", cache=tmp_path / "cache"),
+                       tmp_path / "a")
+    without = train(_cfg("safety=soft", "env.init=unsafe", "test_every=0", cache=tmp_path / "cache"),
+                    tmp_path / "b")
+    rows = with_tests["iterations"]
+    assert all("test/reward_mean" in row and row["test/episodes"] == 4 for row in rows)
+    assert not any("test/reward_mean" in row for row in without["iterations"])
+    assert [{k: v for k, v in row.items() if not k.startswith("test/")} for row in rows] == without["iterations"]
+    assert {k: v for k, v in with_tests.items() if k.startswith(("train/", "test/"))} == \
+        {k: v for k, v in without.items() if k.startswith(("train/", "test/"))}
+    scalars = next((tmp_path / "a" / "log").rglob("test/reward_mean.csv")).read_text().splitlines()
+    steps = [int(float(line.split(",")[0])) for line in scalars if line.strip()]
+    assert steps == [row["frames"] for row in rows] and steps[0] == 4 * 20
+    assert list((tmp_path / "a" / "log").rglob("hparams*")), "log_hparams wrote nothing"
+
+
+def test_default_periodic_test_runs_four_times(tmp_path):
+    metrics = train(_cfg("safety=none", "episodes=32", cache=tmp_path / "cache"), tmp_path / "run")
+    assert sum("test/reward_mean" in row for row in metrics["iterations"]) == 4

@@ -3,6 +3,7 @@
 experiment: smoke
 episodes: 8
 test_episodes: 4
+test_episodes_periodic: 4
 progress: false
 env:
   num_envs: 4
