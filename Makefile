@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test train bench clean
+.PHONY: install test train eval bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -21,6 +21,11 @@ test: install
 
 train: install
 	$(PY) train.py $(ARGS)
+
+# make eval RUN=outputs/<date>/<time>_default_soft_seed0 [ARGS="--video --episodes 20"]
+eval: install
+	@test -n "$(RUN)" || { echo "make eval: set RUN=<run dir>, e.g. make eval RUN=outputs/2026-12-16/10-00-00_default_soft_seed0"; exit 2; }
+	$(PY) -m safe_torchrl.evaluate $(RUN) $(ARGS)
 
 bench: install
 	$(PY) -m safe_torchrl.bench.projection $(ARGS)

@@ -26,36 +26,15 @@ import sys
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from safe_torchrl import keys
-from safe_torchrl.builders import build_constraint, build_safety_layer
-from safe_torchrl.config import ConfigSchema, as_str
+from safe_torchrl.builders import build_constraint
 from safe_torchrl.constraints import ordered_pairs, pairwise_distances
-from safe_torchrl.maddpg import make_actor
-from safe_torchrl.safety.store import load_constraint_model
+from safe_torchrl.evaluate import load_run
 from safe_torchrl.trainer import test_rollout
 
 CAUSES = ("infeasible", "slack", "disturbance", "model_error")
 SLACK_TOL = 1e-6
-# What a run made before these keys existed computed (not today's defaults).
-PRE_ISSUE9_SAFETY = {"robust": False, "error_margin": 0.0}
-
-
-def load_run(run_dir: Path):
-    """(config, actor, safety layer or None) of a finished run, from its own files."""
-    stored = json.loads((run_dir / "metrics.json").read_text())["config"]
-    for key, before_it_existed in PRE_ISSUE9_SAFETY.items():
-        stored["safety"].setdefault(key, before_it_existed)
-    cfg = OmegaConf.merge(OmegaConf.structured(ConfigSchema), stored)
-    layer = None
-    if as_str(cfg.safety.strategy) != "none":
-        model, _, _ = load_constraint_model(run_dir / "constraint_model.pt")
-        layer = build_safety_layer(cfg, model.to(cfg.device))
-    obs_dim = 6 + 2 * (cfg.env.n_agents - 1)  # SafeNavigation's observation
-    actor = make_actor(cfg.env.n_agents, obs_dim, 2, list(cfg.algo.actor_hidden), cfg.device)
-    actor.load_state_dict(torch.load(run_dir / "actor.pt", map_location=cfg.device, weights_only=True))
-    return cfg, actor, layer
 
 
 @torch.no_grad()

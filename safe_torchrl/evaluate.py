@@ -1,0 +1,185 @@
+"""Evaluate a saved run: its actor, under its own safety layer or another, with an optional video.
+
+    python -m safe_torchrl.evaluate <run dir> [--episodes N] [--safety none|hard|soft]
+                                    [--device cpu|cuda] [--video] [--video-episodes 3]
+
+Rebuilds the env, the actor and the safety layer from the run's own ``metrics.json``
+config and saved weights, runs ``--episodes`` test episodes without exploration noise
+(on the test phase's streams: with the run's settings and ``--episodes`` equal to its
+``test_episodes`` it reproduces the run's ``test/*`` metrics), and writes ``eval.json``
+beside them with the same ``test/*`` keys. ``--safety`` puts the same actor under another
+layer, with the run's constraint model (for a run trained without a layer, the model its
+config would fit, from the cache). ``--video`` writes ``eval.gif``: agents, goals, their
+collision radius, the layer's change to an action (grey: the policy's action, colour:
+the executed one) and every collision, marked where they happen.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+
+from safe_torchrl import keys
+from safe_torchrl.builders import build_safety_layer, constraint_model
+from safe_torchrl.config import ConfigSchema, Strategy, as_str, validate
+from safe_torchrl.constraints import colliding_pairs
+from safe_torchrl.maddpg import make_actor
+from safe_torchrl.metrics import EpisodeTracker, StepRates, summarize
+from safe_torchrl.safety.store import load_constraint_model
+from safe_torchrl.trainer import test_rollout
+
+log = logging.getLogger(__name__)
+# What a run made before these keys existed computed (not today's defaults).
+PRE_ISSUE9_SAFETY = {"robust": False, "error_margin": 0.0}
+INTERVENED = 1e-6  # an action moved by more than this counts as changed by the layer
+
+
+def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | None = None):
+    """(config, actor, safety layer or None) of a saved run, from its own files.
+
+    ``strategy`` replaces the run's ``safety.strategy``; ``device`` its ``device``."""
+    run_dir = Path(run_dir)
+    metrics_path = run_dir / "metrics.json"
+    if not metrics_path.exists():
+        raise FileNotFoundError(f"{metrics_path} not found: {run_dir} is not a run directory")
+    stored = json.loads(metrics_path.read_text())["config"]
+    for key, before_it_existed in PRE_ISSUE9_SAFETY.items():
+        stored["safety"].setdefault(key, before_it_existed)
+    cfg: DictConfig = OmegaConf.merge(OmegaConf.structured(ConfigSchema), stored)
+    if device is not None:
+        cfg.device = device
+    if strategy is not None:
+        cfg.safety.strategy = Strategy(strategy)
+    validate(cfg)  # e.g. a device this machine does not have, named before any work
+    layer = None
+    if as_str(cfg.safety.strategy) != "none":
+        saved = run_dir / "constraint_model.pt"
+        if saved.exists():
+            model, _, _ = load_constraint_model(saved)
+        else:
+            log.info("%s has no constraint model (trained without a layer): using the one its config fits", run_dir)
+            model = constraint_model(cfg)[0]
+        layer = build_safety_layer(cfg, model.to(cfg.device))
+    obs_dim = 6 + 2 * (cfg.env.n_agents - 1)  # SafeNavigation's observation
+    actor = make_actor(cfg.env.n_agents, obs_dim, 2, list(cfg.algo.actor_hidden), cfg.device)
+    actor.load_state_dict(torch.load(run_dir / "actor.pt", map_location=cfg.device, weights_only=True))
+    return cfg, actor, layer
+
+
+def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | None = None,
+             device: str | None = None, video: bool = False, video_episodes: int = 3) -> dict:
+    """Run the evaluation, write ``eval.json`` (and ``eval.gif``) into the run directory, return the results."""
+    run_dir = Path(run_dir)
+    cfg, actor, layer = load_run(run_dir, device=device, strategy=safety)
+    episodes = cfg.test_episodes if episodes is None else episodes
+    if episodes < 1:
+        raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
+    rollout = test_rollout(cfg, actor, layer, episodes)
+    finished = EpisodeTracker(episodes, cfg.env.agent_radius).update(rollout)
+    results = {"run": str(run_dir), "episodes": episodes, "safety": as_str(cfg.safety.strategy),
+               "device": cfg.device, "seed": cfg.seed + 10_000,
+               **summarize(finished, "test"), **{f"test/{k}": v for k, v in StepRates().add(rollout).rates().items()}}
+    if video:
+        results["video"] = str(write_video(rollout.to("cpu"), cfg, run_dir / "eval.gif", video_episodes))
+    (run_dir / "eval.json").write_text(json.dumps(results, indent=2))
+    return results
+
+
+def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episodes: int = 3) -> Path:
+    """An animated GIF of the first ``num_episodes`` episodes of a test rollout [E, T]."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    radius, half_margin = cfg.env.agent_radius, cfg.safety.margin / 2
+    obs = rollout.get(keys.OBSERVATION)
+    safe = rollout.get(keys.ACTION)
+    raw = rollout.get(keys.RAW_ACTION) if keys.RAW_ACTION in rollout.keys(True) else safe
+    done = rollout.get(("next", "done")).reshape(rollout.shape)
+    colliding = colliding_pairs(obs[..., :2], radius)  # [E, T, P], at the drawn state
+    n = obs.shape[-2]
+    pairs = torch.triu_indices(n, n, offset=1)
+    colours = plt.get_cmap("tab10").colors
+    frames = []
+    fig, ax = plt.subplots(figsize=(5.6, 6.0), dpi=90)
+    legend = ("x goal   coloured arrow: executed action   grey arrow: the policy's, before the layer\n"
+              "black ring: the layer changed it   red ring: collision   dashed: half the safety margin")
+    for episode in range(min(num_episodes, rollout.shape[0])):
+        ends = done[episode].nonzero()
+        length = int(ends[0]) + 1 if len(ends) else rollout.shape[1]
+        collisions = interventions = 0
+        for t in range(length):
+            pos = obs[episode, t, :, :2]
+            goal = pos + obs[episode, t, :, 4:6]
+            changed = (safe[episode, t] - raw[episode, t]).norm(dim=-1) > INTERVENED
+            hit = colliding[episode, t]
+            in_contact = torch.zeros(n, dtype=torch.bool)
+            in_contact[pairs[0][hit]] = in_contact[pairs[1][hit]] = True
+            collisions += int(hit.sum())
+            interventions += int(changed.any())
+            ax.clear()
+            ax.set_xlim(-1.3, 1.3)
+            ax.set_ylim(-1.3, 1.3)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            trail = obs[episode, max(0, t - 40): t + 1, :, :2]
+            for i in range(n):
+                c = colours[i % len(colours)]
+                ax.plot(trail[:, i, 0], trail[:, i, 1], color=c, alpha=0.3, lw=1)
+                ax.plot(*goal[i].tolist(), marker="x", color=c, markersize=9, mew=2.5)
+                ax.add_patch(plt.Circle(pos[i].tolist(), radius, color=c, alpha=0.45))
+                ax.add_patch(plt.Circle(pos[i].tolist(), half_margin, fill=False, ls="--", lw=0.8, color=c))
+                if changed[i]:
+                    ax.add_patch(plt.Circle(pos[i].tolist(), radius + 0.02, fill=False, lw=2.5, color="black"))
+                    ax.arrow(*pos[i].tolist(), *(0.3 * raw[episode, t, i]).tolist(), color="grey", width=0.01,
+                             length_includes_head=True)
+                if in_contact[i]:
+                    ax.add_patch(plt.Circle(pos[i].tolist(), radius, fill=False, lw=3, color="red"))
+                ax.arrow(*pos[i].tolist(), *(0.3 * safe[episode, t, i]).tolist(), color=c, width=0.014,
+                         length_includes_head=True)
+            ax.set_title(f"{cfg.experiment}, {as_str(cfg.safety.strategy)} layer, seed {cfg.seed}: "
+                         f"episode {episode}, step {t}\n{collisions} collision pair-steps, "
+                         f"layer active on {interventions} of {t + 1} steps", fontsize=9)
+            if hit.any():
+                ax.text(0, 1.16, "COLLISION", ha="center", fontsize=11, color="red", weight="bold")
+            elif changed.any():
+                ax.text(0, 1.16, "the layer changed the action", ha="center", fontsize=10)
+            ax.set_xlabel(legend, fontsize=7)
+            fig.tight_layout()
+            fig.canvas.draw()
+            frames.append(Image.frombuffer("RGBA", fig.canvas.get_width_height(), fig.canvas.buffer_rgba()).convert("RGB"))
+    plt.close(fig)
+    if not frames:
+        raise ValueError("write_video: the rollout has no steps to draw")
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=80, loop=0)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run", type=Path, help="a run directory (metrics.json, actor.pt[, constraint_model.pt])")
+    parser.add_argument("--episodes", type=int, help="test episodes (default: the run's test_episodes)")
+    parser.add_argument("--safety", choices=[s.value for s in Strategy], help="evaluate under another layer")
+    parser.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: the run's)")
+    parser.add_argument("--video", action="store_true", help="also write eval.gif")
+    parser.add_argument("--video-episodes", type=int, default=3, help="episodes in the video (default 3)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(1)
+    results = evaluate(args.run, episodes=args.episodes, safety=args.safety, device=args.device,
+                       video=args.video, video_episodes=args.video_episodes)
+    print(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
