@@ -4,6 +4,7 @@
     python train.py safety=soft env.init=unsafe seed=3
     python train.py experiment=paper_ed safety=hard
     python train.py -m safety=none,hard,soft seed=0,1,2
+    python train.py resume=outputs/<date>/<time>_default_soft_seed0 [episodes=4000]
 """
 import sys
 
@@ -11,21 +12,30 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from safe_torchrl.config import register_configs, validate
+from safe_torchrl.config import register_configs, resume_config, validate
 
 register_configs()
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float:
+    from safe_torchrl.checkpoint import CheckpointError
+
     try:
         validate(cfg)  # before any compute
+        if cfg.resume:  # the stored run's config, with this command's overrides
+            cfg = resume_config(cfg, list(HydraConfig.get().overrides.task))
+            validate(cfg)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     from safe_torchrl.trainer import train
 
-    metrics = train(cfg, HydraConfig.get().runtime.output_dir)
+    try:
+        metrics = train(cfg, cfg.resume or HydraConfig.get().runtime.output_dir, resume=bool(cfg.resume))
+    except CheckpointError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
     return metrics.get("test/reward_mean", float("nan"))
 
 

@@ -129,6 +129,8 @@ class ConfigSchema:
     # A short deterministic test during training, every test_every iterations (None: 4 points
     # over the run; 0: none), with test_episodes_periodic episodes.
     test_every: Optional[int] = None
+    checkpoint_every: int = 1  # iterations between checkpoints (checkpoint.pt in the run dir); 0: none
+    resume: Optional[str] = None  # a run directory to continue from its checkpoint (train.py resume=<dir>)
     test_episodes_periodic: int = 20
     seed: int = 0
     device: str = "cpu"
@@ -138,8 +140,32 @@ class ConfigSchema:
 
 
 def register_configs() -> None:
+    """The schema in Hydra's ConfigStore, and the ``if_set`` resolver conf/config.yaml's run
+    directory uses (``${if_set:x,a,b}`` is a when x is set, else b: a resumed run continues in
+    its own directory)."""
+    if not OmegaConf.has_resolver("if_set"):
+        OmegaConf.register_new_resolver("if_set", lambda value, when_set, otherwise: when_set if value else otherwise)
     cs = ConfigStore.instance()
     cs.store(name="config_schema", node=ConfigSchema)
+
+
+def resume_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:
+    """The config of the run ``cfg.resume`` names: the one stored in its checkpoint, with the
+    command line's ``overrides`` (other than ``resume``) applied on top. Whether they may
+    change it is decided against the checkpoint (:func:`safe_torchrl.checkpoint.check_resumable`)."""
+    from safe_torchrl.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        stored = load_checkpoint(cfg.resume)["config"]
+    except CheckpointError as error:
+        raise ValueError(f"config: resume={cfg.resume!r} is invalid: {error}") from None
+    stored = OmegaConf.merge(OmegaConf.structured(ConfigSchema), stored)
+    for override in overrides:
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key != "resume":
+            OmegaConf.update(stored, key, OmegaConf.select(cfg, key), merge=False)
+    stored.resume = cfg.resume
+    return stored
 
 
 def _check(ok: bool, key: str, value: Any, rule: str) -> None:
@@ -257,6 +283,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(cfg.test_episodes >= 0, "test_episodes", cfg.test_episodes, "it must be >= 0")
     _check(cfg.test_every is None or cfg.test_every >= 0, "test_every", cfg.test_every,
            "use a number of iterations >= 0 (0 = no periodic test), or null for 4 tests over the run")
+    _check(cfg.checkpoint_every >= 0, "checkpoint_every", cfg.checkpoint_every,
+           "use a number of iterations >= 0 (0 = no checkpoints)")
     _check(cfg.test_episodes_periodic >= 1, "test_episodes_periodic", cfg.test_episodes_periodic, "it must be >= 1")
     _check(cfg.threads >= 0, "threads", cfg.threads, "use 0 (torch default) or a positive thread count")
     logger = as_str(cfg.logger)

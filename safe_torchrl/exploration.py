@@ -86,6 +86,12 @@ class OrnsteinUhlenbeckNoise(TensorDictModuleBase):
         # device, and the copy would never see anneal().
         self.register_buffer("state", torch.zeros(0, device=device), persistent=True)
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        saved = state_dict.get(prefix + "state")
+        if saved is not None and saved.shape != self.state.shape:  # the process is sized on first use
+            self.state = torch.empty_like(saved, device=self.state.device)  # (same layout as the saved one)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def anneal(self, index: int) -> float:
         """Set sigma for annealing step ``index`` (0-based) and return it."""
         self.sigma = linear_schedule(self.sigma_init, self.sigma_end, index, self.annealing_steps)

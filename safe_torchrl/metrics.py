@@ -67,6 +67,16 @@ class EpisodeTracker:
         self.starting = torch.ones(num_envs, dtype=torch.bool)  # the next step opens an episode
         self.overlap = None  # [E, P]: pairs still in their reset overlap
 
+    _STATE = ("reward", "collisions", "inherited", "infeasible", "starting", "overlap")
+
+    def state_dict(self) -> dict:
+        """The in-flight sums of episodes not yet finished (for a checkpoint)."""
+        return {name: getattr(self, name) for name in self._STATE}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in self._STATE:
+            setattr(self, name, state[name])
+
     def update(self, batch: TensorDictBase) -> Episodes:
         """Consume a batch [E, T] (env, time); return the episodes it completed."""
         batch = batch.to("cpu")

@@ -39,7 +39,8 @@ RATIOS = [("train/collisions_total", "collisions, training, vs MADDPG"),
           ("train/collisions_new", "new collisions, training, vs MADDPG"),
           ("test/collisions_new", "new collisions, test, vs MADDPG")]
 # Settings that do not change what a run computes; every other one separates groups.
-OPERATIONAL = {"seed", "progress", "logger", "threads", "safety.model.cache_dir"}
+OPERATIONAL = {"seed", "progress", "logger", "threads", "safety.model.cache_dir", "resume", "checkpoint_every",
+               "test_every", "test_episodes_periodic"}
 
 
 def case_study(config: dict) -> str:

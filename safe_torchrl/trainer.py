@@ -15,6 +15,7 @@ import os
 import subprocess
 import time
 import traceback
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -31,6 +32,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from safe_torchrl import keys
+from safe_torchrl.checkpoint import EnvSnapshot, check_resumable, load_checkpoint, rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.builders import build_env, build_safety_layer, constraint_model, constraint_model_config
 from safe_torchrl.config import as_str, validate
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
@@ -38,7 +40,7 @@ from safe_torchrl.maddpg import make_actor, make_critic, make_loss
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, summarize
 from safe_torchrl.plots import plot_training
 from safe_torchrl.safety.store import save_constraint_model
-from safe_torchrl.seeding import rng_preserved, seed_everything
+from safe_torchrl.seeding import get_rng_state, rng_preserved, seed_everything, set_rng_state
 
 log = logging.getLogger(__name__)
 
@@ -76,8 +78,9 @@ class Trainer:
         self.iterations = math.ceil(cfg.episodes / env_cfg.num_envs)
         self.frames_per_batch = env_cfg.num_envs * env_cfg.max_steps
 
+        self.snapshot = EnvSnapshot()  # what a checkpoint needs of the env
         self.env = build_env(cfg, num_envs=env_cfg.num_envs, seed=cfg.seed, device=cfg.device).append_transform(
-            InitTracker())
+            InitTracker()).append_transform(self.snapshot)
         obs_dim = self.env.observation_spec[keys.OBSERVATION].shape[-1]
         act_dim = self.env.full_action_spec[keys.ACTION].shape[-1]
         n = env_cfg.n_agents
@@ -111,6 +114,10 @@ class Trainer:
         self.history: list[dict] = []
         self.faults = {"nonfinite_updates": 0}
         self.train_rates = StepRates()
+        self.tracker = EpisodeTracker(env_cfg.num_envs, env_cfg.agent_radius)
+        self.all_episodes = Episodes()
+        self.start_iteration = 0  # > 0 once restored from a checkpoint
+        self._resumed: dict | None = None  # what train() restores once its collector exists
 
     # -- training -------------------------------------------------------------
     def update(self) -> dict[str, float]:
@@ -143,20 +150,28 @@ class Trainer:
 
     def train(self) -> Episodes:
         cfg = self.cfg
+        remaining = self.iterations - self.start_iteration
+        if remaining <= 0:
+            return self.all_episodes
         collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch,
-                              total_frames=self.iterations * self.frames_per_batch, device=self.device)
+                              total_frames=remaining * self.frames_per_batch, device=self.device)
         if collector.policy is not self.policy:  # a copy would not see the noise annealing or the updates
             collector.shutdown()
             raise RuntimeError(f"the collector copied the policy (some parameter or buffer is not on "
                                f"device={cfg.device}); the exploration schedule would not reach it")
-        tracker = EpisodeTracker(cfg.env.num_envs, cfg.env.agent_radius)
-        all_episodes = Episodes()
-        bar = tqdm(total=self.iterations, desc=f"{self.strategy} MADDPG", disable=not cfg.progress)
+        if self._resumed is not None:
+            # Building the collector reset the env (which put the saved state back) and ran the
+            # policy once on it, stepping the exploration process and the streams: restore both now.
+            self.exploration.load_state_dict(self._resumed["exploration"])
+            set_rng_state(rng_from_tensors(self._resumed["rng"]))
+            self._resumed = None
+        bar = tqdm(total=self.iterations, initial=self.start_iteration, desc=f"{self.strategy} MADDPG",
+                   disable=not cfg.progress)
         try:
-            self.exploration.anneal(0)
-            for iteration, batch in enumerate(collector):
-                episodes = tracker.update(batch)
-                all_episodes.extend(episodes)
+            self.exploration.anneal(self.start_iteration)
+            for iteration, batch in enumerate(collector, start=self.start_iteration):
+                episodes = self.tracker.update(batch)
+                self.all_episodes.extend(episodes)
                 rates = StepRates().add(batch)  # this batch's step rates, once
                 self.train_rates.merge(rates)
                 self.buffer.extend(executed_transitions(batch))
@@ -166,20 +181,56 @@ class Trainer:
                 row = {"iteration": iteration, "frames": (iteration + 1) * self.frames_per_batch,
                        "train/exploration_sigma": sigma,
                        **summarize(episodes, "train"), **{f"train/{k}": v for k, v in rates.rates().items()},
-                       "train/collisions_cumulative": sum(all_episodes.collisions),
-                       "train/episodes_cumulative": len(all_episodes),
+                       "train/collisions_cumulative": sum(self.all_episodes.collisions),
+                       "train/episodes_cumulative": len(self.all_episodes),
                        **{f"train/{k}": v for k, v in losses.items()}}
                 if self.periodic_test_due(iteration):
                     row.update(self.periodic_test())
                 self.history.append(row)
                 self._log(row, row["frames"])
+                if cfg.checkpoint_every and (iteration + 1) % cfg.checkpoint_every == 0:
+                    self.save_checkpoint(iteration + 1)
                 bar.update(1)
                 bar.set_postfix(reward=f"{row.get('train/reward_mean', float('nan')):.1f}",
                                 collisions=row["train/collisions_cumulative"])
         finally:
             bar.close()
             collector.shutdown()
-        return all_episodes
+        return self.all_episodes
+
+    # -- checkpoints -----------------------------------------------------------
+    def save_checkpoint(self, iterations_done: int) -> None:
+        """Everything the rest of the run depends on, at an iteration boundary (safe_torchrl.checkpoint)."""
+        start = time.time()
+        payload = {
+            "iterations_done": iterations_done,
+            "config": OmegaConf.to_container(self.cfg, resolve=True, enum_to_str=True),
+            "modules": {name: module.state_dict() for name, module in self._checkpointed_modules().items()},
+            "optimizers": {"actor": self.actor_optim.state_dict(), "critic": self.critic_optim.state_dict()},
+            "buffer": self.buffer.state_dict(), "rng": rng_to_tensors(get_rng_state()),
+            "env": self.snapshot.state(), "tracker": self.tracker.state_dict(),
+            "episodes": asdict(self.all_episodes), "train_rates": asdict(self.train_rates),
+            "history": self.history, "faults": dict(self.faults)}
+        path = save_checkpoint(self.run_dir, payload)
+        log.debug("checkpoint %s (%d iterations) written in %.2fs", path, iterations_done, time.time() - start)
+
+    def restore(self, payload: dict) -> None:
+        """Continue from a checkpoint: the next :meth:`train` call runs the iterations left."""
+        for name, module in self._checkpointed_modules().items():
+            module.load_state_dict(payload["modules"][name])
+        self.actor_optim.load_state_dict(payload["optimizers"]["actor"])
+        self.critic_optim.load_state_dict(payload["optimizers"]["critic"])
+        self.buffer.load_state_dict(payload["buffer"])
+        self.snapshot.restore(payload["env"])
+        self.tracker.load_state_dict(payload["tracker"])
+        self.all_episodes = Episodes(**payload["episodes"])
+        self.train_rates = StepRates(**payload["train_rates"])
+        self.history, self.faults = list(payload["history"]), dict(payload["faults"])
+        self.start_iteration = payload["iterations_done"]
+        self._resumed = {"rng": payload["rng"], "exploration": payload["modules"]["exploration"]}
+
+    def _checkpointed_modules(self) -> dict[str, torch.nn.Module]:
+        return {"actor": self.actor, "critic": self.critic, "loss": self.loss, "exploration": self.exploration}
 
     def _log(self, row: dict, step: int) -> None:
         """Every scalar of ``row`` at ``step`` (collected frames, TorchRL's examples' convention)."""
@@ -251,7 +302,7 @@ def test_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: int | 
     return rollout
 
 
-def train(cfg: DictConfig, run_dir: str | Path) -> dict:
+def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict:
     """Train, test and write every output to ``run_dir``; returns the metrics dict.
 
     ``wall_time_s`` is the whole call; ``timing`` splits it into ``setup_s`` (building
@@ -260,16 +311,30 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict:
     the status, the error and what was measured before it, then the error
     propagates. Weights and plots are saved after it; a failure to save either is
     recorded in metrics.json (``save_errors``) instead of losing the metrics.
+
+    ``resume=True`` continues the run in ``run_dir`` from its checkpoint (refused, with the
+    reason, when there is none, it is damaged, or ``cfg`` changes the run's meaning).
     """
     start = time.time()
     run_dir = Path(run_dir)
+    checkpoint = None
+    if resume:  # refused before anything in run_dir is touched
+        checkpoint = load_checkpoint(run_dir)
+        check_resumable(checkpoint["config"], OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
+                        checkpoint["iterations_done"], cfg.env.num_envs)
     run_dir.mkdir(parents=True, exist_ok=True)
     metrics: dict = {"status": "started", "config": OmegaConf.to_container(cfg, resolve=True),
                      "code": code_version()}
     trainer = None
     timing: dict[str, float] = {}
+    if checkpoint is not None:
+        metrics["resumed_from_iteration"] = checkpoint["iterations_done"]
+    write_metrics(metrics, run_dir)  # status "started" with the config, until the run ends one way or another
     try:
         trainer = Trainer(cfg, run_dir)
+        if checkpoint is not None:
+            trainer.restore(checkpoint)
+            log.info("resumed %s after iteration %d", run_dir, checkpoint["iterations_done"])
         timing["setup_s"] = time.time() - start  # includes fitting (or waiting for) the constraint model
         train_episodes = trainer.train()
         timing["train_s"] = time.time() - start - timing["setup_s"]

@@ -1,0 +1,170 @@
+"""Checkpoints: everything a training run needs to continue exactly, written atomically.
+
+A checkpoint is taken at an iteration boundary (after the iteration's updates). What
+the future of a run depends on, and where it is kept:
+
+- networks, their target copies, both optimizers, the exploration process's state and
+  the replay buffer: their ``state_dict``s;
+- every random stream (torch, numpy, random, VMAS): :func:`rng_to_tensors`;
+- the env's state: VMAS's world (every entity's position, velocity, rotation) and what
+  the env last returned (the observation, step count, ``is_init``...), which is what a
+  TorchRL collector carries into its next step. :class:`EnvSnapshot`, a transform at
+  the end of the env's chain, records the latter as the env runs (no collector
+  internals) and puts both back on the first reset after :meth:`EnvSnapshot.restore`;
+  an episode that had restarted early therefore continues mid-episode, as it would have;
+- the trainer's own counters (iteration, metric history, in-flight episode sums).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import Transform
+
+CHECKPOINT = "checkpoint.pt"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be resumed from (missing, damaged, or of another run)."""
+
+
+class EnvSnapshot(Transform):
+    """Records what the env last returned; on request, restores a saved env state at the next reset."""
+
+    def __init__(self):
+        super().__init__()
+        self.current: TensorDictBase | None = None
+        self._pending: dict | None = None
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self.current = next_tensordict.clone()
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if self._pending is not None:
+            self._put_back(self._pending)
+            carried = TensorDict.from_dict(self._pending["carried"], batch_size=tensordict_reset.batch_size)
+            tensordict_reset.update(carried.select(*tensordict_reset.keys(True, True), strict=False))
+            self._pending = None
+            self.current = tensordict_reset.clone()
+            return tensordict_reset
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        if self.current is None or mask is None:
+            self.current = tensordict_reset.clone()
+        else:
+            mask = mask.reshape(self.current.batch_size)
+            self.current[mask] = tensordict_reset[mask].select(*self.current.keys(True, True), strict=False)
+        return tensordict_reset
+
+    def _world(self):
+        return self.parent.base_env._env.world
+
+    def state(self) -> dict:
+        """The env's state now: the world's entities and what the env last returned."""
+        if self.current is None:
+            raise RuntimeError("EnvSnapshot.state: the env has not been reset yet")
+        world = self._world()
+        entities = [{"pos": e.state.pos.clone(), "vel": e.state.vel.clone(), "rot": e.state.rot.clone(),
+                     "ang_vel": e.state.ang_vel.clone()} for e in world.entities]
+        return {"entities": entities, "steps": self.parent.base_env._env.steps.clone(),
+                "carried": self.current.to_dict()}
+
+    def restore(self, state: dict) -> None:
+        """Put ``state`` back at the next (full) reset, which then returns what the env returned then."""
+        if len(state["entities"]) != len(self._world().entities):
+            raise CheckpointError(f"the checkpoint's env has {len(state['entities'])} entities, this one "
+                                  f"{len(self._world().entities)}")
+        self._pending = state
+
+    def _put_back(self, state: dict) -> None:
+        for entity, saved in zip(self._world().entities, state["entities"]):
+            entity.set_pos(saved["pos"], batch_index=None)
+            entity.set_vel(saved["vel"], batch_index=None)
+            entity.set_rot(saved["rot"], batch_index=None)
+            entity.set_ang_vel(saved["ang_vel"], batch_index=None)
+        self.parent.base_env._env.steps = state["steps"].clone()
+
+
+# Settings a resumed run may change: they do not change what the run computes (``episodes``
+# may be raised, to extend the run).
+RESUMABLE_CHANGES = {"episodes", "progress", "threads", "logger", "resume", "device", "checkpoint_every",
+                     "test_every", "test_episodes_periodic", "safety.model.cache_dir"}
+
+
+def _flat(node, prefix=""):
+    if isinstance(node, dict):
+        for key, value in node.items():
+            yield from _flat(value, f"{prefix}{key}.")
+    else:
+        yield prefix[:-1], node
+
+
+def check_resumable(stored: dict, requested: dict, iterations_done: int, num_envs: int) -> None:
+    """Refuse, by name, a setting that differs from the checkpointed run's and would change
+    its meaning, or ``episodes`` below what the run has already done."""
+    before, now = dict(_flat(stored)), dict(_flat(requested))
+    changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
+    if changed:
+        detail = ", ".join(f"{k}={now.get(k)!r} (the run has {before.get(k)!r})" for k in changed)
+        raise CheckpointError(f"cannot resume with changed settings: {detail}; drop these overrides "
+                              f"(only {sorted(RESUMABLE_CHANGES)} may change)")
+    if requested["episodes"] < iterations_done * num_envs:
+        raise CheckpointError(f"episodes={requested['episodes']} is below the {iterations_done * num_envs} "
+                              f"episodes the run has already collected; episodes may only be raised")
+
+
+def rng_to_tensors(state: dict) -> dict:
+    """:func:`safe_torchrl.seeding.get_rng_state` with numpy's arrays as tensors (loadable with
+    ``weights_only=True``)."""
+    def numpy_state(s):
+        return [s[0], torch.from_numpy(s[1].astype(np.int64)), s[2], s[3], s[4]]
+
+    vmas = state["vmas"]
+    return {**state, "numpy": numpy_state(state["numpy"]), "vmas": [vmas[0], numpy_state(vmas[1]), vmas[2]]}
+
+
+def rng_from_tensors(state: dict) -> dict:
+    def numpy_state(s):
+        return (s[0], s[1].numpy().astype(np.uint32), s[2], s[3], s[4])
+
+    def random_state(s):
+        return (s[0], tuple(s[1]), s[2])
+
+    vmas = state["vmas"]
+    return {**state, "numpy": numpy_state(state["numpy"]), "random": random_state(state["random"]),
+            "vmas": [vmas[0], numpy_state(vmas[1]), random_state(vmas[2])]}
+
+
+def save_checkpoint(run_dir: str | Path, payload: dict) -> Path:
+    """Write ``run_dir/checkpoint.pt`` atomically: a temporary file in the same directory,
+    flushed to disk, then renamed over the old one, so a kill at any moment leaves either
+    the previous checkpoint or the new one, never half of one."""
+    path = Path(run_dir) / CHECKPOINT
+    tmp = path.with_name(f"{CHECKPOINT}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save({"format": FORMAT_VERSION, **payload}, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(run_dir: str | Path) -> dict:
+    """The checkpoint of ``run_dir``, or :class:`CheckpointError` naming the path and the reason."""
+    path = Path(run_dir) / CHECKPOINT
+    if not path.exists():
+        raise CheckpointError(f"{path} does not exist: the run wrote no checkpoint (checkpoint_every=0, or it "
+                              f"stopped before its first iteration ended); start it again instead")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - every unreadable file is refused the same way
+        raise CheckpointError(f"{path} ({path.stat().st_size} bytes) cannot be read ({type(error).__name__}): "
+                              f"it is damaged or not a checkpoint; it was not resumed from") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT_VERSION:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{path} has format {found!r}, this code reads {FORMAT_VERSION}; it was not resumed from")
+    return payload
