@@ -95,18 +95,12 @@ RESUMABLE_CHANGES = {"episodes", "progress", "threads", "logger", "resume", "dev
                      "test_every", "test_episodes_periodic", "safety.model.cache_dir"}
 
 
-def _flat(node, prefix=""):
-    if isinstance(node, dict):
-        for key, value in node.items():
-            yield from _flat(value, f"{prefix}{key}.")
-    else:
-        yield prefix[:-1], node
-
-
 def check_resumable(stored: dict, requested: dict, iterations_done: int, num_envs: int) -> None:
     """Refuse, by name, a setting that differs from the checkpointed run's and would change
     its meaning, or ``episodes`` below what the run has already done."""
-    before, now = dict(_flat(stored)), dict(_flat(requested))
+    from safe_torchrl.config import flatten
+
+    before, now = flatten(stored), flatten(requested)
     changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
     if changed:
         detail = ", ".join(f"{k}={now.get(k)!r} (the run has {before.get(k)!r})" for k in changed)

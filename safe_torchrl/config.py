@@ -139,6 +139,16 @@ class ConfigSchema:
     progress: bool = True
 
 
+def flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested config container as one level of dotted keys: {"safety.decay": 0.5, ...}."""
+    if not isinstance(node, dict):
+        return {prefix: node}
+    out: dict[str, Any] = {}
+    for key, value in node.items():
+        out.update(flatten(value, f"{prefix}.{key}" if prefix else str(key)))
+    return out
+
+
 def register_configs() -> None:
     """The schema in Hydra's ConfigStore, and the ``if_set`` resolver conf/config.yaml's run
     directory uses (``${if_set:x,a,b}`` is a when x is set, else b: a resumed run continues in

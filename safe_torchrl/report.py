@@ -20,6 +20,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from safe_torchrl.config import flatten
+
 # t(0.975, dof) for dof 1..30; beyond that the normal quantile.
 _T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
          2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
@@ -63,18 +65,9 @@ def mean_ci(values: list[float]) -> str:
     return f"{m:.4g} ({m - half:.4g}, {m + half:.4g})"
 
 
-def _flatten(node, prefix: str = "") -> dict[str, str]:
-    if isinstance(node, dict):
-        out = {}
-        for key, value in node.items():
-            out.update(_flatten(value, f"{prefix}{key}."))
-        return out
-    return {prefix.rstrip("."): json.dumps(node)}
-
-
 def settings(metrics: dict) -> dict[str, str]:
     """What identifies a run's meaning: its config without the seed and operational keys, and its commit."""
-    flat = {k: v for k, v in _flatten(metrics["config"]).items() if k not in OPERATIONAL}
+    flat = {k: json.dumps(v) for k, v in flatten(metrics["config"]).items() if k not in OPERATIONAL}
     flat["code.commit"] = json.dumps((metrics.get("code") or {}).get("commit"))
     return flat
 

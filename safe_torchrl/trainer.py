@@ -34,7 +34,7 @@ from tqdm import tqdm
 from safe_torchrl import keys
 from safe_torchrl.checkpoint import EnvSnapshot, check_resumable, load_checkpoint, rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.builders import build_env, build_safety_layer, constraint_model, constraint_model_config
-from safe_torchrl.config import as_str, validate
+from safe_torchrl.config import as_str, flatten, validate
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.maddpg import make_actor, make_critic, make_loss
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, summarize
@@ -273,14 +273,10 @@ class Trainer:
 
 
 def flat_config(cfg: DictConfig) -> dict[str, str | int | float | bool]:
-    """The resolved config as one level of dotted keys (what every logger's log_hparams takes)."""
-    def walk(node, prefix):
-        if isinstance(node, dict):
-            for key, value in node.items():
-                yield from walk(value, f"{prefix}{key}.")
-        else:
-            yield prefix[:-1], node if isinstance(node, (int, float, bool, str)) else str(node)
-    return dict(walk(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True), ""))
+    """The resolved config as one level of dotted keys of plain values (what every logger's
+    log_hparams takes)."""
+    flat = flatten(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
+    return {k: v if isinstance(v, (int, float, bool, str)) else str(v) for k, v in flat.items()}
 
 
 @torch.no_grad()
