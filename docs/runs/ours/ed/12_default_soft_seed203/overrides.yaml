@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- safety=soft
+- seed=203
+- env.disturbance=1.0

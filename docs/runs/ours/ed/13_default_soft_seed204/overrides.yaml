@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- safety=soft
+- seed=204
+- env.disturbance=1.0

@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- safety=none
+- seed=202
+- env.disturbance=1.0

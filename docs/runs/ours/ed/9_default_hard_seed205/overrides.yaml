@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- safety=hard
+- seed=205
+- env.disturbance=1.0

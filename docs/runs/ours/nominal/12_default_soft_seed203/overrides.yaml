@@ -1,0 +1,4 @@
+- progress=False
+- threads=1
+- safety=soft
+- seed=203

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety=soft
+- seed=204
+- env.init=unsafe
+- safety.margin=0.35

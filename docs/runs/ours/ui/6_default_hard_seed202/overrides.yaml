@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety=hard
+- seed=202
+- env.init=unsafe
+- safety.margin=0.35
