@@ -139,11 +139,15 @@ def save_checkpoint(run_dir: str | Path, payload: dict) -> Path:
     the previous checkpoint or the new one, never half of one."""
     path = Path(run_dir) / CHECKPOINT
     tmp = path.with_name(f"{CHECKPOINT}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save({"format": FORMAT_VERSION, **payload}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save({"format": FORMAT_VERSION, **payload}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # the previous checkpoint stays as it was
+        raise
     return path
 
 

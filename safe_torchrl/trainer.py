@@ -112,7 +112,7 @@ class Trainer:
         self.logger = get_logger(as_str(cfg.logger), logger_name=str(self.run_dir), experiment_name="log")
         self.logger.log_hparams(flat_config(cfg))
         self.history: list[dict] = []
-        self.faults = {"nonfinite_updates": 0}
+        self.faults = {"nonfinite_updates": 0, "checkpoint_failures": 0}
         self.train_rates = StepRates()
         self.tracker = EpisodeTracker(env_cfg.num_envs, env_cfg.agent_radius)
         self.all_episodes = Episodes()
@@ -211,7 +211,13 @@ class Trainer:
             "env": self.snapshot.state(), "tracker": self.tracker.state_dict(),
             "episodes": asdict(self.all_episodes), "train_rates": asdict(self.train_rates),
             "history": self.history, "faults": dict(self.faults)}
-        path = save_checkpoint(self.run_dir, payload)
+        try:
+            path = save_checkpoint(self.run_dir, payload)
+        except OSError as error:  # e.g. a full disk: the run goes on, the previous checkpoint stays
+            self.faults["checkpoint_failures"] += 1
+            log.error("writing the checkpoint after iteration %d failed (%s); the previous one is kept",
+                      iterations_done, error)
+            return
         log.debug("checkpoint %s (%d iterations) written in %.2fs", path, iterations_done, time.time() - start)
 
     def restore(self, payload: dict) -> None:

@@ -64,6 +64,8 @@ def test_a_failing_weight_save_keeps_metrics_and_plots(tmp_path, monkeypatch):
     stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert stored["status"] == "completed" and "train/reward_mean" in stored
     assert "disk full" in stored["save_errors"]["weights"] and metrics["save_errors"] == stored["save_errors"]
+    assert stored["faults"]["checkpoint_failures"] == 2  # both iterations' checkpoints failed; the run went on
+    assert not list((tmp_path / "run").glob("checkpoint.pt*"))  # and left no partial file
     assert (tmp_path / "run" / "reward.png").exists()  # the plots were still written
 
 
