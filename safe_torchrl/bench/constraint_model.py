@@ -7,10 +7,10 @@ c(x') ~ c(x) + g(x)^T a) and once with ``drift=True`` (+ h(x)), and reports for
 each: the validation MSE of Eq. (2) (mean and per constraint), the share of
 validation (transition, constraint) pairs whose next distance is predicted within
 ``tol`` (and, for scale, the same share for the naive c(x') = c(x)) and the fit's
-wall time. Prints the table and writes it to ``docs/CONSTRAINT_MODEL.md``.
+wall time. Prints the table; ``--write`` also writes it to ``docs/CONSTRAINT_MODEL.md``.
 
-    python -m safe_torchrl.bench.constraint_model                 # paper size
-    python -m safe_torchrl.bench.constraint_model --episodes 200 --epochs 5 --out /tmp/cm.md
+    python -m safe_torchrl.bench.constraint_model --write         # paper size, into the docs
+    python -m safe_torchrl.bench.constraint_model --episodes 200 --epochs 5   # quick, print only
 """
 from __future__ import annotations
 
@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--tol", type=float, default=0.01, help="tolerance on the predicted next distance")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (small nets: 1 is fastest)")
-    parser.add_argument("--out", default="docs/CONSTRAINT_MODEL.md", help="markdown report ('' = do not write)")
+    parser.add_argument("--out", default="docs/CONSTRAINT_MODEL.md", help="where --write puts the markdown report")
+    parser.add_argument("--write", action="store_true", help="also write the report to --out (default: print only)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     text = _report(args, argv, len(data), collect_s, results)
     print(text)
-    if args.out:
+    if args.write:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text)
     return results

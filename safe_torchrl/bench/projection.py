@@ -1,7 +1,7 @@
-"""Benchmark of the safety projection: ``python -m safe_torchrl.bench.projection [--quick]``.
+"""Benchmark of the safety projection: ``python -m safe_torchrl.bench.projection [--quick] [--write]``.
 
-Each section measures one thing, prints a markdown table and replaces its own
-``## <title>`` section of ``docs/BENCHMARKS.md`` (other sections are kept). ``main``
+Each section measures one thing and prints a markdown table; with ``--write`` it also
+replaces its own ``## <title>`` section of ``docs/BENCHMARKS.md`` (other sections are kept). ``main``
 runs the list ``SECTIONS``; a new section is a function ``(args) -> (title, markdown)``
 appended to it.
 
@@ -59,7 +59,8 @@ def realistic_problems(batch: int, n: int, k: int, seed: int = 0):
 def _command(args) -> str:
     """The command line that produced a section."""
     return ("python -m safe_torchrl.bench.projection" + (" --quick" if args.quick else "")
-            + (f" --only {args.only}" if args.only else "") + (f" --threads {args.threads}" if args.threads != 1 else ""))
+            + (f" --only {args.only}" if args.only else "") + (f" --threads {args.threads}" if args.threads != 1 else "")
+            + (" --write" if getattr(args, "write", False) else ""))
 
 
 def _time(fn, reps: int, warm_up: bool = True) -> float:
@@ -307,8 +308,9 @@ def differentiable_actor_loss(args) -> tuple[str, str]:
 SECTIONS = [projection_solvers, collector_throughput, differentiable_actor_loss]
 
 
-def write_section(title: str, body: str, path: Path = BENCHMARKS_MD) -> None:
-    """Replace (or append) the ``## title`` section of ``path``."""
+def write_section(title: str, body: str, path: Path | None = None) -> None:
+    """Replace (or append) the ``## title`` section of ``path`` (default docs/BENCHMARKS.md)."""
+    path = BENCHMARKS_MD if path is None else path
     path.parent.mkdir(parents=True, exist_ok=True)
     text = path.read_text() if path.exists() else "# Benchmarks\n"
     section = f"## {title}\n\n{body}\n"
@@ -325,6 +327,8 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true", help="one repetition, cvxpylayers only up to batch 64 (< 1 min)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the solver section measures 1 vs 2)")
     parser.add_argument("--only", choices=[s.__name__ for s in SECTIONS], help="run one section")
+    parser.add_argument("--write", action="store_true",
+                        help=f"also write each section into {BENCHMARKS_MD} (default: print only)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     for section in SECTIONS:
@@ -332,7 +336,8 @@ def main(argv=None) -> None:
             continue
         title, body = section(args)
         print(f"## {title}\n\n{body}\n")
-        write_section(title, body)
+        if args.write:
+            write_section(title, body)
 
 
 if __name__ == "__main__":
