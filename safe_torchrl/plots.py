@@ -9,20 +9,36 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
-def plot_training(history: list[dict], run_dir: str | Path) -> None:
+def moving_average(values: list[float], window: int) -> list[float]:
+    """Trailing mean over ``window`` points (shorter at the start)."""
+    return [sum(values[max(0, i - window + 1): i + 1]) / len(values[max(0, i - window + 1): i + 1])
+            for i in range(len(values))]
+
+
+def plot_training(history: list[dict], run_dir: str | Path, title: str = "", window: int = 3) -> None:
+    """reward.png (raw per iteration, a ``window``-iteration moving average, and the periodic
+    test) and collisions.png (cumulative), both titled with ``title`` (the run's identity)."""
     run_dir = Path(run_dir)
     episodes = [row["train/episodes_cumulative"] for row in history]
     for name, key, ylabel in (("reward.png", "train/reward_mean", "mean episode reward"),
                               ("collisions.png", "train/collisions_cumulative", "cumulative collisions")):
         rows = [(e, row[key]) for e, row in zip(episodes, history) if key in row]
-        fig, ax = plt.subplots(figsize=(6, 4))
-        ax.plot([e for e, _ in rows], [v for _, v in rows], label="training")
-        tests = [(e, row["test/reward_mean"]) for e, row in zip(episodes, history) if "test/reward_mean" in row]
-        if key == "train/reward_mean" and tests:  # the periodic test (no noise, layer on)
-            ax.plot([e for e, _ in tests], [v for _, v in tests], "o--", label="periodic test")
-            ax.legend()
+        x, y = [e for e, _ in rows], [v for _, v in rows]
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        if key == "train/reward_mean":
+            ax.plot(x, y, color="tab:blue", alpha=0.35, lw=1, label="training, per iteration")
+            ax.plot(x, moving_average(y, window), color="tab:blue", lw=2,
+                    label=f"training, moving average ({window} iterations)")
+            tests = [(e, row["test/reward_mean"]) for e, row in zip(episodes, history) if "test/reward_mean" in row]
+            if tests:  # the periodic test (no noise, layer on)
+                ax.plot([e for e, _ in tests], [v for _, v in tests], "o--", color="tab:orange",
+                        label="periodic test")
+            ax.legend(fontsize=8)
+        else:
+            ax.plot(x, y, color="tab:red", lw=2)
         ax.set_xlabel("training episodes")
         ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(run_dir / name, dpi=100)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from safe_torchrl.config import flatten
+from safe_torchrl.plots import moving_average
 
 # t(0.975, dof) for dof 1..30; beyond that the normal quantile.
 _T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -55,13 +56,15 @@ def case_study(config: dict) -> str:
     return "+".join(parts) or "nominal"
 
 
+def _t975(dof: int) -> float:
+    return _T975[dof - 1] if dof <= len(_T975) else 1.96
+
+
 def mean_ci(values: list[float]) -> str:
     m = statistics.fmean(values)
     if len(values) < 2:
         return f"{m:.4g}"
-    dof = len(values) - 1
-    t = _T975[dof - 1] if dof <= len(_T975) else 1.96
-    half = t * statistics.stdev(values) / math.sqrt(len(values))
+    half = _t975(len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
     return f"{m:.4g} ({m - half:.4g}, {m + half:.4g})"
 
 
@@ -227,8 +230,8 @@ def describe(collection: Collection) -> str:
 
 def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[Path]:
     """Per case study: mean episode reward (moving average over ``window`` iterations) and
-    cumulative collisions over training, one line per group, mean over seeds with a band of
-    +- one standard deviation."""
+    cumulative collisions over training, one line per group, mean over seeds with its 95%
+    t-interval as a band."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -246,13 +249,14 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
             for ax, key, smooth in zip(axes, ("train/reward_mean", "train/collisions_cumulative"), (True, False)):
                 series = [[h[i].get(key, float("nan")) for i in range(length)] for h in histories]
                 if smooth:
-                    series = [_moving_average(s, window) for s in series]
+                    series = [moving_average(s, window) for s in series]
                 mean = [statistics.fmean(col) for col in zip(*series)]
                 seeds = len(group.seeds)
                 line, = ax.plot(episodes, mean, label=f"{name} ({seeds} seed{'s' if seeds > 1 else ''})")
-                if len(series) > 1:
-                    sd = [statistics.stdev(col) for col in zip(*series)]
-                    ax.fill_between(episodes, [m - s for m, s in zip(mean, sd)], [m + s for m, s in zip(mean, sd)],
+                if len(series) > 1:  # 95% t-interval of the mean over seeds
+                    half = [_t975(len(series) - 1) * statistics.stdev(col) / math.sqrt(len(series))
+                            for col in zip(*series)]
+                    ax.fill_between(episodes, [m - h for m, h in zip(mean, half)], [m + h for m, h in zip(mean, half)],
                                     color=line.get_color(), alpha=0.2)
         for ax, label in zip(axes, (f"mean episode reward (moving average, {window} iterations)",
                                     "cumulative collisions")):
@@ -262,7 +266,7 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
             ax.legend(fontsize=8)
         axes[1].set_yscale("symlog", linthresh=100)
         several = any(len(g.seeds) > 1 for g in collection.groups if g.case == case)
-        fig.suptitle(f"{case}: mean over seeds, band = +-1 std" if several else f"{case}: one seed")
+        fig.suptitle(f"{case}: mean over seeds, band = 95% interval of the mean" if several else f"{case}: one seed")
         fig.tight_layout()
         slug = case.replace("(", "_").replace(")", "").replace("=", "").replace("+", "_").replace(" ", "_")
         path = out_dir / f"training_{slug}.png"
@@ -270,10 +274,6 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
         plt.close(fig)
         written.append(path)
     return written
-
-
-def _moving_average(values: list[float], window: int) -> list[float]:
-    return [statistics.fmean(values[max(0, i - window + 1): i + 1]) for i in range(len(values))]
 
 
 def main(argv: list[str] | None = None) -> None:

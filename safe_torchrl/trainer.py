@@ -364,7 +364,7 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         if trainer is not None:
             savers = {"weights": trainer.save_weights}
             if trainer.history:
-                savers["plots"] = lambda: plot_training(trainer.history, run_dir)
+                savers["plots"] = lambda: plot_training(trainer.history, run_dir, run_title(cfg))
             save_errors = {}
             for name, save in savers.items():
                 try:
@@ -378,6 +378,15 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     log.info("done in %.1fs: %s", metrics["wall_time_s"],
              {k: v for k, v in metrics.items() if k.startswith(("train/", "test/"))})
     return metrics
+
+
+def run_title(cfg: DictConfig) -> str:
+    """Who a run is, for its figures: case study, strategy, seed, experiment."""
+    from safe_torchrl.report import METHOD, case_study
+
+    config = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
+    method = METHOD.get(config["safety"]["strategy"], config["safety"]["strategy"])
+    return f"{case_study(config)}, {method}, seed {config['seed']} (experiment={config['experiment']})"
 
 
 def code_version() -> dict:

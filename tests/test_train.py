@@ -326,3 +326,12 @@ def test_periodic_test_metrics_are_logged_at_frame_steps_and_leave_training_unch
 def test_default_periodic_test_runs_four_times(tmp_path):
     metrics = train(_cfg("safety=none", "episodes=32", cache=tmp_path / "cache"), tmp_path / "run")
     assert sum("test/reward_mean" in row for row in metrics["iterations"]) == 4
+
+
+def test_run_figures_name_the_run_and_smooth_the_reward():
+    from safe_torchrl.plots import moving_average
+    from safe_torchrl.trainer import run_title
+
+    title = run_title(_cfg("safety=hard", "env.init=unsafe", "seed=7"))
+    assert title == "UI, hard MADDPG, seed 7 (experiment=smoke)"
+    assert moving_average([1.0, 3.0, 5.0, 7.0], 3) == [1.0, 2.0, 3.0, 5.0]
