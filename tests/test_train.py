@@ -335,3 +335,13 @@ def test_run_figures_name_the_run_and_smooth_the_reward():
     title = run_title(_cfg("safety=hard", "env.init=unsafe", "seed=7"))
     assert title == "UI, hard MADDPG, seed 7 (experiment=smoke)"
     assert moving_average([1.0, 3.0, 5.0, 7.0], 3) == [1.0, 2.0, 3.0, 5.0]
+
+
+def test_the_smoke_preset_shows_the_layer_working(tmp_path):
+    """In seconds: hard and soft differ from none and from each other, and the layer acts."""
+    runs = {s: train(_cfg(f"safety={s}", cache=tmp_path / "cache"), tmp_path / s) for s in ("none", "hard", "soft")}
+    assert runs["none"]["train/intervention_rate"] == 0
+    for s in ("hard", "soft"):
+        assert runs[s]["train/intervention_rate"] > 0 and runs[s]["test/intervention_rate"] > 0, s
+    rewards = {s: runs[s]["train/reward_mean"] for s in runs}
+    assert len(set(rewards.values())) == 3, rewards
