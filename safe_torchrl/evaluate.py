@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
 from safe_torchrl import keys
-from safe_torchrl.builders import build_safety_layer, constraint_model
+from safe_torchrl.builders import build_constraint, build_safety_layer, constraint_model
 from safe_torchrl.config import ConfigSchema, Strategy, as_str, validate
 from safe_torchrl.constraints import colliding_pairs
 from safe_torchrl.maddpg import make_actor
@@ -81,7 +81,7 @@ def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | 
     if episodes < 1:
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
     rollout = test_rollout(cfg, actor, layer, episodes)
-    finished = EpisodeTracker(episodes, cfg.env.agent_radius).update(rollout)
+    finished = EpisodeTracker(episodes, cfg.env.agent_radius, build_constraint(cfg).positions).update(rollout)
     results = {"run": str(run_dir), "episodes": episodes, "safety": as_str(cfg.safety.strategy),
                "device": cfg.device, "seed": cfg.seed + 10_000,
                **summarize(finished, "test"), **{f"test/{k}": v for k, v in StepRates().add(rollout).rates().items()}}

@@ -4,11 +4,13 @@ noise is :mod:`safe_torchrl.exploration`).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import DDPGLoss, ValueEstimators
@@ -81,41 +83,52 @@ class MADDPGLoss(DDPGLoss):
     actions (with the observations) to the executed ones inside the loss, so the
     actors learn through a differentiable safety layer. The critic loss, the
     target networks and the TD(0) estimator are DDPGLoss's own.
+
+    Every key it reads is in ``tensor_keys`` (DDPGLoss's plus ``action``), so
+    ``set_keys(action=..., reward=..., ...)`` configures all of them. The override uses
+    DDPGLoss's public attributes only (the networks and their parameter TensorDicts).
     """
 
+    @dataclass
+    class _AcceptedKeys(DDPGLoss._AcceptedKeys):
+        """DDPGLoss's keys, plus ``action``: the joint action [*B, N, m] the critics read and the actors write."""
+
+        action: NestedKey = keys.ACTION
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
     def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
-                 action_key=keys.ACTION,
                  action_projection: Callable[[TensorDictBase], TensorDictBase] | None = None, **kwargs):
         super().__init__(actor_network, value_network, **kwargs)
-        self.action_key = action_key
         self.action_projection = action_projection
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
-        weights = self._maybe_get_priority_weight(tensordict)
-        td_copy = tensordict.select(*self.actor_in_keys, *self.value_exclusive_keys, strict=False).detach()
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+        action_key = self.tensor_keys.action
+        critic_only = [k for k in self.value_network.in_keys if k != action_key and k not in self.actor_network.in_keys]
+        td_copy = tensordict.select(*self.actor_network.in_keys, *critic_only, strict=False).detach()
+        with self.actor_network_params.to_module(self.actor_network):
             td_copy = self.actor_network(td_copy)
-        joint = own_action_only(td_copy.get(self.action_key), tensordict.get(self.action_key))
+        joint = own_action_only(td_copy.get(action_key), tensordict.get(action_key))
         if self.action_projection is not None:
             joint = self._project_rows(td_copy, joint)
-        td_copy.set(self.action_key, joint)
-        with self._cached_detached_value_params.to_module(self.value_network, preserve_module_state=False):
+        td_copy.set(action_key, joint)
+        with self.value_network_params.detach().to_module(self.value_network):  # the critic is not trained here
             td_copy = self.value_network(td_copy)
         loss_actor = -td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)
-        loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
-        self._clear_weakrefs(tensordict, loss_actor, "value_network_params", "target_value_network_params",
-                             "target_actor_network_params", "actor_network_params")
-        return loss_actor, {}
+        if self.reduction == "none":
+            return loss_actor, {}
+        return (loss_actor.sum() if self.reduction == "sum" else loss_actor.mean()), {}
 
     def _project_rows(self, td: TensorDictBase, joint: Tensor) -> Tensor:
         """Pass each critic's joint action [*B, N, N, m] through ``action_projection``."""
-        obs_key = self.actor_in_keys[0]
+        obs_key = self.actor_network.in_keys[0]
         observation = td.get(obs_key)  # [*B, N, d]
         rows = joint.shape[:-2].numel()
         obs_rows = observation.unsqueeze(-3).expand(*joint.shape[:-2], *observation.shape[-2:])
         flat = TensorDict({obs_key: obs_rows.reshape(rows, *observation.shape[-2:]),
-                           self.action_key: joint.reshape(rows, *joint.shape[-2:])}, batch_size=[rows])
-        return self.action_projection(flat).get(self.action_key).reshape(joint.shape)
+                           self.tensor_keys.action: joint.reshape(rows, *joint.shape[-2:])}, batch_size=[rows])
+        return self.action_projection(flat).get(self.tensor_keys.action).reshape(joint.shape)
 
 
 def make_loss(actor: TensorDictModule, critic: TensorDictModule, *, gamma: float,

@@ -7,9 +7,11 @@ mid-batch), so per-episode sums are carried per env across batches by
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import torch
 from tensordict import TensorDictBase
+from torch import Tensor
 
 from safe_torchrl import keys
 from safe_torchrl.constraints import POSITION, colliding_pairs
@@ -58,8 +60,11 @@ class EpisodeTracker:
     speed cap of 0.2); every other collision pair-step is *new*.
     """
 
-    def __init__(self, num_envs: int, radius: float):
+    def __init__(self, num_envs: int, radius: float, positions: Callable[[Tensor], Tensor] | None = None):
+        """``positions`` maps per-agent observations to positions [*B, N, 2] (e.g. a constraint's
+        ``positions``); by default they are the observation's first two values."""
         self.radius = radius
+        self.positions = positions or (lambda observation: observation[..., POSITION])
         self.reward = torch.zeros(num_envs)
         self.collisions = torch.zeros(num_envs, dtype=torch.long)
         self.inherited = torch.zeros(num_envs, dtype=torch.long)
@@ -81,8 +86,8 @@ class EpisodeTracker:
         """Consume a batch [E, T] (env, time); return the episodes it completed."""
         batch = batch.to("cpu")
         reward = batch.get(("next", *keys.REWARD)).squeeze(-1).mean(-1)  # [E, T]
-        before = colliding_pairs(batch.get(keys.OBSERVATION)[..., POSITION], self.radius)  # [E, T, P]
-        after = colliding_pairs(batch.get(("next", *keys.OBSERVATION))[..., POSITION], self.radius)
+        before = colliding_pairs(self.positions(batch.get(keys.OBSERVATION)), self.radius)  # [E, T, P]
+        after = colliding_pairs(self.positions(batch.get(("next", *keys.OBSERVATION))), self.radius)
         infeasible = safety_telemetry(batch)["infeasible"].long()
         done = batch.get(("next", "done")).reshape(batch.shape)
         if self.overlap is None:

@@ -33,7 +33,8 @@ from tqdm import tqdm
 
 from safe_torchrl import keys
 from safe_torchrl.checkpoint import EnvSnapshot, check_resumable, load_checkpoint, rng_from_tensors, rng_to_tensors, save_checkpoint
-from safe_torchrl.builders import build_env, build_safety_layer, constraint_model, constraint_model_config
+from safe_torchrl.builders import (build_constraint, build_env, build_safety_layer, constraint_model,
+                                   constraint_model_config)
 from safe_torchrl.config import as_str, flatten, validate
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.maddpg import make_actor, make_critic, make_loss
@@ -114,7 +115,7 @@ class Trainer:
         self.history: list[dict] = []
         self.faults = {"nonfinite_updates": 0, "checkpoint_failures": 0}
         self.train_rates = StepRates()
-        self.tracker = EpisodeTracker(env_cfg.num_envs, env_cfg.agent_radius)
+        self.tracker = EpisodeTracker(env_cfg.num_envs, env_cfg.agent_radius, build_constraint(cfg).positions)
         self.all_episodes = Episodes()
         self.start_iteration = 0  # > 0 once restored from a checkpoint
         self._resumed: dict | None = None  # what train() restores once its collector exists
@@ -254,7 +255,8 @@ class Trainer:
         if num_episodes == 0:
             return Episodes(), StepRates()
         rollout = test_rollout(self.cfg, self.actor, self.safety_layer, num_episodes)
-        episodes = EpisodeTracker(num_episodes, self.cfg.env.agent_radius).update(rollout)
+        episodes = EpisodeTracker(num_episodes, self.cfg.env.agent_radius,
+                                  build_constraint(self.cfg).positions).update(rollout)
         return episodes, StepRates().add(rollout)
 
     def periodic_test_due(self, iteration: int) -> bool:

@@ -181,3 +181,24 @@ def test_time_out_bootstraps_and_termination_does_not():
     torch.testing.assert_close(meta["target_value"][1], reward[1] + 0.9 * next_q[1])  # time-out: bootstrap
     assert next_q[1].abs().min() > 1e-4  # the bootstrap term is really there
     env.close()
+
+
+def test_set_keys_covers_the_action_key_too():
+    """MADDPGLoss declares ``action`` among its accepted keys: with networks and data under
+    another action key, ``set_keys(action=...)`` gives the same actor loss as the default."""
+    from tensordict.nn import TensorDictModule
+
+    actor, critic = _parts()
+    default = make_loss(actor, critic, gamma=0.99)
+    data = _batch()
+    other = (keys.AGENTS, "joint_action")
+    actor2 = TensorDictModule(actor.module, in_keys=[keys.OBSERVATION], out_keys=[other])
+    critic2 = TensorDictModule(critic.module, in_keys=[keys.OBSERVATION, other], out_keys=[STATE_ACTION_VALUE])
+    renamed = make_loss(actor2, critic2, gamma=0.99)
+    renamed.set_keys(action=other)
+    assert renamed.tensor_keys.action == other
+    moved = data.clone()
+    moved.set(other, moved.pop(keys.ACTION))
+    torch.testing.assert_close(renamed.loss_actor(moved)[0], default.loss_actor(data)[0])
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        renamed.set_keys(actions=other)

@@ -228,3 +228,18 @@ def test_the_cache_key_holds_the_format_and_library_versions(tmp_path, random_tr
     assert other != path and not reused  # another library version never reuses the model
     monkeypatch.setattr(store, "FORMAT_VERSION", store.FORMAT_VERSION + 1)
     assert cached_constraint_model({"epochs": 1}, tmp_path, fit)[2] not in (path, other)
+
+
+def test_collect_random_transitions_reads_any_vmas_env_by_key():
+    """On VMAS's own scenario (no executed_action info) the action is read from the env's action
+    key; a key the rollout does not have is refused by name."""
+    from torchrl.envs.libs.vmas import VmasEnv
+
+    from safe_torchrl.safety.data import collect_random_transitions
+
+    env = VmasEnv("balance", num_envs=4, n_agents=3, continuous_actions=True, seed=0)
+    data = collect_random_transitions(env, num_episodes=4, steps_per_episode=5, action_key=("agents", "action"))
+    assert len(data) == 20 and data.n_agents == 3 and data.action.shape == (20, 6)
+    assert data.action.abs().max() > 0
+    with pytest.raises(ValueError, match="action_key=\\('agents', 'executed_action'\\)"):
+        collect_random_transitions(env, 4, 5, action_key=("agents", "executed_action"))

@@ -43,11 +43,16 @@ def joint(per_agent: Tensor) -> Tensor:
     return per_agent.flatten(-2)
 
 
-def collect_random_transitions(env: EnvBase, num_episodes: int, steps_per_episode: int) -> Transitions:
+def collect_random_transitions(env: EnvBase, num_episodes: int, steps_per_episode: int, *,
+                               observation_key=keys.OBSERVATION, action_key=keys.EXECUTED_ACTION) -> Transitions:
     """Run a uniform-random policy on the vectorized ``env`` for ``num_episodes``
     episodes of ``steps_per_episode`` transitions each (rounded up to whole
-    batches of ``env.batch_size[0]`` parallel episodes), and keep (x, a, x') with
-    a the action the env executed.
+    batches of ``env.batch_size[0]`` parallel episodes), and keep (x, a, x').
+
+    ``observation_key`` holds the per-agent observations [*B, N, d]. ``action_key`` names the
+    action a: an entry the env reports each step (read from ``next``, like this project's
+    ``executed_action`` info, which includes a disturbance), or the env's action key (the
+    random action itself, read from the step), e.g. ``("agents", "action")`` for any VMAS env.
     """
     if num_episodes < 1 or steps_per_episode < 1:
         raise ValueError(
@@ -57,15 +62,21 @@ def collect_random_transitions(env: EnvBase, num_episodes: int, steps_per_episod
     num_envs = env.batch_size[0]
     rounds = math.ceil(num_episodes / num_envs)
     parts: list[TensorDict] = []
+    obs_key = (observation_key,) if isinstance(observation_key, str) else tuple(observation_key)
+    act_key = (action_key,) if isinstance(action_key, str) else tuple(action_key)
     with torch.no_grad():
         for _ in range(rounds):
             rollout = env.rollout(steps_per_episode, break_when_any_done=False, auto_reset=True)
-            parts.append(rollout.select(keys.OBSERVATION, ("next", *keys.OBSERVATION), ("next", *keys.EXECUTED_ACTION)))
+            if ("next", *act_key) in rollout.keys(True):
+                action = rollout.get(("next", *act_key))
+            elif act_key in rollout.keys(True):
+                action = rollout.get(act_key)
+            else:
+                raise ValueError(f"collect_random_transitions: action_key={act_key} is neither an entry the env "
+                               f"reports each step nor one of its action keys; the rollout has "
+                               f"{sorted(map(str, rollout.keys(True, True)))}")
+            parts.append(TensorDict({"x": rollout.get(obs_key), "a": action, "x_next": rollout.get(("next", *obs_key))},
+                                    batch_size=rollout.batch_size))
     data = torch.cat(parts, 0).reshape(-1)
-    n_agents = data.get(keys.OBSERVATION).shape[-2]
-    return Transitions(
-        state=joint(data.get(keys.OBSERVATION)),
-        action=joint(data.get(("next", *keys.EXECUTED_ACTION))),
-        next_state=joint(data.get(("next", *keys.OBSERVATION))),
-        n_agents=n_agents,
-    )
+    return Transitions(state=joint(data.get("x")), action=joint(data.get("a")), next_state=joint(data.get("x_next")),
+                       n_agents=data.get("x").shape[-2])
