@@ -65,7 +65,8 @@ def constraint_model(cfg: DictConfig):
         log.info("constraint model: %d random-policy transitions collected", len(data))
         return fit_constraint_model(data, build_constraint(cfg), hidden=m.hidden, drift=m.drift, lr=m.lr,
                                     batch_size=m.batch_size, epochs=m.epochs, val_fraction=m.val_fraction,
-                                    seed=m.seed)
+                                    seed=m.seed, threads=None,
+                                    progress=bool(cfg.progress))  # the run's own thread setting
 
     return cached_constraint_model(constraint_model_config(cfg), m.cache_dir, fit)
 

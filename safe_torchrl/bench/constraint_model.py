@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
     for drift in (False, True):
         t0 = time.perf_counter()
         _, report = fit_constraint_model(data, constraint, drift=drift, epochs=args.epochs, tol=args.tol,
-                                         seed=args.seed)
+                                         seed=args.seed, threads=None, progress=False)
         wall = time.perf_counter() - t0
         results[drift] = (report, wall)
         print(f"drift={drift}: val MSE {report.val_mse:.3e}, within {args.tol}: {report.val_within_tol:.4f} "

@@ -208,7 +208,7 @@ def _small_constraint_model():
 
     constraint = CollisionAvoidance(3, 0.33, agent_radius=0.15)
     data = collect_random_transitions(make_env(100, max_steps=50, seed=1), 100, 50)
-    model, _ = fit_constraint_model(data, constraint, epochs=2)
+    model, _ = fit_constraint_model(data, constraint, epochs=2, threads=None, progress=False)
     return model, constraint
 
 

@@ -5,6 +5,7 @@ import logging
 from dataclasses import asdict, dataclass
 
 import torch
+from tqdm import tqdm
 from torch import Tensor
 
 from safe_torchrl.constraints import CollisionAvoidance
@@ -71,29 +72,48 @@ def fit_constraint_model(
     val_fraction: float = 0.1,
     tol: float = 0.01,
     seed: int = 0,
+    threads: int | None = 1,
+    progress: bool = True,
 ) -> tuple[ConstraintModel, FitReport]:
     """Fit one sensitivity network per constraint with Adam on Eq. (2) (paper values
     as defaults) and report the validation error.
 
     The fit draws only from its own streams (``seed``) and leaves every global
-    random stream as it found it (:func:`safe_torchrl.seeding.rng_preserved`)."""
+    random stream as it found it (:func:`safe_torchrl.seeding.rng_preserved`).
+
+    ``threads``: torch threads during the fit, restored after (``None``: leave torch's
+    setting). Its batches are small (256 x K networks), where one thread is fastest, and on a
+    machine with another busy process torch's default of one thread per core made an epoch
+    ~24x slower (16.8 vs 0.7 s, docs/NOTES.md). ``progress``: a tqdm bar over the epochs with
+    the training loss.
+    """
     if not 0 <= val_fraction < 1:
         raise ValueError(f"fit_constraint_model: val_fraction={val_fraction}; it must be in [0, 1).")
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"fit_constraint_model: epochs={epochs} and batch_size={batch_size} must be >= 1.")
-    with rng_preserved():
-        torch.manual_seed(seed)
-        return _fit(data, constraint, hidden=hidden, drift=drift, lr=lr, batch_size=batch_size, epochs=epochs,
-                    val_fraction=val_fraction, tol=tol, generator=torch.Generator().manual_seed(seed))
+    if threads is not None and threads < 1:
+        raise ValueError(f"fit_constraint_model: threads={threads}; use >= 1, or None for torch's setting.")
+    before = torch.get_num_threads()
+    try:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        with rng_preserved():
+            torch.manual_seed(seed)
+            return _fit(data, constraint, hidden=hidden, drift=drift, lr=lr, batch_size=batch_size, epochs=epochs,
+                        val_fraction=val_fraction, tol=tol, generator=torch.Generator().manual_seed(seed),
+                        progress=progress)
+    finally:
+        torch.set_num_threads(before)
 
 
-def _fit(data, constraint, *, hidden, drift, lr, batch_size, epochs, val_fraction, tol, generator):
+def _fit(data, constraint, *, hidden, drift, lr, batch_size, epochs, val_fraction, tol, generator, progress):
     train, val = data.split(val_fraction, generator)
     model = ConstraintModel(data.state.shape[1], data.action.shape[1], constraint.num_constraints,
                             hidden=hidden, drift=drift)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     signal, next_signal = _signals(train, constraint)
-    for epoch in range(epochs):
+    bar = tqdm(range(epochs), desc="constraint model fit", unit="epoch", disable=not progress)
+    for epoch in bar:
         perm = torch.randperm(len(train), generator=generator)
         total = 0.0
         for start in range(0, len(train), batch_size):
@@ -103,6 +123,7 @@ def _fit(data, constraint, *, hidden, drift, lr, batch_size, epochs, val_fractio
             loss.backward()
             optimizer.step()
             total += loss.item() * len(idx)
+        bar.set_postfix(train_loss=f"{total / len(train):.3e}")
         if epoch % 10 == 0 or epoch == epochs - 1:
             log.info("constraint model epoch %d/%d: train loss %.3e", epoch + 1, epochs, total / len(train))
     model.requires_grad_(False)
