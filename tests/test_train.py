@@ -181,6 +181,16 @@ def test_joblib_sweep_runs_two_jobs(tmp_path):
     assert all(json.loads(p.read_text())["status"] == "completed" for p in results)
 
 
+def test_submitit_local_sweep_runs_two_jobs(tmp_path):
+    """The cluster path: Hydra's submitit launcher (here its local mode, as on a SLURM node)."""
+    out = _cli("-m", "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10", "experiment=smoke",
+               "safety=none,soft", f"hydra.sweep.dir={tmp_path}/sweep", cache=tmp_path / "cache", timeout=400)
+    assert out.returncode == 0, out.stderr[-3000:]
+    results = sorted((tmp_path / "sweep").rglob("metrics.json"))
+    assert sorted(json.loads(p.read_text())["config"]["safety"]["strategy"] for p in results) == ["none", "soft"]
+    assert all(json.loads(p.read_text())["status"] == "completed" for p in results)
+
+
 def test_presets_compose_and_validate():
     for preset, check in [("paper_ui", lambda c: c.env.init == "unsafe" and c.episodes == 8000),
                           ("paper_ed", lambda c: c.env.disturbance == 1.0 and c.episodes == 8000),
