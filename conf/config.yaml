@@ -8,6 +8,39 @@ defaults:
   - _self_
 
 hydra:
+  help:  # python train.py --help
+    app_name: safe_torchrl
+    template: |-
+      safe_torchrl: Safe MADDPG on VMAS navigation, with a learned safety layer (README.md).
+
+      Usage: python train.py [key=value ...]     one run, into outputs/<date>/<time>_<experiment>_<safety>_seed<seed>/
+             python train.py -m [key=a,b ...]    a sweep, into multirun/<date>/<time>/
+
+      Groups (key=option):
+        safety=soft|hard|none             soft (default) or hard MADDPG with our rows, or unconstrained
+        safety=paper_soft|paper_hard      the same with the paper's rows (no drift, decay, robust rows or reserve)
+        experiment=default|smoke|paper_ui|paper_ed
+                                          default: 2000 episodes (<= 10 min on 2 cores); smoke: seconds;
+                                          paper_*: the paper's case studies at 8000 episodes
+        hydra/launcher=joblib|submitit_local|submitit_slurm
+                                          parallel local jobs, or a cluster (the cluster extra)
+
+      Most used keys:
+        seed=3 episodes=2000 test_episodes=100 device=cpu|cuda threads=1 progress=false logger=csv|tensorboard|wandb
+        env.init=safe|unsafe (UI)  env.disturbance=1.0 (ED)  env.n_agents=3  env.num_envs=100
+        safety.margin=0.33 safety.rho=1000 safety.decay=0.5 safety.robust=true safety.error_margin=0.02
+        safety.model.drift=true safety.differentiable=false safety.solver=batched|cvxpylayers
+        test_every=null (4 periodic tests) checkpoint_every=1 resume=<run dir> (continue a run)
+
+      Examples:
+        python train.py safety=soft env.init=unsafe seed=3
+        python train.py -m hydra/launcher=joblib hydra.launcher.n_jobs=2 safety=none,hard,soft seed=0,1,2
+        python train.py resume=outputs/2026-12-16/10-00-00_default_soft_seed0 episodes=4000
+
+      Every key is typed in safe_torchrl/config.py and checked before anything runs. The composed
+      config of this command (add overrides to see their effect; --cfg job prints it alone):
+
+      $CONFIG
   callbacks:
     validate:  # every run and every sweep point is validated before anything runs
       _target_: safe_torchrl.config.ValidateOnStart

@@ -191,6 +191,14 @@ def test_submitit_local_sweep_runs_two_jobs(tmp_path):
     assert all(json.loads(p.read_text())["status"] == "completed" for p in results)
 
 
+def test_help_describes_the_groups_presets_and_keys(tmp_path):
+    out = _cli("--help", cache=tmp_path / "cache", timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for text in ("safety=paper_soft|paper_hard", "experiment=default|smoke|paper_ui|paper_ed", "resume=<run dir>",
+                 "env.disturbance=1.0 (ED)", "submitit_slurm", "error_margin: 0.02"):
+        assert text in out.stdout, text
+
+
 def test_presets_compose_and_validate():
     for preset, check in [("paper_ui", lambda c: c.env.init == "unsafe" and c.episodes == 8000),
                           ("paper_ed", lambda c: c.env.disturbance == 1.0 and c.episodes == 8000),
