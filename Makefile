@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 test: install
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q tests --doctest-modules safe_torchrl
 
 train: install
 	$(PY) train.py $(ARGS)

@@ -50,9 +50,17 @@ class SafetyLayer(TensorDictModuleBase):
             raw action (for a loss through the projection); otherwise the raw
             action is detached before projecting.
 
-    Example:
-        >>> layer = SafetyLayer(model, CollisionAvoidance(3, 0.33), soft=True)  # doctest: +SKIP
-        >>> policy = TensorDictSequential(actor, noise, layer)  # doctest: +SKIP
+    Example (an unfitted model, for shapes; fit one with ``fit_constraint_model``):
+        >>> from tensordict.nn import TensorDictSequential
+        >>> from safe_torchrl.constraints import CollisionAvoidance
+        >>> from safe_torchrl.envs import make_env
+        >>> from safe_torchrl.maddpg import make_actor
+        >>> model = ConstraintModel(state_dim=30, action_dim=6, num_constraints=6, drift=True)
+        >>> layer = SafetyLayer(model, CollisionAvoidance(3, 0.33), soft=True, decay=0.5)
+        >>> policy = TensorDictSequential(make_actor(3, 10, 2, [16]), layer)
+        >>> out = policy(make_env(4, max_steps=5).reset())
+        >>> out["agents", "action"].shape, out["safety", "slack"].shape
+        (torch.Size([4, 3, 2]), torch.Size([4, 6]))
     """
 
     def __init__(self, model: ConstraintModel, constraint: ConstraintSignals, *, soft: bool = True,
@@ -121,10 +129,14 @@ class SafetyTransform(Transform):
     Writes into each step's ``next``: the executed action (``applied_action_key``),
     the slack, the infeasible flag and the intervention size.
 
-    Example:
-        >>> env = make_env(8).append_transform(SafetyTransform(layer))  # doctest: +SKIP
-        >>> data = env.rollout(10)  # doctest: +SKIP
-        >>> data["next", "agents", "applied_action"]  # what the env executed  # doctest: +SKIP
+    Example (``layer`` as in :class:`SafetyLayer`'s example):
+        >>> from safe_torchrl.constraints import CollisionAvoidance
+        >>> from safe_torchrl.envs import make_env
+        >>> layer = SafetyLayer(ConstraintModel(30, 6, 6), CollisionAvoidance(3, 0.33))
+        >>> env = make_env(4, max_steps=5).append_transform(SafetyTransform(layer))
+        >>> data = env.rollout(5)
+        >>> data["next", "agents", "applied_action"].shape  # what the env executed at each step
+        torch.Size([4, 5, 3, 2])
     """
 
     def __init__(self, layer: SafetyLayer, applied_action_key=APPLIED_ACTION):
