@@ -301,3 +301,34 @@ def test_error_margin_keeps_that_much_distance_in_reserve(fitted_model, constrai
     for bad in (-0.01, float("inf")):
         with pytest.raises(ValueError, match="error_margin="):
             SafetyLayer(model, constraint, error_margin=bad)
+
+
+def test_a_layer_for_another_team_size_is_refused_naming_both_numbers(fitted_model):
+    """A 3-agent model on a 5-agent env: refused when the transform is appended, and by the
+    layer as a policy module at its first call, with both sizes in the message."""
+    from tensordict import TensorDict
+
+    model, _ = fitted_model
+    layer = SafetyLayer(model, CollisionAvoidance(N_AGENTS, MARGIN))
+    with pytest.raises(ValueError, match=r"5 agents with observations of size 14 .*joint state of 30"):
+        make_env(2, n_agents=5, max_steps=5).append_transform(SafetyTransform(layer))
+    data = TensorDict({keys.OBSERVATION: torch.zeros(2, 5, 14), keys.ACTION: torch.zeros(2, 5, 2)}, [2])
+    with pytest.raises(ValueError, match=r"joint state 70, joint action 10\); the constraint model was fitted"):
+        layer(data)
+
+
+def test_store_applied_action_puts_the_executed_action_in_the_replay_buffer(fitted_model):
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from safe_torchrl.safety.layer import StoreAppliedAction
+
+    model, _ = fitted_model
+    layer = SafetyLayer(model, CollisionAvoidance(N_AGENTS, MARGIN), soft=True)
+    env = make_env(4, init="unsafe", max_steps=10).append_transform(SafetyTransform(layer))
+    data = env.rollout(10, make_actor()).reshape(-1)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100), transform=StoreAppliedAction())
+    buffer.extend(data)
+    stored = buffer[:]
+    applied = data.get(("next", *APPLIED_ACTION))
+    assert torch.equal(stored.get(keys.ACTION), applied)
+    assert not torch.equal(data.get(keys.ACTION), applied)  # the layer did change some actions

@@ -99,9 +99,25 @@ class SafetyLayer(TensorDictModuleBase):
         self.in_keys = [observation_key, action_key]
         self.out_keys = [action_key, raw_action_key, slack_key, infeasible_key, intervention_key]
 
+    def check_shapes(self, observation_shape, action_shape) -> None:
+        """Refuse data the model was not fitted for, naming both numbers (per-agent
+        observations [*B, N, d] and actions [*B, N, m] against the model's N*d and N*m)."""
+        n_obs, d = observation_shape[-2:]
+        n_act, m = action_shape[-2:]
+        model = self.model
+        n_constraint = getattr(self.constraint, "n_agents", n_obs)
+        if n_obs != n_act or n_obs != n_constraint or n_obs * d != model.state_dim or n_act * m != model.action_dim:
+            raise ValueError(
+                f"SafetyLayer: the data has {n_obs} agents with observations of size {d} and {n_act} with actions "
+                f"of size {m} (joint state {n_obs * d}, joint action {n_act * m}); the constraint model was fitted "
+                f"for a joint state of {model.state_dim} and a joint action of {model.action_dim}"
+                + (f", the constraint set for {n_constraint} agents" if n_constraint != n_obs else "")
+                + ". Fit a model on this env (collect_random_transitions + fit_constraint_model).")
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation = tensordict.get(self.observation_key)
         raw = tensordict.get(self.action_key)
+        self.check_shapes(observation.shape, raw.shape)
         batch_shape, agent_shape = raw.shape[:-2], raw.shape[-2:]
         state = observation.reshape(-1, observation.shape[-2] * observation.shape[-1])
         action = raw.reshape(-1, agent_shape.numel())
@@ -146,6 +162,15 @@ class SafetyTransform(Transform):
         self._recorded = [applied_action_key, layer.slack_key, layer.infeasible_key, layer.intervention_key]
         self._reset_values = None  # zeros of what is recorded, built on the first reset
 
+    def set_container(self, container) -> None:
+        """On ``append_transform``: refuse a model fitted for another env (agent count,
+        observation or action size) now, not inside the first rollout."""
+        super().set_container(container)
+        parent, layer = self.parent, self.layer
+        if parent is not None and layer.observation_key in parent.observation_spec.keys(True):
+            layer.check_shapes(parent.observation_spec[layer.observation_key].shape,
+                               parent.full_action_spec[layer.action_key].shape)
+
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.layer(tensordict)
 
@@ -177,7 +202,25 @@ class SafetyTransform(Transform):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         self._reset_values = None  # the specs (batch, device) may have changed
+
         recorded = self._recorded_spec()
         for key in self._recorded:
             observation_spec[key] = recorded[key]
         return observation_spec
+
+
+class StoreAppliedAction(Transform):
+    """Replay-buffer transform: store the action the env executed (``SafetyTransform``'s
+    ``("next", *applied_action_key)``) as the action, so a learner trains on what happened.
+
+    Example:
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), transform=StoreAppliedAction())
+    """
+
+    def __init__(self, applied_action_key=APPLIED_ACTION, action_key=keys.ACTION):
+        super().__init__(in_keys_inv=[("next", *applied_action_key)], out_keys_inv=[action_key])
+        self.applied_action_key, self.action_key = ("next", *applied_action_key), action_key
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set(self.action_key, tensordict.get(self.applied_action_key))
