@@ -1,0 +1,14 @@
+"""Every example runs with --quick and shows what it claims."""
+import sys
+from pathlib import Path
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+sys.path.insert(0, str(EXAMPLES))
+
+
+def test_custom_constraint_example_keeps_agents_in_the_arena(capsys):
+    import custom_constraint
+
+    without, with_layer = custom_constraint.main(["--quick"])
+    assert without > 0.05 and with_layer < without / 4, (without, with_layer)
+    assert "outside the arena" in capsys.readouterr().out
