@@ -12,3 +12,11 @@ def test_custom_constraint_example_keeps_agents_in_the_arena(capsys):
     without, with_layer = custom_constraint.main(["--quick"])
     assert without > 0.05 and with_layer < without / 4, (without, with_layer)
     assert "outside the arena" in capsys.readouterr().out
+
+
+def test_iddpg_example_collides_far_less_with_the_layer(capsys):
+    import iddpg_safety_policy
+
+    with_layer = iddpg_safety_policy.main(["--quick"])
+    without = iddpg_safety_policy.main(["--quick", "--no-layer"])
+    assert with_layer < without / 3, (with_layer, without)
