@@ -20,3 +20,12 @@ def test_iddpg_example_collides_far_less_with_the_layer(capsys):
     with_layer = iddpg_safety_policy.main(["--quick"])
     without = iddpg_safety_policy.main(["--quick", "--no-layer"])
     assert with_layer < without / 3, (with_layer, without)
+
+
+def test_mappo_example_collides_far_less_with_the_transform(capsys):
+    import mappo_safety_transform
+
+    with_layer = mappo_safety_transform.main(["--quick"])
+    without = mappo_safety_transform.main(["--quick", "--no-layer"])
+    assert with_layer < without / 3, (with_layer, without)
+    assert "layer changed" in capsys.readouterr().out
