@@ -332,3 +332,25 @@ def test_store_applied_action_puts_the_executed_action_in_the_replay_buffer(fitt
     applied = data.get(("next", *APPLIED_ACTION))
     assert torch.equal(stored.get(keys.ACTION), applied)
     assert not torch.equal(data.get(keys.ACTION), applied)  # the layer did change some actions
+
+
+def test_the_transform_takes_the_box_from_the_env_unless_given(fitted_model):
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.libs.vmas import VmasEnv
+
+    model, _ = fitted_model
+    constraint = CollisionAvoidance(N_AGENTS, MARGIN)
+    from safe_torchrl.envs.navigation import SafeNavigation
+
+    # a control range of 0.5: the transform's layer projects onto [-0.5, 0.5]
+    env = TransformedEnv(VmasEnv(SafeNavigation(), num_envs=2, n_agents=N_AGENTS, continuous_actions=True,
+                                 u_range=0.5))
+    obs = env.observation_spec[keys.OBSERVATION].shape[-1]
+    layer = SafetyLayer(ConstraintModel(N_AGENTS * obs, 2 * N_AGENTS, K), constraint)
+    env.append_transform(SafetyTransform(layer))
+    assert (layer.low, layer.high) == (-0.5, 0.5)
+    given = SafetyLayer(model, constraint, low=-0.3, high=0.3)
+    make_env(2, max_steps=5).append_transform(SafetyTransform(given))
+    assert (given.low, given.high) == (-0.3, 0.3)
+    default = SafetyLayer(model, constraint)
+    assert (default.low, default.high) == (-1.0, 1.0)

@@ -48,6 +48,7 @@ class SafeNavigation(navigation.Scenario):
         self.safe_separation = kwargs.pop("safe_separation", 0.51)
         self.disturbance = kwargs.pop("disturbance", 0.0)
         self.spawn_half_width = kwargs.pop("spawn_half_width", 1.0)
+        self.u_range = kwargs.pop("u_range", 1.0)  # the action box [-u_range, u_range] per dimension
         ScenarioUtils.check_kwargs_consumed(kwargs)
         if self.n_agents < 2:
             raise ValueError(f"SafeNavigation: n_agents={self.n_agents}; at least 2 agents are needed.")
@@ -66,6 +67,7 @@ class SafeNavigation(navigation.Scenario):
                 collide=True,
                 shape=Sphere(radius=self.agent_radius),
                 u_multiplier=self.u_multiplier,
+                u_range=self.u_range,
                 max_speed=self.max_speed,
                 render_action=True,
             )

@@ -42,7 +42,8 @@ class SafetyLayer(TensorDictModuleBase):
             :class:`~safe_torchrl.constraints.ConstraintSignals`, e.g. ``CollisionAvoidance``).
         soft: solve the soft (slack + L1 penalty) problem; else the hard one.
         rho: the soft problem's penalty weight (> 0).
-        low, high: the per-dimension action box (the env's bounds).
+        low, high: the per-dimension action box; ``None`` (default): [-1, 1] as a policy
+            module, the env's action-spec bounds under :class:`SafetyTransform`.
         solver: projection backend, see :func:`safe_torchrl.safety.project`.
         decay: the share of the gap to the bound the next step may close, in (0, 1]
             (:meth:`ConstraintModel.linearized_constraints`); 1 is the paper's constraint.
@@ -64,7 +65,7 @@ class SafetyLayer(TensorDictModuleBase):
     """
 
     def __init__(self, model: ConstraintModel, constraint: ConstraintSignals, *, soft: bool = True,
-                 rho: float = 1000.0, low: float = -1.0, high: float = 1.0, solver: str = "batched",
+                 rho: float = 1000.0, low: float | None = None, high: float | None = None, solver: str = "batched",
                  decay: float = 1.0, disturbance: float = 0.0, error_margin: float = 0.0,
                  differentiable: bool = False,
                  observation_key=keys.OBSERVATION, action_key=keys.ACTION,
@@ -83,6 +84,9 @@ class SafetyLayer(TensorDictModuleBase):
         if not (math.isfinite(error_margin) and error_margin >= 0):
             raise ValueError(f"SafetyLayer: error_margin={error_margin}; it must be a finite value >= 0 "
                              f"(0 = trust the model's prediction).")
+        self.box_from_env = low is None and high is None  # SafetyTransform reads the env's bounds
+        low = -1.0 if low is None else low
+        high = 1.0 if high is None else high
         if not low < high:
             raise ValueError(f"SafetyLayer: the action box low={low}, high={high} is empty.")
         if model.num_constraints != constraint.num_constraints:
@@ -168,8 +172,15 @@ class SafetyTransform(Transform):
         super().set_container(container)
         parent, layer = self.parent, self.layer
         if parent is not None and layer.observation_key in parent.observation_spec.keys(True):
-            layer.check_shapes(parent.observation_spec[layer.observation_key].shape,
-                               parent.full_action_spec[layer.action_key].shape)
+            action_spec = parent.full_action_spec[layer.action_key]
+            layer.check_shapes(parent.observation_spec[layer.observation_key].shape, action_spec.shape)
+            if layer.box_from_env and hasattr(action_spec.space, "low"):  # the env's bounds, if one box
+                low, high = action_spec.space.low, action_spec.space.high
+                if not (torch.all(low == low.flatten()[0]) and torch.all(high == high.flatten()[0])):
+                    raise ValueError(f"SafetyTransform: the env's action bounds differ per dimension "
+                                     f"(low {low.flatten().tolist()}, high {high.flatten().tolist()}); give "
+                                     f"SafetyLayer(low=..., high=...) explicitly")
+                layer.low, layer.high = float(low.flatten()[0]), float(high.flatten()[0])
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.layer(tensordict)
