@@ -21,7 +21,7 @@ from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from safe_torchrl.constraints import CollisionAvoidance, count_collisions
-from safe_torchrl.envs import make_env
+from safe_torchrl.envs import make_env, per_agent_flags
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.maddpg import make_actor
 from safe_torchrl.safety.data import collect_random_transitions
@@ -44,14 +44,6 @@ def local_critic() -> TensorDictModule:
 
     return TensorDictModule(Critic(), in_keys=[("agents", "observation"), ("agents", "action")],
                             out_keys=[("agents", "state_action_value")])
-
-
-def per_agent_flags(batch):
-    """DDPGLoss reads done flags beside the per-agent reward: copy the env's to every agent."""
-    shape = batch.get(("next", "agents", "reward")).shape
-    for flag in ("done", "terminated"):
-        batch.set(("next", "agents", flag), batch.get(("next", flag)).unsqueeze(-2).expand(shape))
-    return batch
 
 
 def main(argv=None):
@@ -87,7 +79,7 @@ def main(argv=None):
     collisions = 0
     for i, batch in enumerate(collector):
         collisions += int(count_collisions(batch.get(("next", "agents", "observation"))[..., :2], 0.15).sum())
-        buffer.extend(per_agent_flags(batch.reshape(-1)))
+        buffer.extend(per_agent_flags(batch.reshape(-1)))  # DDPGLoss reads done flags per agent
         for _ in range(10 if args.quick else 50):
             losses = loss(buffer.sample())
             optim.zero_grad()

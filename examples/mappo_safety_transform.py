@@ -20,7 +20,7 @@ from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
 from safe_torchrl.constraints import CollisionAvoidance, count_collisions
-from safe_torchrl.envs import make_env
+from safe_torchrl.envs import make_env, per_agent_flags
 from safe_torchrl.safety.data import collect_random_transitions
 from safe_torchrl.safety.fit import fit_constraint_model
 from safe_torchrl.safety.layer import SafetyLayer, SafetyTransform
@@ -79,9 +79,7 @@ def main(argv=None):
                                     batch_size=400)
     collisions, interventions = 0, 0.0
     for i, batch in enumerate(collector):
-        shape = batch.get(("next", "agents", "reward")).shape
-        for flag in ("done", "terminated"):  # the env's flags beside the per-agent reward, as the loss reads them
-            batch.set(("next", "agents", flag), batch.get(("next", flag)).unsqueeze(-1).expand(shape))
+        per_agent_flags(batch)  # the env's done flags beside the per-agent reward, where GAE and PPO read them
         collisions += int(count_collisions(batch.get(("next", "agents", "observation"))[..., :2], 0.15).sum())
         if not args.no_layer:
             interventions = (batch.get(("next", "safety", "intervention")) > 1e-6).float().mean().item()

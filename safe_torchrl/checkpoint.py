@@ -24,6 +24,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Transform
 
+from safe_torchrl.config import flatten
+
 CHECKPOINT = "checkpoint.pt"
 FORMAT_VERSION = 1
 
@@ -98,8 +100,6 @@ RESUMABLE_CHANGES = {"episodes", "progress", "threads", "logger", "resume", "dev
 def check_resumable(stored: dict, requested: dict, iterations_done: int, num_envs: int) -> None:
     """Refuse, by name, a setting that differs from the checkpointed run's and would change
     its meaning, or ``episodes`` below what the run has already done."""
-    from safe_torchrl.config import flatten
-
     before, now = flatten(stored), flatten(requested)
     changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
     if changed:

@@ -26,13 +26,12 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
 from safe_torchrl import keys
-from safe_torchrl.builders import build_constraint, build_safety_layer, constraint_model
+from safe_torchrl.builders import build_safety_layer, constraint_model
 from safe_torchrl.config import ConfigSchema, Strategy, as_str, validate
 from safe_torchrl.constraints import colliding_pairs
 from safe_torchrl.maddpg import make_actor
-from safe_torchrl.metrics import EpisodeTracker, StepRates, summarize
 from safe_torchrl.safety.store import load_constraint_model
-from safe_torchrl.trainer import test_rollout
+from safe_torchrl.trainer import test_metrics, test_rollout
 
 log = logging.getLogger(__name__)
 # What a run made before these keys existed computed (not today's defaults).
@@ -81,10 +80,8 @@ def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | 
     if episodes < 1:
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
     rollout = test_rollout(cfg, actor, layer, episodes)
-    finished = EpisodeTracker(episodes, cfg.env.agent_radius, build_constraint(cfg).positions).update(rollout)
     results = {"run": str(run_dir), "episodes": episodes, "safety": as_str(cfg.safety.strategy),
-               "device": cfg.device, "seed": cfg.seed + 10_000,
-               **summarize(finished, "test"), **{f"test/{k}": v for k, v in StepRates().add(rollout).rates().items()}}
+               "device": cfg.device, "seed": cfg.seed + 10_000, **test_metrics(cfg, rollout)}
     if video:
         results["video"] = str(write_video(rollout.to("cpu"), cfg, run_dir / "eval.gif", video_episodes))
     (run_dir / "eval.json").write_text(json.dumps(results, indent=2))

@@ -1,6 +1,7 @@
 """PNG plots of a run: episode reward and cumulative collisions over training."""
 from __future__ import annotations
 
+import statistics
 from pathlib import Path
 
 import matplotlib
@@ -11,8 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 def moving_average(values: list[float], window: int) -> list[float]:
     """Trailing mean over ``window`` points (shorter at the start)."""
-    return [sum(values[max(0, i - window + 1): i + 1]) / len(values[max(0, i - window + 1): i + 1])
-            for i in range(len(values))]
+    return [statistics.fmean(values[max(0, i - window + 1): i + 1]) for i in range(len(values))]
 
 
 def plot_training(history: list[dict], run_dir: str | Path, title: str = "", window: int = 3) -> None:

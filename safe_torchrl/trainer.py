@@ -32,10 +32,12 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from safe_torchrl import keys
-from safe_torchrl.checkpoint import EnvSnapshot, check_resumable, load_checkpoint, rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.builders import (build_constraint, build_env, build_safety_layer, constraint_model,
                                    constraint_model_config)
+from safe_torchrl.checkpoint import (EnvSnapshot, check_resumable, load_checkpoint, rng_from_tensors, rng_to_tensors,
+                                     save_checkpoint)
 from safe_torchrl.config import as_str, flatten, validate
+from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.maddpg import make_actor, make_critic, make_loss
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, summarize
@@ -54,10 +56,7 @@ def executed_transitions(batch: TensorDictBase) -> TensorDictBase:
     ``truncated`` only, so the last step of a timed-out episode still bootstraps."""
     batch = batch.clone(False)
     batch.set(keys.ACTION, batch.get(("next", *keys.EXECUTED_ACTION)))
-    agent_shape = batch.get(("next", *keys.REWARD)).shape
-    for flag, per_agent in (("done", keys.DONE), ("terminated", keys.TERMINATED)):
-        batch.set(("next", *per_agent), batch.get(("next", flag)).unsqueeze(-2).expand(agent_shape))
-    return batch.reshape(-1)
+    return per_agent_flags(batch).reshape(-1)
 
 
 class Trainer:
@@ -248,16 +247,13 @@ class Trainer:
                 self.logger.log_scalar(name, float(value), step=step)
 
     # -- test ------------------------------------------------------------------
-    def test(self, num_episodes: int | None = None) -> tuple[Episodes, StepRates]:
-        """``num_episodes`` (default ``test_episodes``) episodes in parallel, no exploration
-        noise, safety layer on."""
+    def test(self, num_episodes: int | None = None) -> dict[str, float]:
+        """The ``test/*`` metrics of ``num_episodes`` (default ``test_episodes``) episodes in
+        parallel, no exploration noise, safety layer on."""
         num_episodes = self.cfg.test_episodes if num_episodes is None else num_episodes
         if num_episodes == 0:
-            return Episodes(), StepRates()
-        rollout = test_rollout(self.cfg, self.actor, self.safety_layer, num_episodes)
-        episodes = EpisodeTracker(num_episodes, self.cfg.env.agent_radius,
-                                  build_constraint(self.cfg).positions).update(rollout)
-        return episodes, StepRates().add(rollout)
+            return summarize(Episodes(), "test")
+        return test_metrics(self.cfg, test_rollout(self.cfg, self.actor, self.safety_layer, num_episodes))
 
     def periodic_test_due(self, iteration: int) -> bool:
         every = self.cfg.test_every
@@ -268,8 +264,7 @@ class Trainer:
     def periodic_test(self) -> dict[str, float]:
         """The short test during training, as ``test/*`` metrics (its own streams: training is
         unchanged by it)."""
-        episodes, rates = self.test(self.cfg.test_episodes_periodic)
-        return {**summarize(episodes, "test"), **{f"test/{k}": v for k, v in rates.rates().items()}}
+        return self.test(self.cfg.test_episodes_periodic)
 
     # -- outputs ---------------------------------------------------------------
     def save_weights(self) -> None:
@@ -304,6 +299,12 @@ def test_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: int | 
             rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
         env.close()
     return rollout
+
+
+def test_metrics(cfg: DictConfig, rollout: TensorDictBase) -> dict[str, float]:
+    """The ``test/*`` metrics of a test rollout [E, T]: episode sums and step rates."""
+    episodes = EpisodeTracker(rollout.shape[0], cfg.env.agent_radius, build_constraint(cfg).positions).update(rollout)
+    return {**summarize(episodes, "test"), **{f"test/{k}": v for k, v in StepRates().add(rollout).rates().items()}}
 
 
 def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict:
@@ -342,12 +343,10 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         timing["setup_s"] = time.time() - start  # includes fitting (or waiting for) the constraint model
         train_episodes = trainer.train()
         timing["train_s"] = time.time() - start - timing["setup_s"]
-        test_episodes, test_rates = trainer.test()
+        test = trainer.test()
         timing["test_s"] = time.time() - start - timing["setup_s"] - timing["train_s"]
-        metrics.update(summarize(train_episodes, "train"), **summarize(test_episodes, "test"))
+        metrics.update(summarize(train_episodes, "train"), **test)
         metrics.update({f"train/{k}": v for k, v in trainer.train_rates.rates().items()})
-        if test_rates.steps:
-            metrics.update({f"test/{k}": v for k, v in test_rates.rates().items()})
         if trainer.fit_report is not None:
             metrics["constraint_model"] = {"path": str(trainer.model_path), **trainer.fit_report.as_dict()}
         metrics["status"] = "completed"

@@ -27,6 +27,8 @@ from vmas.scenarios import navigation
 from vmas.simulator.core import Agent, Landmark, Sphere, World
 from vmas.simulator.utils import ScenarioUtils
 
+from safe_torchrl import keys
+
 INITS = ("safe", "unsafe")
 
 
@@ -173,3 +175,14 @@ def make_env(
         safe_separation=safe_separation,
     )
     return TransformedEnv(env, StepCounter(max_steps))
+
+
+def per_agent_flags(batch):
+    """Copy the env's ``("next", "done")`` and ``("next", "terminated")`` [*B, 1] to every agent,
+    ``("next", "agents", flag)`` [*B, N, 1], beside the per-agent reward: where TorchRL's losses
+    (DDPG, PPO, their value estimators) read them in a multi-agent batch. Returns ``batch``."""
+    shape = batch.get(("next", *keys.REWARD)).shape
+    for flag in ("done", "terminated"):
+        batch.set(("next", keys.AGENTS, flag), batch.get(("next", flag)).unsqueeze(-2).expand(shape))
+    return batch
+
