@@ -21,7 +21,8 @@ from safe_torchrl.seeding import rng_preserved, seed_everything
 log = logging.getLogger(__name__)
 
 # Env settings that shape the dynamics the constraint model learns.
-_DYNAMICS_KEYS = ("n_agents", "agent_radius", "u_multiplier", "max_speed", "goal_tolerance", "safe_separation")
+_DYNAMICS_KEYS = ("n_agents", "agent_radius", "u_multiplier", "max_speed", "goal_tolerance", "safe_separation",
+                  "spawn_half_width")
 
 
 def env_kwargs(env_cfg: DictConfig) -> dict:
@@ -31,7 +32,7 @@ def env_kwargs(env_cfg: DictConfig) -> dict:
         "disturbance": float(env_cfg.disturbance), "agent_radius": env_cfg.agent_radius,
         "u_multiplier": env_cfg.u_multiplier, "max_speed": env_cfg.max_speed,
         "collision_penalty": env_cfg.collision_penalty, "goal_tolerance": env_cfg.goal_tolerance,
-        "safe_separation": env_cfg.safe_separation,
+        "safe_separation": env_cfg.safe_separation, "spawn_half_width": env_cfg.spawn_half_width,
     }
 
 
@@ -40,14 +41,25 @@ def build_env(cfg: DictConfig, *, num_envs: int, seed: int, device: str = "cpu")
 
 
 def build_constraint(cfg: DictConfig) -> CollisionAvoidance:
-    return CollisionAvoidance(cfg.env.n_agents, cfg.safety.margin, agent_radius=cfg.env.agent_radius)
+    """The run's constraint set (with its neighbour rows, if any)."""
+    n = cfg.safety.get("neighbours", None)
+    return CollisionAvoidance(cfg.env.n_agents, cfg.safety.margin, agent_radius=cfg.env.agent_radius,
+                              neighbours_k=n.k if n else None, neighbours_radius=n.radius if n else None,
+                              unordered=bool(n.unordered) if n else False)
+
+
+def fit_agents(cfg: DictConfig) -> int:
+    """The team size the constraint model is fitted on (``safety.model.fit_agents``, else the run's)."""
+    return cfg.safety.model.get("fit_agents") or cfg.env.n_agents
 
 
 def constraint_model_config(cfg: DictConfig) -> dict:
     """Everything the fitted model depends on: the cache key."""
-    model = OmegaConf.to_container(cfg.safety.model, resolve=True)
+    model = OmegaConf.to_container(cfg.safety.model, resolve=True, enum_to_str=True)
     model.pop("cache_dir")
-    return {"constraint": "pairwise_distance", "env": {k: cfg.env[k] for k in _DYNAMICS_KEYS}, "model": model}
+    env = {k: cfg.env.get(k) for k in _DYNAMICS_KEYS}
+    env["n_agents"] = fit_agents(cfg)
+    return {"constraint": "pairwise_distance", "env": env, "model": model}
 
 
 def constraint_model(cfg: DictConfig):
@@ -59,11 +71,14 @@ def constraint_model(cfg: DictConfig):
         with rng_preserved():  # the fit's own streams (m.seed); the run's are left as they were
             seed_everything(m.seed)
             env = make_env(m.num_envs, max_steps=m.steps_per_episode, seed=m.seed,
-                           **{**env_kwargs(cfg.env), "init": "safe", "disturbance": 0.0})
+                           **{**env_kwargs(cfg.env), "init": "safe", "disturbance": 0.0, "n_agents": fit_agents(cfg)})
             data = collect_random_transitions(env, m.episodes, m.steps_per_episode)
             env.close()
         log.info("constraint model: %d random-policy transitions collected", len(data))
-        return fit_constraint_model(data, build_constraint(cfg), hidden=m.hidden, drift=m.drift, lr=m.lr,
+        pairwise = as_str(m.get("kind", "per_pair")) == "pairwise"
+        fit_constraint = CollisionAvoidance(fit_agents(cfg), cfg.safety.margin, agent_radius=cfg.env.agent_radius)
+        return fit_constraint_model(data, fit_constraint, kind="pairwise" if pairwise else "per_pair",
+                                    hidden=m.pairwise_hidden if pairwise else m.hidden, drift=m.drift, lr=m.lr,
                                     batch_size=m.batch_size, epochs=m.epochs, val_fraction=m.val_fraction,
                                     seed=m.seed, threads=None,
                                     progress=bool(cfg.progress))  # the run's own thread setting

@@ -35,6 +35,11 @@ class Solver(str, Enum):
     cvxpylayers = "cvxpylayers"
 
 
+class ModelKind(str, Enum):
+    per_pair = "per_pair"
+    pairwise = "pairwise"
+
+
 class AlgoName(str, Enum):
     maddpg = "maddpg"
 
@@ -60,12 +65,20 @@ class EnvConfig:
     collision_penalty: float = 0.2
     goal_tolerance: float = 0.02
     safe_separation: float = 0.51
+    # Half width of the square agents and goals are placed in; null: 1.0 * sqrt(n_agents / 3), the
+    # paper's density at any team size (3 agents: the paper's [-1, 1]).
+    spawn_half_width: Optional[float] = None
 
 
 @dataclass
 class ConstraintModelConfig:
     """Data set D (random policy, safe init, no disturbance) and the fit of Eq. (2)."""
 
+    # per_pair: one network per ordered pair on the joint state (the paper's); pairwise: one shared
+    # network on what a pair sees (safe_torchrl/safety/pairwise.py), for any team size.
+    kind: ModelKind = ModelKind.per_pair
+    fit_agents: Optional[int] = None  # team size of the fit's data (null: env.n_agents); pairwise only
+    pairwise_hidden: int = 64  # width of the pairwise network's two hidden layers
     episodes: int = 5000
     steps_per_episode: int = 199
     num_envs: int = 500
@@ -77,6 +90,16 @@ class ConstraintModelConfig:
     val_fraction: float = 0.1
     seed: int = 0
     cache_dir: str = "${oc.env:SAFE_TORCHRL_CACHE,'~/.cache/safe_torchrl'}"
+
+
+@dataclass
+class NeighboursConfig:
+    """Rows for neighbour pairs only (null, null: every pair, the paper's); collisions still count
+    over all pairs."""
+
+    k: Optional[int] = None  # each agent's k nearest others (K_max = n_agents * k rows)
+    radius: Optional[float] = None  # pairs closer than this (must exceed safety.margin)
+    unordered: bool = False  # each pair once; the paper has (i, j) and (j, i)
 
 
 @dataclass
@@ -92,6 +115,7 @@ class SafetyConfig:
     robust: bool = True  # tighten every row by the worst case of env.disturbance (robust rows)
     error_margin: float = 0.02  # distance kept in reserve for the constraint model's prediction error
     differentiable: bool = False  # also project inside the actor loss
+    neighbours: NeighboursConfig = field(default_factory=NeighboursConfig)
     model: ConstraintModelConfig = field(default_factory=ConstraintModelConfig)
 
 
@@ -266,8 +290,22 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
            f"the reserve for model error must be >= 0 and below the margin {safety.margin}")
     _check(0 < safety.decay <= 1, "safety.decay", safety.decay,
            "the barrier decay must be in (0, 1] (1 is the paper's one-step constraint)")
+    _check(env.spawn_half_width is None or env.spawn_half_width > 0, "env.spawn_half_width", env.spawn_half_width,
+           "use a half width > 0, or null for the paper's density")
+    neighbours = safety.neighbours
+    _check(neighbours.k is None or 1 <= neighbours.k <= env.n_agents - 1, "safety.neighbours.k", neighbours.k,
+           f"with env.n_agents={env.n_agents} use 1..{env.n_agents - 1} nearest agents, or null for every pair")
+    _check(neighbours.radius is None or neighbours.radius > safety.margin, "safety.neighbours.radius",
+           neighbours.radius, f"it must exceed safety.margin={safety.margin} (a pair needs its row before it "
+           "reaches the margin), or be null for no radius")
     model = safety.model
-    for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "batch_size", "epochs"):
+    kind = as_str(model.kind)
+    _check(model.fit_agents is None or model.fit_agents >= 2, "safety.model.fit_agents", model.fit_agents,
+           "the fit needs at least 2 agents (or null: env.n_agents)")
+    _check(model.fit_agents in (None, env.n_agents) or kind == "pairwise", "safety.model.fit_agents",
+           model.fit_agents, f"a per-pair model serves only the team it was fitted on (env.n_agents={env.n_agents}); "
+           "set safety.model.kind=pairwise to fit on another team size, or fit_agents=null")
+    for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "pairwise_hidden", "batch_size", "epochs"):
         _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
     _check(model.lr > 0, "safety.model.lr", model.lr, "a learning rate must be > 0 (the paper uses 5e-4)")
     _check(model.seed >= 0, "safety.model.seed", model.seed, "use a seed >= 0")

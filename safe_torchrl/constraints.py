@@ -4,16 +4,30 @@ The paper's constraints keep every agent away from every other one: for each
 ordered pair (i, j), i != j (K = N(N-1) signals, each pair twice as in the
 paper), the centre distance d_ij must stay >= margin. In the paper's form
 c_j(x) <= C_j this is c_j = -d_ij and C_j = -margin.
+
+For many agents, :class:`CollisionAvoidance` can keep rows for neighbours only (each
+agent's ``k`` nearest, or pairs within ``radius``, or both) and each pair once
+(``unordered``). The rows of an env then vary from step to step, so they come as
+:class:`PairRows` of a fixed size K_max with inactive padding, and batches stay dense.
+Collisions are always counted over all pairs (:func:`count_collisions`).
 """
 from __future__ import annotations
 
 import functools
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import torch
 from torch import Tensor
 
 POSITION = slice(0, 2)  # where an agent's position sits in its observation
+VELOCITY = slice(2, 4)  # and its velocity (SafeNavigation's observation)
+
+
+@functools.lru_cache(maxsize=None)
+def unordered_pairs(n_agents: int) -> tuple[Tensor, Tensor]:
+    """Indices (i, j) of all pairs i < j, in row-major order (cached: do not modify)."""
+    i, j = torch.triu_indices(n_agents, n_agents, offset=1)
+    return i, j
 
 
 @functools.lru_cache(maxsize=None)
@@ -64,15 +78,39 @@ class ConstraintSignals(Protocol):
         """C, a float or a [K] tensor."""
 
 
+class PairRows(NamedTuple):
+    """The pairs behind a batch's constraint rows: row k of an env is the pair (i[k], j[k]).
+
+    ``i``, ``j`` (int64) and ``active`` (bool) are [*B, K_max], or [K] when every env has the
+    same rows (``dense``: all pairs in :func:`ordered_pairs` / :func:`unordered_pairs` order,
+    all active). ``index`` is each row's position in :func:`ordered_pairs` (what a per-pair
+    model's networks are numbered by). Inactive rows are padding: the layer makes them
+    ``0 <= 1``, always met.
+    """
+
+    i: Tensor
+    j: Tensor
+    active: Tensor
+    index: Tensor
+    dense: bool
+
+
 class CollisionAvoidance:
-    """The paper's constraint set: d_ij(x') >= margin for every ordered pair.
+    """The paper's constraint set: d_ij(x') >= margin for every ordered pair, or for neighbours.
 
     ``signal(observation)`` gives c(x) = -d [*B, K] from per-agent observations
     [*B, N, obs_dim] (positions at ``position_slice``); ``bound`` is C = -margin.
+
+    Neighbour rows (beyond the paper): ``neighbours_k`` keeps, for each agent, the pairs with
+    its ``k`` nearest others; ``neighbours_radius`` keeps pairs closer than ``radius``; both
+    together keep the k nearest within the radius. ``unordered`` keeps each pair once (the
+    paper has (i, j) and (j, i), the same distance twice). K_max (``num_constraints``) is
+    N k with ``k`` (or N(N-1) / N(N-1)/2 without it); envs with fewer pairs get inactive rows.
     """
 
     def __init__(self, n_agents: int, margin: float = 0.33, *, agent_radius: float | None = None,
-                 position_slice: slice = POSITION):
+                 position_slice: slice = POSITION, neighbours_k: int | None = None,
+                 neighbours_radius: float | None = None, unordered: bool = False):
         if n_agents < 2:
             raise ValueError(f"CollisionAvoidance: n_agents={n_agents}; at least 2 agents are needed.")
         if agent_radius is not None and margin < 2 * agent_radius:
@@ -80,20 +118,67 @@ class CollisionAvoidance:
                 f"CollisionAvoidance: margin={margin} is below the collision distance 2 * radius = "
                 f"{2 * agent_radius}; raise the margin to at least {2 * agent_radius}."
             )
+        if neighbours_k is not None and not 1 <= neighbours_k <= n_agents - 1:
+            raise ValueError(f"CollisionAvoidance: neighbours_k={neighbours_k}; with {n_agents} agents it must be "
+                             f"in 1..{n_agents - 1} (or None for every pair).")
+        if neighbours_radius is not None and not neighbours_radius > margin:
+            raise ValueError(f"CollisionAvoidance: neighbours_radius={neighbours_radius} must exceed the margin "
+                             f"{margin}: a pair must have its row before it reaches the margin.")
         self.n_agents = n_agents
         self.margin = float(margin)
         self.position_slice = position_slice
+        self.neighbours_k, self.neighbours_radius, self.unordered = neighbours_k, neighbours_radius, unordered
+        self.neighbours = neighbours_k is not None or neighbours_radius is not None
+
+    @property
+    def num_pairs(self) -> int:
+        """Candidate pairs: N(N-1) ordered, N(N-1)/2 unordered."""
+        n = self.n_agents * (self.n_agents - 1)
+        return n // 2 if self.unordered else n
 
     @property
     def num_constraints(self) -> int:
-        return self.n_agents * (self.n_agents - 1)
+        """K_max: the rows per env."""
+        if self.neighbours_k is None:
+            return self.num_pairs
+        return min(self.n_agents * self.neighbours_k, self.num_pairs)
 
     def positions(self, observation: Tensor) -> Tensor:
         return observation[..., self.position_slice]
 
-    def signal(self, observation: Tensor) -> Tensor:
-        """c(x) = -distance, [*B, K]."""
-        return -pairwise_distances(self.positions(observation))
+    def rows(self, observation: Tensor) -> PairRows:
+        """The pairs of each env's rows (:class:`PairRows`)."""
+        n, device = self.n_agents, observation.device
+        i, j = (unordered_pairs if self.unordered else ordered_pairs)(n)
+        i, j = i.to(device), j.to(device)
+        index = i * (n - 1) + j - (j > i).long()  # the position of (i, j) in ordered_pairs(n)
+        if not self.neighbours:
+            return PairRows(i, j, torch.ones_like(i, dtype=torch.bool), index, True)
+        positions = self.positions(observation)
+        distance = torch.cdist(positions, positions)  # [*B, N, N]
+        keep = torch.ones_like(distance, dtype=torch.bool)
+        if self.neighbours_k is not None:
+            own = torch.eye(n, dtype=torch.bool, device=device)
+            nearest = distance.masked_fill(own, torch.inf).topk(self.neighbours_k, dim=-1, largest=False).indices
+            keep = torch.zeros_like(keep).scatter_(-1, nearest, True)
+            if self.unordered:  # a pair is in when either agent has the other among its k nearest
+                keep = keep | keep.transpose(-1, -2)
+        if self.neighbours_radius is not None:
+            keep = keep & (distance < self.neighbours_radius)
+        candidate = keep[..., i, j]  # [*B, P]
+        # The first K_max kept candidates of each env, in candidate order (a stable sort of "not kept").
+        order = torch.sort((~candidate).to(torch.uint8), dim=-1, stable=True).indices[..., : self.num_constraints]
+        active = candidate.gather(-1, order)
+        return PairRows(i[order], j[order], active, index[order], False)
+
+    def signal(self, observation: Tensor, rows: PairRows | None = None) -> Tensor:
+        """c(x) = -distance, [*B, K] (of ``rows``' pairs; default: :meth:`rows`)."""
+        rows = self.rows(observation) if rows is None else rows
+        positions = self.positions(observation)
+        if rows.dense:
+            return -torch.linalg.vector_norm(positions[..., rows.i, :] - positions[..., rows.j, :], dim=-1)
+        pick = lambda idx: positions.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, positions.shape[-1]))  # noqa: E731
+        return -torch.linalg.vector_norm(pick(rows.i) - pick(rows.j), dim=-1)
 
     @property
     def bound(self) -> float:

@@ -53,10 +53,14 @@ def diagnose(run_dir: str | Path) -> dict:
               "new_contacts": int(entering.sum())}
     if layer is None:
         return result  # no layer, no cause to sort by
-    flat = obs.reshape(*obs.shape[:2], -1)
-    g, drift = layer.model(flat.reshape(-1, flat.shape[-1]))
-    g, drift = g.reshape(*flat.shape[:2], *g.shape[1:]), drift.reshape(*flat.shape[:2], -1)
-    signal = build_constraint(cfg).signal(obs)
+    constraint = build_constraint(cfg)
+    if constraint.neighbours or constraint.unordered:
+        raise ValueError(f"diagnose: {run_dir} has neighbour or unordered rows; diagnose sorts contacts by the "
+                         "rows of every ordered pair (safety.neighbours at its default)")
+    per_agent = obs.reshape(-1, *obs.shape[-2:])
+    g, drift = layer.model.sensitivities(per_agent, constraint.rows(per_agent))
+    g, drift = g.reshape(*obs.shape[:2], *g.shape[1:]), drift.reshape(*obs.shape[:2], -1)
+    signal = constraint.signal(obs)
 
     def predicted_distance(action):  # the model's c(x') for the joint action, as a distance
         return -(signal + drift + torch.einsum("btkn,btn->btk", g, action.reshape(*action.shape[:2], -1)))

@@ -324,7 +324,8 @@ def test_store_applied_action_puts_the_executed_action_in_the_replay_buffer(fitt
 
     model, _ = fitted_model
     layer = SafetyLayer(model, CollisionAvoidance(N_AGENTS, MARGIN), soft=True)
-    env = make_env(4, init="unsafe", max_steps=10).append_transform(SafetyTransform(layer))
+    env = make_env(8, init="unsafe", max_steps=10, seed=0).append_transform(SafetyTransform(layer))
+    torch.manual_seed(0)
     data = env.rollout(10, make_actor()).reshape(-1)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100), transform=StoreAppliedAction())
     buffer.extend(data)

@@ -8,7 +8,8 @@ from safe_torchrl.constraints import CollisionAvoidance
 from safe_torchrl.safety.data import Transitions
 from safe_torchrl.safety.fit import evaluate, fit_constraint_model
 from safe_torchrl.safety.model import ConstraintModel
-from safe_torchrl.safety.store import cached_constraint_model, load_constraint_model, save_constraint_model
+from safe_torchrl.safety.store import (cached_constraint_model, load_constraint_model, model_from_config,
+                                       save_constraint_model)
 
 N = 3
 PAIRS = [(i, j) for i in range(N) for j in range(N) if i != j]  # the documented row-major order
@@ -185,7 +186,7 @@ def test_a_damaged_cache_file_is_moved_aside_and_refitted(tmp_path, random_trans
     elif damage == "empty":
         path.write_bytes(b"")
     else:
-        bad = ConstraintModel(**model.config())
+        bad = model_from_config(model.config())
         with torch.no_grad():
             bad.w1.fill_(float("nan"))
         payload = torch.load(path, weights_only=True)

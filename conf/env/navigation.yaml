@@ -12,3 +12,4 @@ max_speed: 0.2
 collision_penalty: 0.2
 goal_tolerance: 0.02
 safe_separation: 0.51
+spawn_half_width: null  # null: the paper's density at any n_agents, 1.0 * sqrt(n_agents / 3)

@@ -142,6 +142,7 @@ def make_env(
     collision_penalty: float = 0.2,
     goal_tolerance: float = 0.02,
     safe_separation: float = 0.51,
+    spawn_half_width: float | None = None,
 ) -> TransformedEnv:
     """TorchRL ``VmasEnv`` on :class:`SafeNavigation`, ``num_envs`` vectorized, with a
     ``StepCounter`` that truncates episodes at ``max_steps``.
@@ -152,6 +153,8 @@ def make_env(
     All agents form the group ``"agents"``; actions are bounded to [-1, 1].
     ``("next", "terminated")`` means every agent reached its goal;
     ``("next", "truncated")`` means the horizon; ``("next", "done")`` is either.
+    Agents and goals are placed in [-w, w]^2, ``w = spawn_half_width``; None:
+    :func:`arena_half_width`, the paper's density for any ``n_agents``.
     """
     if num_envs < 1:
         raise ValueError(f"make_env: num_envs={num_envs}; it must be >= 1.")
@@ -173,8 +176,17 @@ def make_env(
         collision_penalty=collision_penalty,
         goal_tolerance=goal_tolerance,
         safe_separation=safe_separation,
+        spawn_half_width=arena_half_width(n_agents) if spawn_half_width is None else spawn_half_width,
     )
     return TransformedEnv(env, StepCounter(max_steps))
+
+
+def arena_half_width(n_agents: int) -> float:
+    """The half width of the square that keeps the paper's density (3 agents in [-1, 1]^2) for
+    ``n_agents``: 1.0 * sqrt(n_agents / 3). (At the paper's size, 20 agents with its 0.51 safe
+    separation do not fit: VMAS's placement would search forever.)"""
+    return 1.0 if n_agents == 3 else (n_agents / 3) ** 0.5
+
 
 
 def per_agent_flags(batch):

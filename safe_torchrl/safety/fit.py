@@ -10,7 +10,8 @@ from torch import Tensor
 
 from safe_torchrl.constraints import CollisionAvoidance
 from safe_torchrl.safety.data import Transitions
-from safe_torchrl.safety.model import ConstraintModel, constraint_loss
+from safe_torchrl.safety.model import ConstraintModel
+from safe_torchrl.safety.pairwise import PairwiseConstraintModel
 from safe_torchrl.seeding import rng_preserved
 
 log = logging.getLogger(__name__)
@@ -40,8 +41,18 @@ class FitReport:
         return asdict(self)
 
 
+MODEL_KINDS = ("per_pair", "pairwise")
+
+
 def _signals(data: Transitions, constraint: CollisionAvoidance) -> tuple[Tensor, Tensor]:
     return (constraint.signal(data.agent_view(data.state)), constraint.signal(data.agent_view(data.next_state)))
+
+
+def _predict(model, data: Transitions, index, signal: Tensor, constraint) -> Tensor:
+    """The model's next signal for transitions ``index`` (the constraint's rows, if it has any)."""
+    observation = data.agent_view(data.state[index])
+    rows = constraint.rows(observation) if hasattr(constraint, "rows") else None
+    return model.predict(observation, signal, data.action[index], rows)
 
 
 @torch.no_grad()
@@ -52,7 +63,7 @@ def evaluate(model: ConstraintModel, data: Transitions, constraint: CollisionAvo
     sq_err, within = [], []
     for start in range(0, len(data), batch_size):
         sl = slice(start, start + batch_size)
-        err = next_signal[sl] - model.predict(data.state[sl], signal[sl], data.action[sl])
+        err = next_signal[sl] - _predict(model, data, sl, signal[sl], constraint)
         sq_err.append(err.pow(2))
         within.append(err.abs() < tol)
     sq_err, within = torch.cat(sq_err), torch.cat(within)
@@ -64,6 +75,7 @@ def fit_constraint_model(
     data: Transitions,
     constraint: CollisionAvoidance,
     *,
+    kind: str = "per_pair",
     hidden: int = 10,
     drift: bool = False,
     lr: float = 5e-4,
@@ -75,8 +87,14 @@ def fit_constraint_model(
     threads: int | None = 1,
     progress: bool = True,
 ) -> tuple[ConstraintModel, FitReport]:
-    """Fit one sensitivity network per constraint with Adam on Eq. (2) (paper values
-    as defaults) and report the validation error.
+    """Fit the constraint model with Adam on Eq. (2) (paper values as defaults) and report the
+    validation error.
+
+    ``kind``: ``"per_pair"``, one sensitivity network per constraint (the paper's;
+    :class:`~safe_torchrl.safety.model.ConstraintModel`), or ``"pairwise"``, one shared
+    network for every pair of a :class:`~safe_torchrl.constraints.CollisionAvoidance`
+    (:class:`~safe_torchrl.safety.pairwise.PairwiseConstraintModel`, ``hidden`` its width),
+    which serves any team size.
 
     The fit draws only from its own streams (``seed``) and leaves every global
     random stream as it found it (:func:`safe_torchrl.seeding.rng_preserved`).
@@ -87,6 +105,11 @@ def fit_constraint_model(
     ~24x slower (16.8 vs 0.7 s, docs/NOTES.md). ``progress``: a tqdm bar over the epochs with
     the training loss.
     """
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"fit_constraint_model: kind={kind!r}; choose one of {MODEL_KINDS}.")
+    if kind == "pairwise" and not hasattr(constraint, "rows"):
+        raise ValueError("fit_constraint_model: kind='pairwise' needs pair constraints (CollisionAvoidance); "
+                         f"{type(constraint).__name__} has no pairs. Use kind='per_pair'.")
     if not 0 <= val_fraction < 1:
         raise ValueError(f"fit_constraint_model: val_fraction={val_fraction}; it must be in [0, 1).")
     if epochs < 1 or batch_size < 1:
@@ -99,26 +122,30 @@ def fit_constraint_model(
             torch.set_num_threads(threads)
         with rng_preserved():
             torch.manual_seed(seed)
-            return _fit(data, constraint, hidden=hidden, drift=drift, lr=lr, batch_size=batch_size, epochs=epochs,
+            return _fit(data, constraint, kind=kind, hidden=hidden, drift=drift, lr=lr, batch_size=batch_size, epochs=epochs,
                         val_fraction=val_fraction, tol=tol, generator=torch.Generator().manual_seed(seed),
                         progress=progress)
     finally:
         torch.set_num_threads(before)
 
 
-def _fit(data, constraint, *, hidden, drift, lr, batch_size, epochs, val_fraction, tol, generator, progress):
+def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_fraction, tol, generator, progress):
     train, val = data.split(val_fraction, generator)
-    model = ConstraintModel(data.state.shape[1], data.action.shape[1], constraint.num_constraints,
-                            hidden=hidden, drift=drift)
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     signal, next_signal = _signals(train, constraint)
+    if kind == "pairwise":
+        model = PairwiseConstraintModel(hidden=hidden, drift=drift)
+        model.set_normalization(train.agent_view(train.state), signal, next_signal)
+    else:
+        model = ConstraintModel(data.state.shape[1], data.action.shape[1], constraint.num_constraints,
+                                hidden=hidden, drift=drift)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     bar = tqdm(range(epochs), desc="constraint model fit", unit="epoch", disable=not progress)
     for epoch in bar:
         perm = torch.randperm(len(train), generator=generator)
         total = 0.0
         for start in range(0, len(train), batch_size):
             idx = perm[start : start + batch_size]
-            loss = constraint_loss(model, train.state[idx], train.action[idx], signal[idx], next_signal[idx]).sum()
+            loss = (next_signal[idx] - _predict(model, train, idx, signal[idx], constraint)).pow(2).mean(0).sum()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

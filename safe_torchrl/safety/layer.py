@@ -26,7 +26,7 @@ from torchrl.envs import Transform
 
 from safe_torchrl import keys
 from safe_torchrl.constraints import ConstraintSignals
-from safe_torchrl.safety.model import ConstraintModel
+from safe_torchrl.safety.model import ConstraintModel, linearize
 from safe_torchrl.safety.projection import project
 from safe_torchrl.safety.solvers import SOLVER_NAMES
 
@@ -37,7 +37,9 @@ class SafetyLayer(TensorDictModuleBase):
     """Project the agents' joint action onto the learned, linearized safe set.
 
     Args:
-        model: fitted constraint model (frozen here).
+        model: fitted constraint model (frozen here): a per-pair
+            :class:`~safe_torchrl.safety.model.ConstraintModel` (fitted for this team) or a
+            :class:`~safe_torchrl.safety.pairwise.PairwiseConstraintModel` (any team size).
         constraint: the constraint signals c(x) and their bound C (any
             :class:`~safe_torchrl.constraints.ConstraintSignals`, e.g. ``CollisionAvoidance``).
         soft: solve the soft (slack + L1 penalty) problem; else the hard one.
@@ -89,9 +91,13 @@ class SafetyLayer(TensorDictModuleBase):
         high = 1.0 if high is None else high
         if not low < high:
             raise ValueError(f"SafetyLayer: the action box low={low}, high={high} is empty.")
-        if model.num_constraints != constraint.num_constraints:
+        # A per-pair model numbers its networks by constraint; with pair rows, by ordered pair.
+        wanted = (constraint.n_agents * (constraint.n_agents - 1) if hasattr(constraint, "rows")
+                  else constraint.num_constraints)
+        if model.kind == "per_pair" and model.num_constraints != wanted:
             raise ValueError(f"SafetyLayer: the model has {model.num_constraints} constraints, the constraint "
-                             f"set {constraint.num_constraints}; fit the model for this number of agents.")
+                             f"set {wanted}; fit the model for this number of agents (or fit "
+                             f"kind='pairwise', which serves any number).")
         self.model = model.requires_grad_(False)
         self.constraint = constraint
         self.soft, self.rho, self.low, self.high = soft, float(rho), float(low), float(high)
@@ -110,6 +116,14 @@ class SafetyLayer(TensorDictModuleBase):
         n_act, m = action_shape[-2:]
         model = self.model
         n_constraint = getattr(self.constraint, "n_agents", n_obs)
+        if model.kind == "pairwise":
+            if n_obs != n_act or n_obs != n_constraint or m != model.agent_action_dim or d < 4:
+                raise ValueError(
+                    f"SafetyLayer: the data has {n_obs} agents with observations of size {d} and {n_act} with "
+                    f"actions of size {m}, the constraint set {n_constraint} agents; the pairwise model needs "
+                    f"one team size throughout, actions of size {model.agent_action_dim} and observations "
+                    f"that hold position and velocity.")
+            return
         if n_obs != n_act or n_obs != n_constraint or n_obs * d != model.state_dim or n_act * m != model.action_dim:
             raise ValueError(
                 f"SafetyLayer: the data has {n_obs} agents with observations of size {d} and {n_act} with actions "
@@ -123,14 +137,11 @@ class SafetyLayer(TensorDictModuleBase):
         raw = tensordict.get(self.action_key)
         self.check_shapes(observation.shape, raw.shape)
         batch_shape, agent_shape = raw.shape[:-2], raw.shape[-2:]
-        state = observation.reshape(-1, observation.shape[-2] * observation.shape[-1])
         action = raw.reshape(-1, agent_shape.numel())
         if not self.differentiable:
             action = action.detach()
         with torch.no_grad():
-            signal = self.constraint.signal(observation).reshape(state.shape[0], -1)
-            G, h = self.model.linearized_constraints(state, signal, self.constraint.bound,
-                                                         self.decay, self.disturbance, self.error_margin)
+            G, h = self.linearized_constraints(observation.reshape(-1, *observation.shape[-2:]))
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=self.low, high=self.high, solver=self.solver)
         safe = result.action.reshape(raw.shape)
@@ -141,6 +152,20 @@ class SafetyLayer(TensorDictModuleBase):
         intervention = torch.linalg.vector_norm((result.action - action).detach(), dim=-1)
         tensordict.set(self.intervention_key, intervention.reshape(batch_shape))
         return tensordict
+
+    def linearized_constraints(self, observation):
+        """(G [B, K, A], h [B, K]) of per-agent observations [B, N, d]: the constraint set's rows
+        (with neighbour rows, the inactive ones as ``0 <= 1``), linearized by the model."""
+        constraint = self.constraint
+        rows = constraint.rows(observation) if hasattr(constraint, "rows") else None
+        signal = constraint.signal(observation) if rows is None else constraint.signal(observation, rows)
+        g, drift = self.model.sensitivities(observation, rows)
+        G, h = linearize(g, drift, signal.reshape(observation.shape[0], -1), constraint.bound, self.decay,
+                         self.disturbance, self.error_margin)
+        if rows is not None and not rows.dense:
+            G = G * rows.active.unsqueeze(-1)
+            h = torch.where(rows.active, h, torch.ones_like(h))
+        return G, h
 
 
 class SafetyTransform(Transform):

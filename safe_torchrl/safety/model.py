@@ -1,11 +1,14 @@
 """The learned constraint model: c_j(x') ~ c_j(x) [+ h_j(x)] + g_j(x)^T a.
 
-One sensitivity network g_j per constraint (the paper's Eq. (1)), each a
+One sensitivity network g_j per constraint (the paper's Eq. (1), ``kind=per_pair``), each a
 state -> hidden (ReLU) -> action MLP, stored as one batched ensemble so all K
 networks run in a single pair of batched matmuls. With ``drift=True`` each
 network has one more output, an action-independent term h_j(x): in VMAS the
 velocity moves agents more per step than the action does, which a pure
-g^T a model cannot explain.
+g^T a model cannot explain. (The shared pair network, ``kind=pairwise``, is in
+:mod:`safe_torchrl.safety.pairwise`.)
+
+:func:`linearize` turns any model's (g, h(x)) into the projection's rows ``G a <= h``.
 """
 from __future__ import annotations
 
@@ -15,12 +18,27 @@ import torch
 from torch import Tensor, nn
 
 
+def linearize(g: Tensor, drift: Tensor, signal: Tensor, bound, decay: float = 1.0, disturbance: float = 0.0,
+              error_margin: float = 0.0) -> tuple[Tensor, Tensor]:
+    """(G, h) of ``G a <= h`` from sensitivities ``g`` [B, K, A] and drift [B, K] (see
+    :meth:`ConstraintModel.linearized_constraints`)."""
+    gap = bound - signal
+    h = decay * gap - drift  # decay 1: (bound - signal) - drift, bit for bit
+    if disturbance > 0:
+        h = h - disturbance * g.abs().sum(-1)
+    if error_margin > 0:
+        h = h - gap.clamp(0.0, error_margin)
+    return g, h
+
+
 class ConstraintModel(nn.Module):
     """K independent networks x [B, S] -> (g [B, K, A], drift [B, K]).
 
     The networks share no parameters; each is trained on its own constraint's
     loss (Eq. (2)), which a sum over constraints does exactly with Adam.
     """
+
+    kind = "per_pair"
 
     def __init__(self, state_dim: int, action_dim: int, num_constraints: int, *, hidden: int = 10,
                  drift: bool = False):
@@ -52,9 +70,20 @@ class ConstraintModel(nn.Module):
         drift = out[..., self.action_dim] if self.drift else out.new_zeros(out.shape[:-1])
         return g, drift
 
-    def predict(self, state: Tensor, signal: Tensor, action: Tensor) -> Tensor:
-        """The predicted next signal c(x') ~ c(x) + h(x) + g(x)^T a, [B, K]."""
-        g, drift = self(state)
+    def sensitivities(self, observation: Tensor, rows=None) -> tuple[Tensor, Tensor]:
+        """(g [B, K, A], drift [B, K]) from per-agent observations [B, N, d] (or the joint state
+        [B, S]); with ``rows`` (:class:`~safe_torchrl.constraints.PairRows`), those rows' networks."""
+        g, drift = self(observation.flatten(-2) if observation.ndim == 3 else observation)
+        if rows is not None and not (rows.dense and rows.index.shape[-1] == self.num_constraints):
+            index = rows.index.expand(g.shape[0], -1)
+            g = g.gather(1, index.unsqueeze(-1).expand(*index.shape, g.shape[-1]))
+            drift = drift.gather(1, index)
+        return g, drift
+
+    def predict(self, state: Tensor, signal: Tensor, action: Tensor, rows=None) -> Tensor:
+        """The predicted next signal c(x') ~ c(x) + h(x) + g(x)^T a, [B, K] (``state``: the joint
+        state [B, S] or per-agent observations [B, N, d]; ``action`` joint [B, A])."""
+        g, drift = self.sensitivities(state, rows)
         return signal + drift + torch.einsum("bkn,bn->bk", g, action)
 
     def linearized_constraints(self, state: Tensor, signal: Tensor, bound, decay: float = 1.0,
@@ -78,21 +107,8 @@ class ConstraintModel(nn.Module):
         state at or past the bound gets the same rows as without it (a reserve there
         would only ask for a recovery the agents cannot make, and the hard QP would fail).
         """
-        g, drift = self(state)
-        gap = bound - signal
-        h = decay * gap - drift  # decay 1: (bound - signal) - drift, bit for bit
-        if disturbance > 0:
-            h = h - disturbance * g.abs().sum(-1)
-        if error_margin > 0:
-            h = h - gap.clamp(0.0, error_margin)
-        return g, h
+        return linearize(*self(state), signal, bound, decay, disturbance, error_margin)
 
     def config(self) -> dict:
-        return {"state_dim": self.state_dim, "action_dim": self.action_dim,
+        return {"kind": self.kind, "state_dim": self.state_dim, "action_dim": self.action_dim,
                 "num_constraints": self.num_constraints, "hidden": self.hidden, "drift": self.drift}
-
-
-def constraint_loss(model: ConstraintModel, state: Tensor, action: Tensor, signal: Tensor,
-                    next_signal: Tensor) -> Tensor:
-    """The paper's Eq. (2), averaged over the batch: per-constraint squared errors [K]."""
-    return (next_signal - model.predict(state, signal, action)).pow(2).mean(0)

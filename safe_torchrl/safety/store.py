@@ -29,11 +29,12 @@ import torch
 
 from safe_torchrl.safety.fit import FitReport
 from safe_torchrl.safety.model import ConstraintModel
+from safe_torchrl.safety.pairwise import PairwiseConstraintModel
 from safe_torchrl.seeding import rng_preserved
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 2  # bump when the file layout or the fit's meaning changes
+FORMAT_VERSION = 3  # bump when the file layout or the fit's meaning changes
 FIT_DEPENDENCIES = ("safe_torchrl", "torch", "torchrl", "tensordict", "vmas")
 
 
@@ -54,7 +55,7 @@ def dependency_versions() -> dict[str, str]:
 
 # The modules whose code decides what a fit returns (data collection, signals, model, fit).
 FIT_MODULES = ("safe_torchrl.envs.navigation", "safe_torchrl.constraints", "safe_torchrl.safety.data",
-               "safe_torchrl.safety.model", "safe_torchrl.safety.fit", "safe_torchrl.seeding", "safe_torchrl.builders")
+               "safe_torchrl.safety.model", "safe_torchrl.safety.pairwise", "safe_torchrl.safety.fit", "safe_torchrl.seeding", "safe_torchrl.builders")
 
 
 def code_digest() -> str:
@@ -91,6 +92,13 @@ def config_key(config: dict) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def model_from_config(config: dict):
+    """An unfitted model of the kind and shape ``config`` (a model's ``config()``) describes."""
+    config = dict(config)
+    kind = config.pop("kind", "per_pair")  # files from before the pairwise model have no kind
+    return PairwiseConstraintModel(**config) if kind == "pairwise" else ConstraintModel(**config)
+
+
 def save_constraint_model(path: str | os.PathLike, model: ConstraintModel, config: dict,
                           report: FitReport | None = None) -> None:
     path = Path(path)
@@ -121,7 +129,7 @@ def load_constraint_model(path: str | os.PathLike, expected_config: dict | None 
                          f"wanted  {expected_config}")
     try:
         with rng_preserved():  # the constructor's random init would shift the caller's torch stream
-            model = ConstraintModel(**shape)
+            model = model_from_config(shape)
         model.load_state_dict(state_dict)
         report = FitReport(**report_dict) if report_dict is not None else None
     except Exception as error:  # noqa: BLE001
