@@ -88,3 +88,66 @@ def test_margin_below_collision_distance_names_the_value():
 def test_fewer_than_two_agents_names_the_value(n):
     with pytest.raises(ValueError, match=f"n_agents={n}"):
         CollisionAvoidance(n)
+
+
+# --------------------------------------------------------------------------- neighbour rows
+
+# Five agents on a line at 0, 1, 3, 7, 12: no ties, every agent's nearest and second nearest known.
+LINE = torch.tensor([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [7.0, 0.0], [12.0, 0.0]])
+
+
+def _pairs(rows, b=None):
+    i, j, active = (rows.i, rows.j, rows.active) if b is None else (rows.i[b], rows.j[b], rows.active[b])
+    return [(a, c) for a, c, on in zip(i.tolist(), j.tolist(), active.tolist()) if on]
+
+
+def test_without_neighbours_the_rows_are_every_ordered_pair_as_before():
+    c = CollisionAvoidance(4)
+    obs = torch.randn(3, 4, 6)
+    rows = c.rows(obs)
+    assert rows.dense and rows.active.all() and c.num_constraints == 12
+    assert _pairs(rows) == list(zip(*(t.tolist() for t in ordered_pairs(4))))
+    assert torch.equal(c.signal(obs), -pairwise_distances(obs[..., :2]))
+    assert rows.index.tolist() == list(range(12))
+
+
+def test_k_nearest_rows_hand_placed():
+    c = CollisionAvoidance(5, 0.33, neighbours_k=2)
+    rows = c.rows(LINE[None])
+    assert c.num_constraints == 10 and rows.active.all()
+    expected = {(0, 1), (0, 2), (1, 0), (1, 2), (2, 1), (2, 0), (3, 2), (3, 4), (4, 3), (4, 2)}
+    assert set(_pairs(rows, 0)) == expected
+    distance = torch.cdist(LINE, LINE)
+    torch.testing.assert_close(c.signal(LINE[None], rows)[0], -distance[rows.i[0], rows.j[0]])
+    # index: each row's position among the ordered pairs
+    i, j = ordered_pairs(5)
+    assert all((i[k].item(), j[k].item()) == (a, b) for k, a, b in zip(rows.index[0].tolist(), rows.i[0].tolist(),
+                                                                         rows.j[0].tolist()))
+
+
+def test_unordered_rows_keep_each_pair_once_and_pad():
+    c = CollisionAvoidance(5, 0.33, neighbours_k=1, unordered=True)
+    rows = c.rows(LINE[None])
+    # nearest: 0->1, 1->0, 2->1, 3->2, 4->3: pairs {0,1}, {1,2}, {2,3}, {3,4}; one padding row
+    assert c.num_constraints == 5
+    assert _pairs(rows, 0) == [(0, 1), (1, 2), (2, 3), (3, 4)] and rows.active[0].sum() == 4
+
+
+def test_radius_rows_and_the_radius_must_exceed_the_margin():
+    c = CollisionAvoidance(5, 0.33, neighbours_radius=2.5, unordered=True)
+    assert c.num_constraints == 10
+    assert _pairs(c.rows(LINE[None]), 0) == [(0, 1), (1, 2)]
+    both = CollisionAvoidance(5, 0.33, neighbours_k=1, neighbours_radius=2.5)
+    assert set(_pairs(both.rows(LINE[None]), 0)) == {(0, 1), (1, 0), (2, 1)}
+    with pytest.raises(ValueError, match="neighbours_radius=0.3 must exceed the margin"):
+        CollisionAvoidance(5, 0.33, neighbours_radius=0.3)
+    with pytest.raises(ValueError, match="neighbours_k=5"):
+        CollisionAvoidance(5, 0.33, neighbours_k=5)
+
+
+def test_neighbour_rows_follow_each_env_of_a_batch():
+    c = CollisionAvoidance(5, 0.33, neighbours_k=1)
+    flipped = LINE.flip(0)  # the same line, agents numbered from the other end
+    rows = c.rows(torch.stack([LINE, flipped]))
+    assert set(_pairs(rows, 0)) == {(0, 1), (1, 0), (2, 1), (3, 2), (4, 3)}
+    assert set(_pairs(rows, 1)) == {(0, 1), (1, 2), (2, 3), (3, 4), (4, 3)}

@@ -355,3 +355,31 @@ def test_the_transform_takes_the_box_from_the_env_unless_given(fitted_model):
     assert (given.low, given.high) == (-0.3, 0.3)
     default = SafetyLayer(model, constraint)
     assert (default.low, default.high) == (-1.0, 1.0)
+
+
+def test_neighbour_rows_are_the_full_rows_of_the_selected_pairs_and_padding_is_inert():
+    """A per-pair model with 5 agents' 2-nearest rows (unordered, padded): each active row is the
+    full model's row of its pair, padding rows are 0 <= 1, and the projection equals the one onto
+    the active rows alone."""
+    torch.manual_seed(0)
+    n = 5
+    model = ConstraintModel(4 * n, 2 * n, n * (n - 1), drift=True)
+    full = SafetyLayer(model, CollisionAvoidance(n, MARGIN), soft=True, decay=0.5)
+    near = SafetyLayer(model, CollisionAvoidance(n, MARGIN, neighbours_k=2, unordered=True), soft=True, decay=0.5)
+    obs = torch.cat([0.6 * torch.randn(6, n, 2), 0.2 * torch.randn(6, n, 2)], -1)
+    G_full, h_full = full.linearized_constraints(obs)
+    G, h = near.linearized_constraints(obs)
+    rows = near.constraint.rows(obs)
+    assert G.shape == (6, 10, 2 * n) and (~rows.active).any()  # some envs need fewer than 10 rows
+    for b in range(6):
+        on = rows.active[b]
+        torch.testing.assert_close(G[b, on], G_full[b, rows.index[b, on]])
+        torch.testing.assert_close(h[b, on], h_full[b, rows.index[b, on]])
+        assert (G[b, ~on] == 0).all() and (h[b, ~on] == 1).all()
+    action = torch.rand(6, 2 * n, dtype=torch.float64) * 2 - 1
+    out = project(action, G.double(), h.double(), soft=True, low=-1.0, high=1.0)
+    for b in range(6):
+        on = rows.active[b]
+        alone = project(action[b:b + 1], G[b:b + 1, on].double(), h[b:b + 1, on].double(), soft=True, low=-1.0,
+                        high=1.0)
+        torch.testing.assert_close(out.action[b:b + 1], alone.action, atol=1e-9, rtol=0)

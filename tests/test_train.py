@@ -53,6 +53,20 @@ def test_smoke_run_writes_every_output(strategy, tmp_path):
     assert set(timing) == {"setup_s", "train_s", "test_s"} and sum(timing.values()) <= stored["wall_time_s"]
 
 
+def test_a_pairwise_model_fitted_on_three_agents_trains_six_with_neighbour_rows(tmp_path):
+    """The scale setup on a tiny budget: one fit on 3 agents serves a 6-agent run with 2-nearest rows,
+    and a second team size reuses the same cached model."""
+    common = ("safety=soft", "safety.model.kind=pairwise", "safety.model.fit_agents=3", "safety.neighbours.k=2")
+    train(_cfg("env.n_agents=6", *common, cache=tmp_path / "cache"), tmp_path / "six")
+    stored = json.loads((tmp_path / "six" / "metrics.json").read_text())
+    assert stored["status"] == "completed" and stored["train/episodes"] == 8
+    assert stored["constraint_model"]["num_val"] > 0
+    model = torch.load(tmp_path / "six" / "constraint_model.pt", weights_only=True)
+    assert model["model"]["kind"] == "pairwise" and model["config"]["env"]["n_agents"] == 3
+    train(_cfg("env.n_agents=4", *common, cache=tmp_path / "cache"), tmp_path / "four")
+    assert len(list((tmp_path / "cache").glob("*.pt"))) == 1  # fitted once, on 3 agents
+
+
 def test_a_failing_weight_save_keeps_metrics_and_plots(tmp_path, monkeypatch):
     from safe_torchrl import trainer as trainer_module
 
@@ -145,6 +159,11 @@ def test_wrong_override_fails_at_start_up_with_a_clear_message(override, message
     ("safety.error_margin=0.4", "safety.error_margin=0.4"),
     ("device=cuda:7", "device='cuda:7'"),
     ("device=tpu", "device='tpu'"),
+    ("safety.neighbours.k=3", "safety.neighbours.k=3"),  # 3 agents: at most 2 others
+    ("safety.neighbours.k=0", "safety.neighbours.k=0"),
+    ("safety.neighbours.radius=0.3", "safety.neighbours.radius=0.3"),
+    ("safety.model.fit_agents=5", "safety.model.fit_agents=5"),  # per_pair serves its own team only
+    ("env.spawn_half_width=0", "env.spawn_half_width=0"),
 ])
 def test_validate_refuses_bad_values_by_name(override, key):
     with pytest.raises(ValueError, match=re.escape(key)):
