@@ -171,7 +171,7 @@ def projection_solvers(args) -> tuple[str, str]:
     return "Projection solvers", "\n".join(lines)
 
 
-def _collector_fps(num_envs: int, layer, steps: int, init: str = "safe") -> tuple[float, float]:
+def _collector_fps(num_envs: int, layer, steps: int, init: str = "safe", n_agents: int = 3) -> tuple[float, float]:
     """Frames/s of a TorchRL Collector on navigation with an untrained MADDPG actor (+ layer),
     and the share of actions the layer changed (0 without a layer)."""
     from tensordict.nn import TensorDictSequential
@@ -181,9 +181,9 @@ def _collector_fps(num_envs: int, layer, steps: int, init: str = "safe") -> tupl
     from safe_torchrl.envs import make_env
     from safe_torchrl.maddpg import make_actor
 
-    env = make_env(num_envs, seed=0, init=init)
+    env = make_env(num_envs, seed=0, init=init, n_agents=n_agents)
     torch.manual_seed(0)  # the same actor for every backend
-    actor = make_actor(3, env.observation_spec[("agents", "observation")].shape[-1], 2, [100, 100])
+    actor = make_actor(n_agents, env.observation_spec[("agents", "observation")].shape[-1], 2, [100, 100])
     policy = TensorDictSequential(actor, *([layer] if layer is not None else []))
     frames = num_envs * steps
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=4 * frames,
@@ -248,6 +248,47 @@ def collector_throughput(args) -> tuple[str, str]:
     return "Collector throughput", "\n".join(lines)
 
 
+def many_agent_collector(args) -> tuple[str, str]:
+    """Safe collection at 20 agents: every pair's rows against neighbour rows, against none."""
+    from safe_torchrl.constraints import CollisionAvoidance
+    from safe_torchrl.envs import make_env
+    from safe_torchrl.safety.data import collect_random_transitions
+    from safe_torchrl.safety.fit import fit_constraint_model
+    from safe_torchrl.safety.layer import SafetyLayer
+
+    n_agents, num_envs = 20, 100
+    steps = 5 if args.quick else 20
+    data = collect_random_transitions(make_env(100, max_steps=50, seed=1), 100, 50)  # 3 agents
+    model, _ = fit_constraint_model(data, CollisionAvoidance(3, 0.33), kind="pairwise", hidden=64, drift=True,
+                                    epochs=2, threads=None, progress=False)
+    variants = [("every ordered pair", {}), ("4 nearest", {"neighbours_k": 4}),
+                ("4 nearest, unordered", {"neighbours_k": 4, "unordered": True})]
+    none, _ = _collector_fps(num_envs, None, steps, n_agents=n_agents)
+    rows = []
+    for name, kwargs in variants:
+        constraint = CollisionAvoidance(n_agents, 0.33, agent_radius=0.15, **kwargs)
+        layer = SafetyLayer(model, constraint, soft=True, decay=0.5, error_margin=0.02)
+        fps, changed = _collector_fps(num_envs, layer, steps, n_agents=n_agents)
+        rows.append((name, constraint.num_constraints, fps, changed))
+        print(f"  collector {n_agents} agents, {name} (K={constraint.num_constraints}): {fps:.0f} frames/s "
+              f"(none {none:.0f}), {changed:.1%} of actions changed", file=sys.stderr, flush=True)
+    lines = [
+        f"Command: `{_command(args)}`; torch threads={torch.get_num_threads()}.  ",
+        f"TorchRL `Collector` on navigation with {n_agents} agents (arena half width "
+        f"{(n_agents / 3) ** 0.5:.2f}, the paper's density), {num_envs} envs, untrained MADDPG actor, "
+        f"`frames_per_batch` = envs x {steps} steps, best of 3 batches after a warm-up; soft layer (our rows: "
+        "decay 0.5, reserve 0.02) with a pairwise constraint model fitted on 3 agents (small random data set), "
+        "batched solver. The action has n = 40 dimensions.",
+        "",
+        "| rows | K per env | frames/s | ratio to safety=none | actions changed |",
+        "|---|---|---|---|---|",
+        f"| safety=none | - | {none:.0f} | 1.00x | - |",
+    ]
+    for name, k, fps, changed in rows:
+        lines.append(f"| {name} | {k} | {fps:.0f} | {fps / none:.2f}x | {changed:.1%} |")
+    return "Collector throughput at 20 agents", "\n".join(lines)
+
+
 def differentiable_actor_loss(args) -> tuple[str, str]:
     """One MADDPG actor update with the differentiable soft layer inside the loss, against none."""
     from safe_torchrl import keys
@@ -305,7 +346,7 @@ def differentiable_actor_loss(args) -> tuple[str, str]:
     return "Differentiable layer in the actor loss", "\n".join(lines)
 
 
-SECTIONS = [projection_solvers, collector_throughput, differentiable_actor_loss]
+SECTIONS = [projection_solvers, collector_throughput, many_agent_collector, differentiable_actor_loss]
 
 
 def write_section(title: str, body: str, path: Path | None = None) -> None:
