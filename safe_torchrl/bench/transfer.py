@@ -8,7 +8,7 @@ N's test set. Reported per (model, N): the mean squared error of the next distan
 ordered pairs, the share predicted within ``tol``, and, where it matters, over pairs closer
 than ``margin + 0.1``: the RMSE and the 99th percentile of the over-estimate (predicted
 minus true next distance: the direction that lets a collision through). Every fit uses the
-same data size and epochs. Prints the table; ``--write`` writes it to ``docs/PAIRWISE_MODEL.md``.
+same epochs; the other teams' own fits use fewer episodes (``--own-episodes``). Prints the table; ``--write`` writes it to ``docs/PAIRWISE_MODEL.md``.
 
     python -m safe_torchrl.bench.transfer --write
     python -m safe_torchrl.bench.transfer --teams 3 5 --episodes 40 --epochs 2   # quick, print only
@@ -62,7 +62,9 @@ def prediction_error(model, data: Transitions, margin: float, tol: float, chunk:
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--teams", type=int, nargs="+", default=[3, 10, 20], help="team sizes (the first is the fit's)")
-    parser.add_argument("--episodes", type=int, default=200, help="random-policy episodes per fit")
+    parser.add_argument("--episodes", type=int, default=200, help="random-policy episodes of the first team's fits")
+    parser.add_argument("--own-episodes", type=int, default=50,
+                        help="random-policy episodes of the other teams' own fits (each holds N(N-1) pair samples)")
     parser.add_argument("--test-episodes", type=int, default=50, help="random-policy episodes per test set")
     parser.add_argument("--steps", type=int, default=199, help="transitions per episode")
     parser.add_argument("--epochs", type=int, default=20)
@@ -89,7 +91,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for n in args.teams:
         test = _data(n, args.test_episodes, args.steps, seed=1000 + n)
         candidates = [(f"pairwise, fitted on {base_n}", base, base_s)]
-        train = _data(n, args.episodes, args.steps, seed=n) if n != base_n else None
+        train = _data(n, args.own_episodes, args.steps, seed=n) if n != base_n else None
         kinds = ["pairwise"] if n != base_n else []
         kinds += ["per_pair"] if n <= args.skip_per_pair_above else []
         for kind in kinds:
@@ -118,8 +120,10 @@ def _report(args, argv, rows: list[dict]) -> str:
         f"- Command: `{command.strip()}`",
         f"- Date: {datetime.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
         f"- Machine: {_machine()}",
-        f"- Every fit: {args.episodes} random-policy episodes x {args.steps} transitions (safe init, no "
-        f"disturbance), {args.epochs} epochs, Adam 5e-4, batch 256 transitions, drift on; per-pair: 10 hidden "
+        f"- Fits on {args.teams[0]} agents: {args.episodes} random-policy episodes x {args.steps} transitions; fits on "
+        f"the other teams: {args.own_episodes} episodes (a transition of N agents holds N(N-1) pair samples, so "
+        "these still see more pair samples, but each per-pair network fewer transitions). All: safe init, no "
+        f"disturbance, {args.epochs} epochs, Adam 5e-4, batch 256 transitions, drift on; per-pair: 10 hidden "
         "units per network (the paper's), pairwise: one network, 2 x 64 hidden units.",
         f"- Test sets: {args.test_episodes} other episodes per team size. Arena half width "
         + ", ".join(f"{n} agents {arena_half_width(n):.2f}" for n in args.teams) + " (the paper's density).",
