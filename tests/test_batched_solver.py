@@ -17,6 +17,7 @@ at least 1e-3, far above the solvers' tolerances.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -159,7 +160,7 @@ def solver_path(request, monkeypatch):
     """Both of the backend's paths on this CPU: the staged one it takes on the CPU, and the
     full interior point for every instance it takes on other devices (as on CUDA)."""
     if request.param == "interior_point_only":
-        monkeypatch.setattr(batched, "CASCADE_DEVICES", ())
+        monkeypatch.setattr(batched, "OPTIONS", dataclasses.replace(batched.OPTIONS, cascade_devices=()))
     return request.param
 
 

@@ -12,52 +12,27 @@ penalty on the constraint violation (the paper's Eq. (4), "soft"):
 
 The soft problem is always feasible; it equals the hard one whenever the hard one
 is feasible and ``rho`` exceeds the largest Lagrange multiplier (exact penalty).
-A hard instance that is infeasible, or that the solver fails on, returns its
-unprojected action clipped to the box and is flagged in ``infeasible``; so is an
-instance with a non-finite input (NaNs read as 0). The call never raises for a
-bad instance. Every backend checks its answer (:func:`rows_satisfied`): a result that
-violates its rows or is not finite is flagged, never returned as solved. On the CPU an
-instance whose clipped action already satisfies every row strictly is returned as that
-clip, without reaching the backend.
+A hard instance that is infeasible returns its unprojected action clipped to the box and
+is flagged in ``infeasible``; so is an instance with a non-finite input (NaNs read as 0).
+The call never raises for a bad instance. Every backend checks its answer
+(:func:`rows_satisfied`): a result that violates its rows or is not finite is never
+returned as solved. :attr:`Projection.status` (:class:`Status`) tells the cases apart;
+with the batched backend a hard instance is flagged only with a proof of infeasibility,
+and one it could neither solve nor prove infeasible is ``Status.UNSOLVED`` (clipped
+action, not flagged). On the CPU an instance whose clipped action already satisfies every
+row strictly is returned as that clip, without reaching the backend.
 """
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from safe_torchrl.safety.solvers import SOLVER_NAMES, get_solver
+from safe_torchrl.safety.solvers.result import FEASIBILITY_TOL, Projection, Status, clip_to_box, rows_satisfied
 
-
-class Projection(NamedTuple):
-    """Result of :func:`project`: the safe action [B, n], the slack [B, K] (zeros
-    for hard) and a per-instance infeasible flag [B]: hard, no feasible action (or not solved);
-    soft, only where the backend could not solve the instance (its result failed the check)."""
-
-    action: Tensor
-    slack: Tensor
-    infeasible: Tensor
-
-
-FEASIBILITY_TOL = 1e-7  # in the units of unit-norm rows, relative to 1 + |h_k| / ||G_k||
-
-
-def rows_satisfied(G: Tensor, h: Tensor, action: Tensor, slack: Tensor | None = None) -> Tensor:
-    """Per instance: ``action`` (finite) meets every row of ``G a <= h (+ slack)`` to the tolerance
-    the backends share. Scale-invariant: row k, divided by its norm, may be violated by
-    ``FEASIBILITY_TOL * (1 + |h_k| / ||G_k||)`` (a zero row by ``FEASIBILITY_TOL * (1 + |h_k|)``).
-    [B] bool."""
-    with torch.no_grad():
-        G, h, action = G.detach().double(), h.detach().double(), action.detach().double()
-        violation = torch.bmm(G, action.unsqueeze(-1)).squeeze(-1) - h
-        if slack is not None:
-            violation = violation - slack.detach().double()
-        norms = torch.linalg.vector_norm(G, dim=-1)
-        norms = torch.where(norms > 0, norms, torch.ones_like(norms))
-        ok = (violation / norms <= FEASIBILITY_TOL * (1 + h.abs() / norms)).all(-1)
-        return ok & torch.isfinite(action).all(-1)
+__all__ = ["FEASIBILITY_TOL", "Projection", "Status", "clip_to_box", "project", "rows_satisfied"]
 
 
 def _as_bound(bound, name: str, batch: int, n: int, like: Tensor) -> Tensor | None:
@@ -104,7 +79,7 @@ def project(
         solver: backend name, one of ``SOLVER_NAMES`` (default ``"batched"``).
 
     Returns:
-        :class:`Projection` ``(action, slack, infeasible)``, differentiable with
+        :class:`Projection` ``(action, slack, infeasible, status)``, differentiable with
         respect to ``action``, ``G`` and ``h``.
 
     Example:
@@ -136,21 +111,40 @@ def project(
         raise ValueError(f"project: the box is empty: low={low[b, i].item()} > high={high[b, i].item()} "
                          f"(instance {b}, dimension {i}); check `low` and `high`.")
     if batch == 0:
-        return Projection(action.clone(), action.new_zeros(0, k), torch.zeros(0, dtype=torch.bool, device=action.device))
+        return Projection(action.clone(), action.new_zeros(0, k), torch.zeros(0, dtype=torch.bool, device=action.device),
+                          torch.zeros(0, dtype=torch.int8, device=action.device))
     # Non-finite instances are solved as harmless stand-ins, then flagged and given the
     # clipped action (NaNs read as 0): a NaN never reaches a solver or the env.
     finite = torch.isfinite(action).all(1) & torch.isfinite(G).all(2).all(1) & torch.isfinite(h).all(1)
     if action.device.type == "cpu" and bool(finite.all()):  # the usual case: nothing to mask (a free check here)
-        return _solve_unsafe_only(get_solver(solver), action, G, h, soft=soft, rho=float(rho), low=low, high=high)
+        return _solve_unsafe_only(_reporting(get_solver(solver)), action, G, h, soft=soft, rho=float(rho),
+                                  low=low, high=high)
     safe_action = torch.where(finite[:, None], action, torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0))
     G = torch.where(finite[:, None, None], G, torch.zeros_like(G))
     h = torch.where(finite[:, None], h, torch.ones_like(h))
-    result = _solve_unsafe_only(get_solver(solver), safe_action, G, h, soft=soft, rho=float(rho), low=low, high=high)
+    result = _solve_unsafe_only(_reporting(get_solver(solver)), safe_action, G, h, soft=soft, rho=float(rho),
+                                low=low, high=high)
     return Projection(
         torch.where(finite[:, None], result.action, clip_to_box(safe_action, low, high)),
         torch.where(finite[:, None], result.slack, torch.zeros_like(result.slack)),
         result.infeasible | ~finite,
+        torch.where(finite, result.status, torch.full_like(result.status, int(Status.NOT_FINITE))),
     )
+
+
+def _reporting(solve):
+    """``solve`` with :attr:`Projection.status` filled in where the backend leaves it None (from
+    ``infeasible``: hard, ``INFEASIBLE``; soft, ``UNSOLVED``)."""
+
+    def solve_with_status(action, G, h, *, soft, **kwargs) -> Projection:
+        out = solve(action, G, h, soft=soft, **kwargs)
+        if out.status is not None:
+            return out
+        flagged = int(Status.UNSOLVED if soft else Status.INFEASIBLE)
+        status = torch.where(out.infeasible, flagged, int(Status.SOLVED)).to(torch.int8)
+        return out._replace(status=status)
+
+    return solve_with_status
 
 
 def _common_dtype(action: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -183,19 +177,12 @@ def _solve_unsafe_only(solve, action, G, h, *, soft, rho, low, high) -> Projecti
     batch, k = h.shape
     slack = action.new_zeros(batch, k)
     infeasible = torch.zeros(batch, dtype=torch.bool)
+    status = torch.full((batch,), int(Status.SOLVED), dtype=torch.int8)
     if not bool(unsafe.any()):
-        return Projection(safe, slack, infeasible)
+        return Projection(safe, slack, infeasible, status)
     idx = unsafe.nonzero().squeeze(1)
     part = solve(action[idx], G[idx], h[idx], soft=soft, rho=rho,
                  low=low[idx] if low is not None else None, high=high[idx] if high is not None else None)
     return Projection(safe.index_put((idx,), part.action), slack.index_put((idx,), part.slack),
-                      infeasible.index_put((idx,), part.infeasible))
+                      infeasible.index_put((idx,), part.infeasible), status.index_put((idx,), part.status))
 
-
-def clip_to_box(action: Tensor, low: Tensor | None, high: Tensor | None) -> Tensor:
-    """``action`` clipped into the box (a no-op side where the bound is None)."""
-    if low is not None:
-        action = torch.maximum(action, low)
-    if high is not None:
-        action = torch.minimum(action, high)
-    return action

@@ -26,7 +26,7 @@ import torch
 from cvxpylayers.torch import CvxpyLayer
 from torch import Tensor
 
-from safe_torchrl.safety.projection import FEASIBILITY_TOL, Projection, clip_to_box, rows_satisfied
+from safe_torchrl.safety.solvers.result import FEASIBILITY_TOL, Projection, clip_to_box, rows_satisfied
 
 SOLVER = None  # diffcp, which solves with the method in SOLVER_ARGS
 SOLVER_ARGS = {"solve_method": "Clarabel", "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8}

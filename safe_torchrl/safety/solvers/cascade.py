@@ -1,0 +1,172 @@
+"""The stages strung together: who gets polished when, what counts as finished, and the final answer.
+
+- **CPU (a cascade).** Reading a flag on the host costs nothing there, so each stage keeps only
+  the instances it did not finish for the next: with few rows, the clipped action's
+  classification first (most of a collector's instances end here); then the interior point,
+  which stops at each checkpoint to polish, check and (hard) try a certificate, and goes on
+  with the rest. Equality solves hold only the active rows (``compact``).
+- **Other devices (CUDA).** Selecting instances would be a host-device sync, so every instance
+  runs to the last checkpoint and keeps, by mask, the result of the first checkpoint that
+  finished it. Nothing in the forward syncs.
+
+An instance is finished when its polish passes the KKT check (``Status.SOLVED``) or, hard only,
+when the interior point's row multipliers prove it infeasible (``Status.INFEASIBLE``, see
+:mod:`.certificate`). One that neither does by the last checkpoint keeps that polish's point if
+it meets the rows (``Status.APPROXIMATE``), else the clipped action (``Status.UNSOLVED``): for
+hard, never flagged infeasible without the proof. The answer that is returned is always the
+finished classification's equality solve, through :class:`.ActiveSetProjection` when a gradient
+is wanted (one autograd node for the whole batch).
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from safe_torchrl.safety.solvers.active_set import Polished, State, classify, cold_start, polish, reclassify
+from safe_torchrl.safety.solvers.implicit_backward import ActiveSetProjection
+from safe_torchrl.safety.solvers.interior_point import InteriorPoint
+from safe_torchrl.safety.solvers.options import SolverOptions
+from safe_torchrl.safety.solvers.problem import Problem, mv
+from safe_torchrl.safety.solvers.result import Status, clip_to_box, rows_satisfied
+
+_STATUS = torch.int8
+
+
+class _Board:
+    """The batch's current best per instance: a polish's result and a status (no autograd)."""
+
+    def __init__(self, prob: Problem):
+        B, K, n = prob.G.shape
+        dev = prob.a0.device
+        no = torch.zeros(B, K, dtype=torch.bool, device=dev)
+        no_n = torch.zeros(B, n, dtype=torch.bool, device=dev)
+        self.a = torch.zeros(B, n, dtype=prob.Gn.dtype, device=dev)
+        self.lam = torch.zeros(B, K, dtype=prob.Gn.dtype, device=dev)
+        self.st = State(no, no, no_n, no_n)
+        self.status = torch.full((B,), int(Status.UNSOLVED), dtype=_STATUS, device=dev)
+
+    def put(self, idx: Tensor, p: Polished, certified: Tensor) -> Tensor:
+        """Write ``p`` for the instances ``idx``; returns the finished ones among them [len(idx)] bool."""
+        self.a = self.a.index_put((idx,), p.a)
+        self.lam = self.lam.index_put((idx,), p.lam)
+        self.st = self.st.put(idx, p.st)
+        self.status = self.status.index_put((idx,), _status(p.ok, certified))
+        return p.ok | certified
+
+    def where(self, take: Tensor, p: Polished, certified: Tensor) -> None:
+        """Write ``p`` where ``take`` [B] (every instance present: no selection, no sync)."""
+        t = take.unsqueeze(-1)
+        self.a = torch.where(t, p.a, self.a)
+        self.lam = torch.where(t, p.lam, self.lam)
+        self.st = p.st.where(take, self.st)
+        self.status = torch.where(take, _status(p.ok, certified), self.status)
+
+
+def _status(ok: Tensor, certified: Tensor) -> Tensor:
+    status = torch.where(certified, int(Status.INFEASIBLE), int(Status.UNSOLVED))
+    return torch.where(ok, int(Status.SOLVED), status).to(_STATUS)
+
+
+def _no_certificate(p: Polished) -> Tensor:
+    return torch.zeros_like(p.ok)
+
+
+def _checkpoint(prob, ipm: InteriorPoint, *, soft: bool, rho: float, rounds: int, opt: SolverOptions,
+                compact: bool) -> tuple[Polished, Tensor]:
+    """Polish the interior point's current iterate; (hard) with whether it proved the instance infeasible."""
+    with torch.no_grad():
+        a, lam, beta = ipm.point(prob.tight, prob.fixed)
+        st = classify(prob, a, lam, beta, rho)
+    p = polish(prob, st, lam, rho=rho, rounds=rounds, opt=opt, compact=compact)
+    certified = _no_certificate(p) if soft else ipm.certified & ~p.ok
+    return p, certified
+
+
+def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions) -> None:
+    B, K, n = prob.G.shape
+    idx = torch.arange(B, device=prob.a0.device)  # the global indices of the unfinished instances
+    if K <= opt.few_rows:
+        p = polish(prob, *cold_start(prob, rho), rho=rho, rounds=opt.cold_pdas_rounds, opt=opt, compact=True)
+        done = board.put(idx, p, _no_certificate(p))
+        for _ in range(opt.retry_pdas_rounds):
+            if bool(done.all()):
+                break
+            keep = (~done).nonzero().squeeze(1)
+            idx, prob, p = idx[keep], prob.pick(keep), _pick_polished(p, keep)
+            p = polish(prob, *reclassify(prob, p, rho), rho=rho, rounds=0, opt=opt, compact=True)
+            done = board.put(idx, p, _no_certificate(p))
+        if bool(done.all()):
+            return
+        keep = (~done).nonzero().squeeze(1)
+        idx, prob = idx[keep], prob.pick(keep)
+    checkpoints = (opt.checkpoints_few_rows if K <= opt.few_rows else opt.checkpoints_many_rows)[int(soft)]
+    ipm = InteriorPoint(prob, soft=soft, rho=rho, options=opt)
+    iters = 0
+    for number, checkpoint in enumerate(checkpoints):
+        last = number == len(checkpoints) - 1
+        ipm.run(checkpoint - iters, inverse=checkpoint <= opt.fast_ipm_iters and n <= opt.small_n)
+        iters = checkpoint
+        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=True,
+                                   rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
+        done = board.put(idx, p, certified)
+        if last or bool(done.all()):
+            return
+        keep = (~done).nonzero().squeeze(1)
+        ipm.keep(keep)
+        idx, prob = idx[keep], prob.pick(keep)
+
+
+def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions) -> None:
+    checkpoints = opt.checkpoints_no_sync[int(soft)]
+    ipm = InteriorPoint(prob, soft=soft, rho=rho, options=opt)
+    finished = torch.zeros_like(board.status, dtype=torch.bool)
+    iters = 0
+    for number, checkpoint in enumerate(checkpoints):
+        last = number == len(checkpoints) - 1
+        ipm.run(checkpoint - iters)
+        iters = checkpoint
+        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=False,
+                                   rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
+        now = p.ok | certified
+        board.where(~finished & (now | last), p, certified)
+        finished = finished | now
+
+
+def _pick_polished(p: Polished, idx: Tensor) -> Polished:
+    return Polished(p.a[idx], p.lam[idx], p.beta[idx], p.st.pick(idx), p.ok[idx])
+
+
+def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) -> tuple[Tensor, Tensor, Tensor]:
+    """``(action, slack, status)`` for ``prob`` (float64, differentiable in the caller's tensors)."""
+    B, K, n = prob.G.shape
+    lo, hi = prob.lo, prob.hi
+    if K == 0:  # no rows: the projection is the clip to the box
+        status = torch.full((B,), int(Status.SOLVED), dtype=_STATUS, device=prob.a0.device)
+        return clip_to_box(prob.a0, lo, hi), prob.h, status
+    rho_eff = rho if soft else 0.0
+    board = _Board(prob)
+    select = prob.a0.device.type in opt.cascade_devices
+    (_cascade if select else _no_sync)(prob, board, soft=soft, rho=rho_eff, opt=opt)
+    inputs = (prob.a0, prob.G, prob.h, lo, hi)
+    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in inputs):
+        a = ActiveSetProjection.apply(*inputs, prob, board.st, board.lam, rho_eff, opt, select)
+    else:
+        a = board.a
+    safe = clip_to_box(a, lo, hi)
+    fallback = clip_to_box(prob.a0, lo, hi)
+    if soft:
+        slack = torch.where(board.st.penalized, (mv(prob.G, safe) - prob.h).clamp(min=0), 0.0)
+        rows_ok = rows_satisfied(prob.G, prob.h, safe, slack)
+    else:
+        slack = torch.zeros_like(prob.h)
+        rows_ok = rows_satisfied(prob.G, prob.h, safe)
+    status = board.status
+    unfinished = status == int(Status.UNSOLVED)
+    status = torch.where(unfinished & rows_ok, int(Status.APPROXIMATE), status)
+    status = torch.where((status == int(Status.SOLVED)) & ~rows_ok, int(Status.UNSOLVED), status).to(_STATUS)
+    use_fallback = (status == int(Status.UNSOLVED)) | (status == int(Status.INFEASIBLE))
+    safe = torch.where(use_fallback.unsqueeze(-1), fallback, safe)
+    if soft:
+        fallback_slack = (mv(prob.G, fallback) - prob.h).clamp(min=0).detach()
+        slack = torch.where(use_fallback.unsqueeze(-1), fallback_slack, slack)
+    return safe, slack, status

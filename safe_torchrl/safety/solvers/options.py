@@ -1,0 +1,88 @@
+"""Every tuning value of the batched backend, in one place (:class:`SolverOptions`)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from safe_torchrl.safety.solvers.result import FEASIBILITY_TOL
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Tuning of the batched backend. The defaults are what ``solver="batched"`` uses; a test or a
+    benchmark may pass another instance to :func:`safe_torchrl.safety.solvers.batched.solve`.
+    Iteration counts were set on the benchmark's problems (3 agents: n=6, K=6; 10 agents: n=20,
+    K=90) and on tight random ones (Gaussian rows, gaps 1e-3..1e-9): see ``tests/test_solver_tight.py``."""
+
+    cascade_devices: tuple[str, ...] = ("cpu",)
+    """Devices where the stages keep only the unfinished instances for the next one (reading a flag
+    on the host is free there). Elsewhere (CUDA) that selection would be a host-device sync, so
+    every instance runs every stage and results are merged by mask (``()`` forces that path)."""
+
+    few_rows: int = 12
+    """Up to this many rows the clipped action's classification is tried first, and the
+    interior point gets the ``*_few_rows`` checkpoints (with K = 6 ~2/3 of the benchmark's
+    instances end at the first try; with K = 90 none does, so it is skipped there)."""
+
+    cold_pdas_rounds: int = 1
+    """Active-set rounds from the clipped action's classification (few rows only)."""
+
+    retry_pdas_rounds: int = 1
+    """Then this many more rounds, each checked, for the instances still unfinished (few rows)."""
+
+    checkpoints_few_rows: tuple[tuple[int, ...], tuple[int, ...]] = ((5, 8, 12, 16, 24, 32, 48, 64),
+                                                                     (5, 10, 16, 24, 32, 48, 64))
+    """(hard, soft) interior-point iteration counts at which the cascade polishes and checks; the
+    instances neither solved nor proved infeasible go on. ~99.7% of 3-agent instances end at 5."""
+
+    checkpoints_many_rows: tuple[tuple[int, ...], tuple[int, ...]] = ((10, 13, 16, 20, 28, 40, 64),
+                                                                      (12, 16, 20, 28, 40, 64))
+    """As ``checkpoints_few_rows`` above ``few_rows`` rows. At K = 90: none passes before ~8
+    iterations; the benchmark's problems end by 10-12, tight ones (gaps 1e-3) by 16-20; a few
+    degenerate ones need more, hence the long tail (each stop costs one polish of the rest)."""
+
+    checkpoints_no_sync: tuple[tuple[int, ...], tuple[int, ...]] = ((12, 24, 40, 64), (24, 40, 64))
+    """(hard, soft) checkpoints off ``cascade_devices``: every instance runs to the last, and each
+    keeps the result of the first checkpoint that solved it or proved it infeasible."""
+
+    checkpoint_pdas_rounds: int = 1
+    """Active-set rounds of the polish at a checkpoint before the last."""
+
+    final_pdas_rounds: int = 3
+    """Active-set rounds of the polish at the last checkpoint."""
+
+    fast_ipm_iters: int = 5
+    """Up to this iteration, small systems (n <= ``small_n``) are solved by explicit inverses
+    (faster; later iterations are ill-conditioned and use Cholesky factors)."""
+
+    small_n: int = 8
+    """Action size up to which explicit batched inverses beat Cholesky solves."""
+
+    ipm_step_to_boundary: float = 0.99
+    """Fraction of the largest step keeping slacks and multipliers positive."""
+
+    ipm_mu_min: float = 1e-15
+    """An instance whose mean complementarity is below this stops moving (no NaN from a vanishing slack)."""
+
+    ipm_s0_min: float = 1.0
+    """Hard start: a slack below this starts here, the difference carried as primal residual."""
+
+    ipm_soft_eps0: float = 0.1
+    """Soft start: each row's eps starts at its violation's positive part plus this."""
+
+    refine_steps: int = 3
+    """Iterative-refinement steps of each equality solve (and of the backward's adjoint solve)."""
+
+    reg: float = 1e-7
+    """Regularization of the equality solve's KKT system; refinement removes its bias, and it keeps
+    dependent active rows (duplicates, parallel rows) solvable."""
+
+    kkt_tol: float = 1e-9
+    """Tolerance of the optimality check, in the units of unit-norm rows."""
+
+    tight_tol: float = 1e-12
+    """A coordinate with ``high - low <= tight_tol`` is fixed at ``low``."""
+
+    certificate_tol: float = FEASIBILITY_TOL
+    """An instance is proved infeasible when, for some y >= 0, min over the box of
+    y^T (G_n a - h_n) exceeds ``certificate_tol * sum_k y_k (1 + |h_n,k|)`` (unit-norm rows):
+    then no point of the box meets the rows within the shared row check's tolerance either."""

@@ -1,0 +1,74 @@
+"""The projection problem in the solver's working form: float64, rows of unit norm, tight coordinates fixed.
+
+Every stage reads this one object: the interior point iterates on the normalized rows, the
+classification, optimality check and infeasibility certificate are stated in their units
+(scale-invariant), and the exact equality solve uses the caller's rows (so that its autograd
+node sees them).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+F64 = torch.float64
+
+
+def mv(G: Tensor, v: Tensor) -> Tensor:
+    """Batched ``G @ v``: [B, K, n], [B, n] -> [B, K]."""
+    return torch.bmm(G, v.unsqueeze(-1)).squeeze(-1)
+
+
+def mtv(G: Tensor, v: Tensor) -> Tensor:
+    """Batched ``G^T @ v``: [B, K, n], [B, K] -> [B, n]."""
+    return torch.bmm(v.unsqueeze(-2), G).squeeze(-2)
+
+
+@dataclass
+class Problem:
+    """One batch of projections. ``a0, G, h, lo, hi``: the caller's, in float64 (may require grad;
+    ``lo``/``hi`` None where unbounded). The rest is detached: ``tight`` [B, n] coordinates with
+    ``hi - lo <= tight_tol`` (fixed at ``lo``); ``fixed`` [B, n] their values (0 elsewhere);
+    ``norms`` [B, K] the row norms over the other coordinates (1 for a zero row);
+    ``Gn = G_w / norms`` and ``hn = (h - G fixed) / norms`` the normalized rows, ``G_w`` being
+    ``G`` with the tight columns zeroed."""
+
+    a0: Tensor
+    G: Tensor
+    h: Tensor
+    lo: Tensor | None
+    hi: Tensor | None
+    tight: Tensor
+    fixed: Tensor
+    norms: Tensor
+    Gn: Tensor
+    hn: Tensor
+
+    @classmethod
+    def build(cls, a0, G, h, lo, hi, tight_tol: float) -> "Problem":
+        a0, G, h = a0.to(F64), G.to(F64), h.to(F64)
+        lo = lo.to(F64) if lo is not None else None
+        hi = hi.to(F64) if hi is not None else None
+        with torch.no_grad():
+            if lo is not None and hi is not None:
+                tight = (hi - lo) <= tight_tol
+                fixed = torch.where(tight, lo, torch.zeros_like(lo)).detach()
+            else:
+                tight = torch.zeros_like(a0, dtype=torch.bool)
+                fixed = torch.zeros_like(a0).detach()
+            Gd = G.detach()
+            Gw = Gd * (~tight).to(F64).unsqueeze(-2) if bool(tight.any()) or a0.device.type != "cpu" else Gd
+            norms = torch.linalg.vector_norm(Gw, dim=-1)
+            norms = torch.where(norms > 0, norms, torch.ones_like(norms))
+            Gn = Gw / norms.unsqueeze(-1)
+            hn = (h.detach() - mv(Gd, fixed)) / norms
+        return cls(a0, G, h, lo, hi, tight, fixed, norms, Gn, hn)
+
+    def pick(self, idx: Tensor) -> "Problem":
+        """The instances ``idx`` (rows of every per-instance tensor)."""
+        return Problem(*(None if (x := getattr(self, f.name)) is None else x[idx] for f in fields(self)))
+
+    def detached(self) -> tuple:
+        """``(a0, G, h, lo, hi)`` detached."""
+        return tuple(None if x is None else x.detach() for x in (self.a0, self.G, self.h, self.lo, self.hi))
