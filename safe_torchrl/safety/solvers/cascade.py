@@ -2,7 +2,8 @@
 
 - **CPU (a cascade).** Reading a flag on the host costs nothing there, so each stage keeps only
   the instances it did not finish for the next: with few rows, the clipped action's
-  classification first (most of a collector's instances end here); then the interior point,
+  classification first (most of a collector's instances end here); soft ones then try the
+  hard interior point's first checkpoint (polished as soft); then the interior point,
   which stops at each checkpoint to polish, check and (hard) try a certificate, and goes on
   with the rest. Equality solves hold only the active rows (``compact``).
 - **Other devices (CUDA).** Selecting instances would be a host-device sync, so every instance
@@ -78,35 +79,51 @@ def _checkpoint(prob, ipm: InteriorPoint, *, soft: bool, rho: float, rounds: int
         a, lam, beta = ipm.point(prob.tight, prob.fixed)
         st = classify(prob, a, lam, beta, rho)
     p = polish(prob, st, lam, rho=rho, rounds=rounds, opt=opt, compact=compact)
-    certified = _no_certificate(p) if soft else ipm.certified & ~p.ok
+    certified = _no_certificate(p) if ipm.soft else ipm.certify() & ~p.ok
     return p, certified
 
 
 def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions) -> None:
     B, K, n = prob.G.shape
     idx = torch.arange(B, device=prob.a0.device)  # the global indices of the unfinished instances
+    compact = K > opt.few_rows  # gathering the active rows pays off only with many rows
     if K <= opt.few_rows:
-        p = polish(prob, *cold_start(prob, rho), rho=rho, rounds=opt.cold_pdas_rounds, opt=opt, compact=True)
+        p = polish(prob, *cold_start(prob, rho), rho=rho, rounds=opt.cold_pdas_rounds, opt=opt, compact=compact)
         done = board.put(idx, p, _no_certificate(p))
         for _ in range(opt.retry_pdas_rounds):
             if bool(done.all()):
                 break
             keep = (~done).nonzero().squeeze(1)
             idx, prob, p = idx[keep], prob.pick(keep), _pick_polished(p, keep)
-            p = polish(prob, *reclassify(prob, p, rho), rho=rho, rounds=0, opt=opt, compact=True)
+            p = polish(prob, *reclassify(prob, p, rho), rho=rho, rounds=0, opt=opt, compact=compact)
             done = board.put(idx, p, _no_certificate(p))
         if bool(done.all()):
             return
         keep = (~done).nonzero().squeeze(1)
         idx, prob = idx[keep], prob.pick(keep)
-    checkpoints = (opt.checkpoints_few_rows if K <= opt.few_rows else opt.checkpoints_many_rows)[int(soft)]
+    schedule = opt.checkpoints_few_rows if K <= opt.few_rows else opt.checkpoints_many_rows
+    if soft and opt.soft_tries_hard_first:
+        # A hard-feasible soft problem whose multipliers stay under the cap has the hard solution;
+        # the hard interior point gets there in fewer, cheaper iterations. Polished as soft.
+        ipm = InteriorPoint(prob, soft=False, rho=rho, options=opt)
+        ipm.run(schedule[0][0])
+        with torch.no_grad():
+            st = classify(prob, *ipm.point(prob.tight, prob.fixed), rho)
+        p = polish(prob, st, ipm.point(prob.tight, prob.fixed)[1], rho=rho, rounds=opt.checkpoint_pdas_rounds,
+                   opt=opt, compact=compact)
+        done = board.put(idx, p, _no_certificate(p))
+        if bool(done.all()):
+            return
+        keep = (~done).nonzero().squeeze(1)
+        idx, prob = idx[keep], prob.pick(keep)
+    checkpoints = schedule[int(soft)]
     ipm = InteriorPoint(prob, soft=soft, rho=rho, options=opt)
     iters = 0
     for number, checkpoint in enumerate(checkpoints):
         last = number == len(checkpoints) - 1
-        ipm.run(checkpoint - iters, inverse=checkpoint <= opt.fast_ipm_iters and n <= opt.small_n)
+        ipm.run(checkpoint - iters, inverse=soft and checkpoint <= opt.fast_ipm_iters and n <= opt.small_n)
         iters = checkpoint
-        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=True,
+        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=compact,
                                    rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
         done = board.put(idx, p, certified)
         if last or bool(done.all()):
@@ -149,7 +166,7 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
     (_cascade if select else _no_sync)(prob, board, soft=soft, rho=rho_eff, opt=opt)
     inputs = (prob.a0, prob.G, prob.h, lo, hi)
     if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in inputs):
-        a = ActiveSetProjection.apply(*inputs, prob, board.st, board.lam, rho_eff, opt, select)
+        a = ActiveSetProjection.apply(*inputs, prob, board.st, board.lam, rho_eff, opt, select and K > opt.few_rows)
     else:
         a = board.a
     safe = clip_to_box(a, lo, hi)

@@ -45,10 +45,11 @@ class InteriorPoint:
 
     ``run(iters)`` continues, ``keep(idx)`` narrows the state to some instances,
     ``point()`` reads the current iterate in the original coordinates. Hard only: on an
-    infeasible instance the row multipliers grow along a Farkas direction and, soon after, the
-    iteration breaks down (an explicit inverse sooner); so they are tried as a certificate
-    (:mod:`.certificate`) after every iteration, and ``certified`` [B] latches the proof and
-    stops the instance.
+    infeasible instance the row multipliers grow along a Farkas direction until the iteration
+    breaks down: a Cholesky factor fails, and the instance stops with its multipliers intact (an
+    explicit inverse would return garbage instead, so hard problems never use one).
+    ``certify()`` tries them as a certificate (:mod:`.certificate`); ``certified`` [B] latches
+    the proof and stops the instance.
     """
 
     def __init__(self, prob: Problem, *, soft: bool, rho: float, options: SolverOptions):
@@ -126,7 +127,8 @@ class InteriorPoint:
         return torch.where(tight, fixed, self.a), z[:, :self.o2], beta
 
     def run(self, iters: int, inverse: bool = False) -> None:
-        """``iters`` more iterations; ``inverse``: solve by explicit inverses (early iterations only)."""
+        """``iters`` more iterations; ``inverse``: solve by explicit inverses (early iterations of soft
+        problems only)."""
         a0, G, lo, hi = self.a0, self.G, self.lo, self.hi
         o2, o3, o4, m, soft, half_rho = self.o2, self.o3, self.o4, self.m, self.soft, self.half_rho
         has_lo, has_hi = lo is not None, hi is not None
@@ -201,6 +203,9 @@ class InteriorPoint:
             alpha_p = alpha[:, 0]
             a = torch.addcmul(a, alpha_p, torch.nan_to_num(da, nan=0.0, posinf=0.0, neginf=0.0))
             rp = rp * (1 - alpha_p)
-            if not soft:
-                self.certified |= farkas_certified(self.prob, z[:, :o2], self.opt.certificate_tol)
         self.a, self.rp = a, rp
+
+    def certify(self) -> Tensor:
+        """Latch the instances whose current row multipliers prove them infeasible; returns ``certified``."""
+        self.certified |= farkas_certified(self.prob, self.sz[:, self.m:self.m + self.o2], self.opt.certificate_tol)
+        return self.certified

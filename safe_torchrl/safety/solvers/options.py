@@ -44,6 +44,12 @@ class SolverOptions:
     """(hard, soft) checkpoints off ``cascade_devices``: every instance runs to the last, and each
     keeps the result of the first checkpoint that solved it or proved it infeasible."""
 
+    soft_tries_hard_first: bool = True
+    """CPU: a soft instance is first polished (as soft) from the hard interior point at the hard
+    schedule's first checkpoint. Where the hard problem is feasible and its multipliers stay under
+    rho/2 (the collector's usual case) that is the soft solution, reached in fewer and cheaper
+    iterations than the soft interior point's; the others start the soft one from scratch."""
+
     checkpoint_pdas_rounds: int = 1
     """Active-set rounds of the polish at a checkpoint before the last."""
 
@@ -51,8 +57,9 @@ class SolverOptions:
     """Active-set rounds of the polish at the last checkpoint."""
 
     fast_ipm_iters: int = 5
-    """Up to this iteration, small systems (n <= ``small_n``) are solved by explicit inverses
-    (faster; later iterations are ill-conditioned and use Cholesky factors)."""
+    """Soft only: up to this iteration, small systems (n <= ``small_n``) are solved by explicit
+    inverses (faster at large batches; later iterations are ill-conditioned and use Cholesky
+    factors; hard problems never do, see :class:`.InteriorPoint`)."""
 
     small_n: int = 8
     """Action size up to which explicit batched inverses beat Cholesky solves."""
