@@ -17,7 +17,9 @@ import sys
 
 import torch
 
-from safe_torchrl.bench.projection import _time, realistic_problems, write_section
+import time
+
+from safe_torchrl.bench.projection import realistic_problems, write_section
 from safe_torchrl.safety.projection import _reporting, _solve_unsafe_only
 from safe_torchrl.safety.solvers import batched
 
@@ -44,6 +46,18 @@ def collector_problems(batch: int, n: int, k: int, safe_share: float = 0.8, seed
             torch.where(safe[:, None], h2, h))
 
 
+def _cpu_time(fn, reps: int) -> float:
+    """Least process CPU time of ``reps`` calls after a warm-up, seconds: on a shared machine the
+    wall time of a one-thread run mostly measures the neighbours."""
+    fn()
+    best = float("inf")
+    for _ in range(reps):
+        start = time.process_time()
+        fn()
+        best = min(best, time.process_time() - start)
+    return best
+
+
 def measure(solve, action, G, h, soft: bool, reps: int):
     """(fwd us, fwd+bwd us, flagged) per instance of ``solve`` behind project()'s front end."""
     batch, n = action.shape
@@ -62,7 +76,7 @@ def measure(solve, action, G, h, soft: bool, reps: int):
         (out.action.sum() + out.slack.sum()).backward()
 
     flagged = int(forward().infeasible.sum())
-    return _time(forward, reps) / batch * 1e6, _time(forward_backward, reps) / batch * 1e6, flagged
+    return _cpu_time(forward, reps) / batch * 1e6, _cpu_time(forward_backward, reps) / batch * 1e6, flagged
 
 
 def main(argv=None) -> None:
@@ -75,7 +89,7 @@ def main(argv=None) -> None:
     solvers = {"before": _load_before(args.before).solve, "after": batched.solve}
     lines = [
         f"Command: `python -m safe_torchrl.bench.solver_before_after{' --write' if args.write else ''}` "
-        f"(torch threads=1, best of {args.reps}; both solvers in one process, alternating on the same "
+        f"(torch threads=1, least process CPU time of {args.reps} calls; both solvers in one process, alternating on the same "
         "problems; `before` = the single-module solver before the split, `after` = this package). "
         "Problems: the bench's `realistic_problems`; batch 100 = a collector's case, 80% of the actions "
         "already safe (only 20 instances reach the solver). us per instance; flagged = instances "

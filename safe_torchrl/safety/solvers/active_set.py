@@ -186,7 +186,8 @@ def kkt_ok(prob: Problem, a: Tensor, lam: Tensor, beta: Tensor, st: State, rho: 
 
 @dataclass
 class Polished:
-    """A polish's outcome per instance (no autograd): the point ``a`` [B, n] (before the box clip),
+    """A polish's outcome per instance: the point ``a`` [B, n] (before the box clip; differentiable if the
+    last solve was),
     ``lam`` [B, K] and ``beta`` [B, n] its multipliers, ``st`` the classification it solved, ``ok``
     [B] whether it passed the KKT check."""
 
@@ -198,18 +199,23 @@ class Polished:
 
 
 def polish(prob: Problem, st: State, lam: Tensor, *, rho: float, rounds: int, opt: SolverOptions,
-           compact: bool) -> Polished:
+           compact: bool, last_solve=None) -> Polished:
     """From the classification ``st`` (row multipliers ``lam``), ``rounds`` active-set corrections,
-    each an equality solve reclassified; then the last classification's solve, checked."""
+    each an equality solve reclassified; then the last classification's solve, checked. The
+    last solve is ``last_solve(prob, st, lam) -> (a, lam, beta)`` where given (the
+    differentiable one), else :func:`equality_solve` without autograd."""
     with torch.no_grad():
-        for i in range(rounds + 1):
+        for _ in range(rounds):
             a, _, lam_new, beta, _ = equality_solve(prob, st, lam, rho, opt, compact)
-            solved_st = st
             lam = lam_new * (st.active | st.penalized)
-            if i < rounds:
-                st = classify(prob, a, lam, beta, rho)
-        ok = kkt_ok(prob, a, lam_new, beta, solved_st, rho, opt.kkt_tol)
-    return Polished(a, lam_new, beta, solved_st, ok)
+            st = classify(prob, a, lam, beta, rho)
+        if last_solve is None:
+            a, _, lam_new, beta, _ = equality_solve(prob, st, lam, rho, opt, compact)
+    if last_solve is not None:
+        a, lam_new, beta = last_solve(prob, st, lam)
+    with torch.no_grad():
+        ok = kkt_ok(prob, a.detach(), lam_new, beta, st, rho, opt.kkt_tol)
+    return Polished(a, lam_new, beta, st, ok)
 
 
 def cold_start(prob: Problem, rho: float) -> tuple[State, Tensor]:
@@ -230,4 +236,4 @@ def reclassify(prob: Problem, p: Polished, rho: float) -> tuple[State, Tensor]:
     """The active-set correction of a polish's result: the next round's start."""
     with torch.no_grad():
         lam = p.lam * (p.st.active | p.st.penalized)
-        return classify(prob, p.a, lam, p.beta, rho), lam
+        return classify(prob, p.a.detach(), lam, p.beta, rho), lam

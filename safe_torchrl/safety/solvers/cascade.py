@@ -3,9 +3,11 @@
 - **CPU (a cascade).** Reading a flag on the host costs nothing there, so each stage keeps only
   the instances it did not finish for the next: with few rows, the clipped action's
   classification first (most of a collector's instances end here); soft ones then try the
-  hard interior point's first checkpoint (polished as soft); then the interior point,
-  which stops at each checkpoint to polish, check and (hard) try a certificate, and goes on
-  with the rest. Equality solves hold only the active rows (``compact``).
+  hard interior point's first checkpoint (polished as soft); then the interior point, which
+  stops at each checkpoint to polish, check and (hard) try a certificate, and goes on with the
+  rest. With many rows it runs in float32 first (half the memory traffic: only the
+  classification comes from it; the polish and checks are float64), the unfinished restart
+  in float64. Equality solves hold only the active rows (``compact``).
 - **Other devices (CUDA).** Selecting instances would be a host-device sync, so every instance
   runs to the last checkpoint and keeps, by mask, the result of the first checkpoint that
   finished it. Nothing in the forward syncs.
@@ -14,9 +16,9 @@ An instance is finished when its polish passes the KKT check (``Status.SOLVED``)
 when the interior point's row multipliers prove it infeasible (``Status.INFEASIBLE``, see
 :mod:`.certificate`). One that neither does by the last checkpoint keeps that polish's point if
 it meets the rows (``Status.APPROXIMATE``), else the clipped action (``Status.UNSOLVED``): for
-hard, never flagged infeasible without the proof. The answer that is returned is always the
-finished classification's equality solve, through :class:`.ActiveSetProjection` when a gradient
-is wanted (one autograd node for the whole batch).
+hard, never flagged infeasible without the proof. The answer is always the equality solve of the
+classification that finished, through :class:`.ActiveSetProjection` when a gradient is wanted
+(CPU: each stage's last solve, merged by index; elsewhere one solve of the merged classifications).
 """
 from __future__ import annotations
 
@@ -34,7 +36,8 @@ _STATUS = torch.int8
 
 
 class _Board:
-    """The batch's current best per instance: a polish's result and a status (no autograd)."""
+    """The batch's current best per instance: a polish's result and a status (``a`` differentiable
+    where the polish's last solve was)."""
 
     def __init__(self, prob: Problem):
         B, K, n = prob.G.shape
@@ -73,64 +76,75 @@ def _no_certificate(p: Polished) -> Tensor:
 
 
 def _checkpoint(prob, ipm: InteriorPoint, *, soft: bool, rho: float, rounds: int, opt: SolverOptions,
-                compact: bool) -> tuple[Polished, Tensor]:
+                compact: bool, last_solve) -> tuple[Polished, Tensor]:
     """Polish the interior point's current iterate; (hard) with whether it proved the instance infeasible."""
     with torch.no_grad():
         a, lam, beta = ipm.point(prob.tight, prob.fixed)
         st = classify(prob, a, lam, beta, rho)
-    p = polish(prob, st, lam, rho=rho, rounds=rounds, opt=opt, compact=compact)
-    certified = _no_certificate(p) if ipm.soft else ipm.certify() & ~p.ok
+    p = polish(prob, st, lam, rho=rho, rounds=rounds, opt=opt, compact=compact, last_solve=last_solve)
+    certified = _no_certificate(p) if soft else ipm.certify() & ~p.ok
     return p, certified
 
 
-def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions) -> None:
+def _differentiable(rho: float, opt: SolverOptions, compact: bool):
+    """A polish's last solve through :class:`ActiveSetProjection` (for ``polish(last_solve=...)``)."""
+
+    def last_solve(prob: Problem, st: State, lam: Tensor):
+        return ActiveSetProjection.apply(prob.a0, prob.G, prob.h, prob.lo, prob.hi, prob, st, lam, rho, opt, compact)
+
+    return last_solve
+
+
+def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions, grad: bool) -> None:
+    """Each polish's last solve is the differentiable one where ``grad``: ``board.a`` is the answer."""
     B, K, n = prob.G.shape
     idx = torch.arange(B, device=prob.a0.device)  # the global indices of the unfinished instances
     compact = K > opt.few_rows  # gathering the active rows pays off only with many rows
+    last_solve = _differentiable(rho, opt, compact) if grad else None
     if K <= opt.few_rows:
-        p = polish(prob, *cold_start(prob, rho), rho=rho, rounds=opt.cold_pdas_rounds, opt=opt, compact=compact)
+        p = polish(prob, *cold_start(prob, rho), rho=rho, rounds=opt.cold_pdas_rounds, opt=opt, compact=compact,
+                   last_solve=last_solve)
         done = board.put(idx, p, _no_certificate(p))
         for _ in range(opt.retry_pdas_rounds):
             if bool(done.all()):
                 break
             keep = (~done).nonzero().squeeze(1)
             idx, prob, p = idx[keep], prob.pick(keep), _pick_polished(p, keep)
-            p = polish(prob, *reclassify(prob, p, rho), rho=rho, rounds=0, opt=opt, compact=compact)
+            p = polish(prob, *reclassify(prob, p, rho), rho=rho, rounds=0, opt=opt, compact=compact,
+                       last_solve=last_solve)
             done = board.put(idx, p, _no_certificate(p))
         if bool(done.all()):
             return
         keep = (~done).nonzero().squeeze(1)
         idx, prob = idx[keep], prob.pick(keep)
-    schedule = opt.checkpoints_few_rows if K <= opt.few_rows else opt.checkpoints_many_rows
+    many = K > opt.few_rows
+    schedule = (opt.checkpoints_many_rows if many else opt.checkpoints_few_rows)
+    f32 = opt.float32_checkpoints_many_rows if many else ((), ())
+    stages = []  # (soft interior point, dtype, checkpoints); each starts from scratch on the unfinished
     if soft and opt.soft_tries_hard_first:
         # A hard-feasible soft problem whose multipliers stay under the cap has the hard solution;
         # the hard interior point gets there in fewer, cheaper iterations. Polished as soft.
-        ipm = InteriorPoint(prob, soft=False, rho=rho, options=opt)
-        ipm.run(schedule[0][0])
-        with torch.no_grad():
-            st = classify(prob, *ipm.point(prob.tight, prob.fixed), rho)
-        p = polish(prob, st, ipm.point(prob.tight, prob.fixed)[1], rho=rho, rounds=opt.checkpoint_pdas_rounds,
-                   opt=opt, compact=compact)
-        done = board.put(idx, p, _no_certificate(p))
-        if bool(done.all()):
-            return
-        keep = (~done).nonzero().squeeze(1)
-        idx, prob = idx[keep], prob.pick(keep)
-    checkpoints = schedule[int(soft)]
-    ipm = InteriorPoint(prob, soft=soft, rho=rho, options=opt)
-    iters = 0
-    for number, checkpoint in enumerate(checkpoints):
-        last = number == len(checkpoints) - 1
-        ipm.run(checkpoint - iters, inverse=soft and checkpoint <= opt.fast_ipm_iters and n <= opt.small_n)
-        iters = checkpoint
-        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=compact,
-                                   rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
-        done = board.put(idx, p, certified)
-        if last or bool(done.all()):
-            return
-        keep = (~done).nonzero().squeeze(1)
-        ipm.keep(keep)
-        idx, prob = idx[keep], prob.pick(keep)
+        stages.append((False, torch.float32 if f32[0] else torch.float64, (f32[0] or schedule[0])[:1]))
+    if f32[int(soft)]:
+        stages.append((soft, torch.float32, f32[int(soft)]))
+    stages.append((soft, torch.float64, schedule[int(soft)]))
+    for number, (ipm_soft, dtype, checkpoints) in enumerate(stages):
+        final = number == len(stages) - 1
+        ipm = InteriorPoint(prob, soft=ipm_soft, rho=rho, options=opt, dtype=dtype)
+        iters = 0
+        for j, checkpoint in enumerate(checkpoints):
+            last = final and j == len(checkpoints) - 1
+            inverse = ipm_soft and checkpoint <= opt.fast_ipm_iters and n <= opt.small_n
+            ipm.run(checkpoint - iters, inverse=inverse)
+            iters = checkpoint
+            p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=compact, last_solve=last_solve,
+                                       rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
+            done = board.put(idx, p, certified)
+            if last or bool(done.all()):
+                return
+            keep = (~done).nonzero().squeeze(1)
+            ipm.keep(keep)
+            idx, prob = idx[keep], prob.pick(keep)
 
 
 def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions) -> None:
@@ -142,7 +156,7 @@ def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
         last = number == len(checkpoints) - 1
         ipm.run(checkpoint - iters)
         iters = checkpoint
-        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=False,
+        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=False, last_solve=None,
                                    rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
         now = p.ok | certified
         board.where(~finished & (now | last), p, certified)
@@ -163,12 +177,13 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
     rho_eff = rho if soft else 0.0
     board = _Board(prob)
     select = prob.a0.device.type in opt.cascade_devices
-    (_cascade if select else _no_sync)(prob, board, soft=soft, rho=rho_eff, opt=opt)
-    inputs = (prob.a0, prob.G, prob.h, lo, hi)
-    if torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in inputs):
-        a = ActiveSetProjection.apply(*inputs, prob, board.st, board.lam, rho_eff, opt, select and K > opt.few_rows)
-    else:
+    grad = torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in (prob.a0, prob.G, prob.h, lo, hi))
+    if select:
+        _cascade(prob, board, soft=soft, rho=rho_eff, opt=opt, grad=grad)
         a = board.a
+    else:  # one differentiable solve of the merged classifications: one autograd node, not one per checkpoint
+        _no_sync(prob, board, soft=soft, rho=rho_eff, opt=opt)
+        a = _differentiable(rho_eff, opt, False)(prob, board.st, board.lam)[0] if grad else board.a
     safe = clip_to_box(a, lo, hi)
     fallback = clip_to_box(prob.a0, lo, hi)
     if soft:

@@ -10,7 +10,7 @@ from safe_torchrl.safety.solvers.problem import Problem, mtv
 
 
 class ActiveSetProjection(torch.autograd.Function):
-    """``a`` of :func:`~.active_set.equality_solve`, differentiable in ``a0, G, h, lo, hi``.
+    """``(a, lam, beta)`` of :func:`~.active_set.equality_solve`, ``a`` differentiable in ``a0, G, h, lo, hi``.
 
     Backward: the adjoint system ``[I C^T; C 0] [w_a; w_nu] = [grad_a; 0]`` (``C`` the equality
     rows and the fixed coordinates) by the forward's factor: ``w_a`` is ``grad_a`` projected onto
@@ -19,13 +19,14 @@ class ActiveSetProjection(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, a0, G, h, lo, hi, prob: Problem, st, lam0, rho: float, opt: SolverOptions, compact: bool):
-        a, nu, _, _, system = equality_solve(prob, st, lam0, rho, opt, compact)
+        a, nu, lam, beta, system = equality_solve(prob, st, lam0, rho, opt, compact)
         ctx.save_for_backward(a, nu, prob.G.detach())
         ctx.system, ctx.box, ctx.opt = system, (st.at_lo, st.at_hi), opt
-        return a
+        ctx.mark_non_differentiable(lam, beta)
+        return a, lam, beta
 
     @staticmethod
-    def backward(ctx, grad_a):
+    def backward(ctx, grad_a, _grad_lam, _grad_beta):
         a, nu, G = ctx.saved_tensors
         sys, opt = ctx.system, ctx.opt
         g = torch.nan_to_num(grad_a)

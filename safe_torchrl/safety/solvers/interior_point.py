@@ -52,14 +52,15 @@ class InteriorPoint:
     the proof and stops the instance.
     """
 
-    def __init__(self, prob: Problem, *, soft: bool, rho: float, options: SolverOptions):
+    def __init__(self, prob: Problem, *, soft: bool, rho: float, options: SolverOptions,
+                 dtype: torch.dtype = torch.float64):
         self.opt, self.soft, self.prob = options, soft, prob
         a0, lo, hi, tight = prob.a0.detach(), prob.lo, prob.hi, prob.tight
-        self.a0 = torch.where(tight, torch.zeros_like(a0), a0)
-        self.lo = torch.where(tight, -torch.ones_like(a0), lo.detach()) if lo is not None else None
-        self.hi = torch.where(tight, torch.ones_like(a0), hi.detach()) if hi is not None else None
-        self.G, self.h = prob.Gn, prob.hn
-        self.half_rho = rho * prob.norms / 2  # the penalty of a row scaled by 1/norm scales by norm
+        self.a0 = torch.where(tight, torch.zeros_like(a0), a0).to(dtype)
+        self.lo = torch.where(tight, -torch.ones_like(a0), lo.detach()).to(dtype) if lo is not None else None
+        self.hi = torch.where(tight, torch.ones_like(a0), hi.detach()).to(dtype) if hi is not None else None
+        self.G, self.h = prob.Gn.to(dtype), prob.hn.to(dtype)
+        self.half_rho = (rho * prob.norms / 2).to(dtype)  # the penalty of a row scaled by 1/norm scales by norm
         B, K, n = self.G.shape
         self.o2 = K
         self.o3 = K + (K if soft else 0)
@@ -124,7 +125,8 @@ class InteriorPoint:
             beta = beta - z[:, self.o3:self.o4]
         if self.hi is not None:
             beta = beta + z[:, self.o4:self.m]
-        return torch.where(tight, fixed, self.a), z[:, :self.o2], beta
+        f64 = fixed.dtype
+        return torch.where(tight, fixed, self.a.to(f64)), z[:, :self.o2].to(f64), beta.to(f64)
 
     def run(self, iters: int, inverse: bool = False) -> None:
         """``iters`` more iterations; ``inverse``: solve by explicit inverses (early iterations of soft
@@ -207,5 +209,6 @@ class InteriorPoint:
 
     def certify(self) -> Tensor:
         """Latch the instances whose current row multipliers prove them infeasible; returns ``certified``."""
-        self.certified |= farkas_certified(self.prob, self.sz[:, self.m:self.m + self.o2], self.opt.certificate_tol)
+        y = self.sz[:, self.m:self.m + self.o2].to(self.prob.Gn.dtype)
+        self.certified |= farkas_certified(self.prob, y, self.opt.certificate_tol)
         return self.certified

@@ -40,6 +40,12 @@ class SolverOptions:
     iterations; the benchmark's problems end by 10-12, tight ones (gaps 1e-3) by 16-20; a few
     degenerate ones need more, hence the long tail (each stop costs one polish of the rest)."""
 
+    float32_checkpoints_many_rows: tuple[tuple[int, ...], tuple[int, ...]] = ((10, 12), (12,))
+    """CPU, above ``few_rows`` rows: (hard, soft) checkpoints of a first interior point in float32
+    (~1.5x faster per iteration); the instances it leaves unfinished restart on the float64
+    schedule. Its classification is as good as float64's up to ~12 iterations at K = 90, not later
+    (float32 resolution). Correctness never depends on it: polish and checks are float64."""
+
     checkpoints_no_sync: tuple[tuple[int, ...], tuple[int, ...]] = ((12, 24, 40, 64), (24, 40, 64))
     """(hard, soft) checkpoints off ``cascade_devices``: every instance runs to the last, and each
     keeps the result of the first checkpoint that solved it or proved it infeasible."""
