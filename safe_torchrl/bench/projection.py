@@ -7,9 +7,11 @@ appended to it.
 
 Section "Projection solvers": per-instance microseconds of ``project`` forward and
 forward+backward for each backend, at several batch sizes, for 3 agents (n=6, K=6)
-and 10 agents (n=20, K=90), hard and soft, on problems shaped like the real ones:
-box [-1, 1], small constraint gradients, a mix of active and inactive rows, hard
-problems feasible.
+and 10 agents (n=20, K=90), hard and soft, per problem family (``FAMILIES``): problems
+shaped like the real ones (``realistic_problems``: box [-1, 1], small constraint gradients,
+a mix of active and inactive rows, hard problems feasible) and tight generic ones
+(``tight_problems``: Gaussian rows, half of them within 1e-3 of a feasible point), so that
+no number depends on one generator.
 
 Section "Collector throughput": frames/s of a TorchRL ``Collector`` with the soft
 layer (each backend) against none, at 60 and 600 envs, safe and unsafe starts.
@@ -56,6 +58,26 @@ def realistic_problems(batch: int, n: int, k: int, seed: int = 0):
     return action, G, h
 
 
+def tight_problems(batch: int, n: int, k: int, seed: int = 0):
+    """(action, G, h) with Gaussian rows through a point ``p`` of the box [-1, 1]: half of them
+    with gaps up to 1e-3 (in units of the row's norm), the rest up to 1; the action is ``p`` plus
+    N(0, 1) noise. Hard problems are feasible (``p``), many rows active and near-active: the
+    generic case the solver was not tuned on (before, half of these were flagged infeasible)."""
+    gen = torch.Generator().manual_seed(seed)
+    p = torch.rand(batch, n, generator=gen, dtype=torch.float64) * 1.8 - 0.9
+    G = torch.randn(batch, k, n, generator=gen, dtype=torch.float64)
+    near = torch.rand(batch, k, generator=gen, dtype=torch.float64) < 0.5
+    gap = torch.where(near, 1e-3 * torch.rand(batch, k, generator=gen, dtype=torch.float64),
+                      torch.rand(batch, k, generator=gen, dtype=torch.float64))
+    h = torch.einsum("bkn,bn->bk", G, p) + gap * torch.linalg.vector_norm(G, dim=-1)
+    action = p + torch.randn(batch, n, generator=gen, dtype=torch.float64)
+    return action, G, h
+
+
+FAMILIES = {"realistic": realistic_problems, "tight": tight_problems}
+TIGHT_BATCHES = (64, 1024)  # the second family at fewer batch sizes (cvxpylayers' time)
+
+
 def _command(args) -> str:
     """The command line that produced a section."""
     return ("python -m safe_torchrl.bench.projection" + (" --quick" if args.quick else "")
@@ -78,14 +100,16 @@ def _time(fn, reps: int, warm_up: bool = True) -> float:
 SINGLES = 8  # batch 1 is timed on this many different problems, one call each, averaged
 
 
-def measure(backend: str, batch: int, n: int, k: int, soft: bool, reps: int, warm_up: bool = True) -> tuple[float, float]:
-    """Per-instance microseconds (forward, forward+backward) of ``project`` with ``backend``.
+def measure(backend: str, batch: int, n: int, k: int, soft: bool, reps: int, warm_up: bool = True,
+            family: str = "realistic") -> tuple[float, float]:
+    """Per-instance microseconds (forward, forward+backward) of ``project`` with ``backend`` on
+    problems of ``family`` (a key of ``FAMILIES``).
 
     At batch 1 one problem would decide the number by its difficulty alone, so ``SINGLES``
     problems are solved one call at a time and the time is their mean.
     """
     calls = SINGLES if batch == 1 else 1
-    action, G, h = realistic_problems(batch * calls, n, k)
+    action, G, h = FAMILIES[family](batch * calls, n, k)
     problems = [(action[i:i + batch], G[i:i + batch], h[i:i + batch]) for i in range(0, batch * calls, batch)]
 
     def forward():
@@ -127,25 +151,25 @@ def projection_solvers(args) -> tuple[str, str]:
     reps = 1 if args.quick else 3
     threads, thread_timings = best_thread_count(args.quick, reps)
     rows = []
-    for agents, (n, k) in AGENTS.items():
-        for soft in (False, True):
-            for batch in BATCHES:
-                cells = {}
-                for backend in BACKENDS:
-                    # cvxpylayers costs ~2-15 ms an instance; --quick keeps it to small batches,
-                    # and skips 10 agents at batch 4096 for both backends.
-                    if args.quick and ((backend == "cvxpylayers" and batch > 64) or (agents == 10 and batch == 4096)):
-                        cells[backend] = None
-                        continue
-                    if backend == "cvxpylayers" and batch >= 1024 and agents == 10:
-                        b_reps = 1
-                    else:
-                        b_reps = reps
-                    warm = not (args.quick and backend == "batched" and batch >= 1024)
-                    cells[backend] = measure(backend, batch, n, k, soft, b_reps, warm_up=warm)
-                    print(f"  {agents} agents {'soft' if soft else 'hard'} batch {batch} {backend}: "
-                          f"{cells[backend][0]:.1f} / {cells[backend][1]:.1f} us", file=sys.stderr, flush=True)
-                rows.append((agents, n, k, soft, batch, cells))
+    for family, agents, (n, k), soft, batch in (
+            (family, agents, shape, soft, batch) for family in FAMILIES for agents, shape in AGENTS.items()
+            for soft in (False, True) for batch in (BATCHES if family == "realistic" else TIGHT_BATCHES)):
+        cells = {}
+        for backend in BACKENDS:
+            # cvxpylayers costs ~2-15 ms an instance; --quick keeps it to small batches,
+            # and skips 10 agents at batch 4096 for both backends.
+            if args.quick and ((backend == "cvxpylayers" and batch > 64) or (agents == 10 and batch == 4096)):
+                cells[backend] = None
+                continue
+            if backend == "cvxpylayers" and batch >= 1024 and agents == 10:
+                b_reps = 1
+            else:
+                b_reps = reps
+            warm = not (args.quick and backend == "batched" and batch >= 1024)
+            cells[backend] = measure(backend, batch, n, k, soft, b_reps, warm_up=warm, family=family)
+            print(f"  {family} {agents} agents {'soft' if soft else 'hard'} batch {batch} {backend}: "
+                  f"{cells[backend][0]:.1f} / {cells[backend][1]:.1f} us", file=sys.stderr, flush=True)
+        rows.append((family, agents, n, k, soft, batch, cells))
     lines = [
         f"Command: `{_command(args)}`  ",
         f"Date: {datetime.date.today().isoformat()}; machine: {platform.machine()} {platform.processor() or platform.platform()}, "
@@ -156,17 +180,19 @@ def projection_solvers(args) -> tuple[str, str]:
         + f"; the faster, {threads}, is used below).  ",
         f"Repetitions: best of {reps}{' (cvxpylayers at 10 agents and batch >= 1024: 1)' if not args.quick else ''}; "
         f"batch 1 is the mean over {SINGLES} different problems, one call each. "
-        "Problems: box [-1, 1], rows of norm ~0.01, about half of them active; hard ones feasible; rho = 1000.",
+        "Families: `realistic` (box [-1, 1], rows of norm ~0.01, about half of them active) and `tight` "
+        "(Gaussian rows, half within 1e-3 of a feasible point, action = that point + N(0, 1)); hard ones "
+        "feasible; rho = 1000.",
         "",
-        "| agents (n, K) | problem | batch | batched fwd us | batched fwd+bwd us | cvxpylayers fwd us | cvxpylayers fwd+bwd us | speed-up fwd+bwd |",
-        "|---|---|---|---|---|---|---|---|",
+        "| family | agents (n, K) | problem | batch | batched fwd us | batched fwd+bwd us | cvxpylayers fwd us | cvxpylayers fwd+bwd us | speed-up fwd+bwd |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for agents, n, k, soft, batch, cells in rows:
+    for family, agents, n, k, soft, batch, cells in rows:
         b, c = cells["batched"], cells["cvxpylayers"]
         skipped = "skipped (--quick)"
         fmt = lambda cell, i: f"{cell[i]:.1f}" if cell else skipped  # noqa: E731
         ratio = f"{c[1] / b[1]:.1f}x" if b and c else "-"
-        lines.append(f"| {agents} ({n}, {k}) | {'soft' if soft else 'hard'} | {batch} | {fmt(b, 0)} | {fmt(b, 1)} | "
+        lines.append(f"| {family} | {agents} ({n}, {k}) | {'soft' if soft else 'hard'} | {batch} | {fmt(b, 0)} | {fmt(b, 1)} | "
                      f"{fmt(c, 0)} | {fmt(c, 1)} | {ratio} |")
     return "Projection solvers", "\n".join(lines)
 

@@ -76,13 +76,24 @@ def _no_certificate(p: Polished) -> Tensor:
 
 
 def _checkpoint(prob, ipm: InteriorPoint, *, soft: bool, rho: float, rounds: int, opt: SolverOptions,
-                compact: bool, last_solve) -> tuple[Polished, Tensor]:
-    """Polish the interior point's current iterate; (hard) with whether it proved the instance infeasible."""
+                compact: bool, last_solve, last: bool) -> tuple[Polished, Tensor]:
+    """Polish the interior point's current iterate; (hard) with whether it proved the instance
+    infeasible. At the ``last`` checkpoint an unsolved instance whose polished point violates the
+    rows keeps the interior point's iterate instead where that meets them (``APPROXIMATE``, no
+    gradient): on weakly active rows the iterate can be exact while no classification passes."""
     with torch.no_grad():
         a, lam, beta = ipm.point(prob.tight, prob.fixed)
         st = classify(prob, a, lam, beta, rho)
     p = polish(prob, st, lam, rho=rho, rounds=rounds, opt=opt, compact=compact, last_solve=last_solve)
     certified = _no_certificate(p) if soft else ipm.certify() & ~p.ok
+    if last:
+        with torch.no_grad():
+            a_ipm = clip_to_box(a, prob.lo, prob.hi)
+            a_pol = clip_to_box(p.a.detach(), prob.lo, prob.hi)
+            slack = (lambda x: (mv(prob.G, x) - prob.h).clamp(min=0)) if soft else (lambda x: None)
+            use = (~p.ok & ~certified & ~rows_satisfied(prob.G, prob.h, a_pol, slack(a_pol))
+                   & rows_satisfied(prob.G, prob.h, a_ipm, slack(a_ipm)))
+        p.a = torch.where(use.unsqueeze(-1), a, p.a)
     return p, certified
 
 
@@ -137,7 +148,8 @@ def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
             inverse = ipm_soft and checkpoint <= opt.fast_ipm_iters and n <= opt.small_n
             ipm.run(checkpoint - iters, inverse=inverse)
             iters = checkpoint
-            p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=compact, last_solve=last_solve,
+            p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=compact,
+                                       last_solve=last_solve, last=last,
                                        rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
             done = board.put(idx, p, certified)
             if last or bool(done.all()):
@@ -156,7 +168,7 @@ def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
         last = number == len(checkpoints) - 1
         ipm.run(checkpoint - iters)
         iters = checkpoint
-        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=False, last_solve=None,
+        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=False, last_solve=None, last=last,
                                    rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
         now = p.ok | certified
         board.where(~finished & (now | last), p, certified)
