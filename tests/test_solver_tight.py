@@ -147,10 +147,10 @@ def test_certificate_check_is_a_proof():
     prob = Problem.build(*(torch.tensor(x) for x in (a0, G, h)), -torch.ones(2, 6), torch.ones(2, 6), 1e-12)
     y = torch.zeros(2, 8, dtype=torch.float64)
     y[:, :2] = 1.0  # the contradictory pair's sum: 0 <= -0.1 / ||g||
-    assert farkas_certified(prob, y, 1e-7).tolist() == [True, False]
+    assert farkas_certified(prob, y, 1e-7, 1e-13).tolist() == [True, False]
     y_random = torch.rand(64, 8, dtype=torch.float64)
     feasible = prob.pick(torch.ones(64, dtype=torch.long))
-    assert not farkas_certified(feasible, y_random, 1e-7).any()
+    assert not farkas_certified(feasible, y_random, 1e-7, 1e-13).any()
 
 
 def test_gradients_on_tight_instances():

@@ -6,8 +6,9 @@ the same front end as :func:`safe_torchrl.safety.project` (the already-safe inst
 backend). Per-instance microseconds, forward and forward+backward (grad for the action and
 ``G``), hard and soft, at 3 agents (n=6, K=6) and 10 agents (n=20, K=90), batch 1024 and 100.
 Batch 100 is a collector's case: 80 of the actions are already safe (inside every row), so only
-20 reach the solver. Also reports, per row, the instances each solver flagged infeasible (hard)
-or unsolved (soft). ``--write`` replaces the section in docs/BENCHMARKS.md.
+20 reach the solver. Then the bench's ``tight_problems`` at 10 agents, batch 1024. Also reports,
+per row, the instances each solver flagged infeasible (hard; every problem here is feasible, so
+each flag is false) or unsolved (soft). ``--write`` replaces the section in docs/BENCHMARKS.md.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import torch
 
 import time
 
-from safe_torchrl.bench.projection import realistic_problems, write_section
+from safe_torchrl.bench.projection import realistic_problems, tight_problems, write_section
 from safe_torchrl.safety.projection import _reporting, _solve_unsafe_only
 from safe_torchrl.safety.solvers import batched
 
@@ -91,24 +92,28 @@ def main(argv=None) -> None:
         f"Command: `python -m safe_torchrl.bench.solver_before_after{' --write' if args.write else ''}` "
         f"(torch threads=1, least process CPU time of {args.reps} calls; both solvers in one process, alternating on the same "
         "problems; `before` = the single-module solver before the split, `after` = this package). "
-        "Problems: the bench's `realistic_problems`; batch 100 = a collector's case, 80% of the actions "
-        "already safe (only 20 instances reach the solver). us per instance; flagged = instances "
-        "flagged infeasible (hard, all of these are feasible) or unsolved (soft).",
+        "Problems: the bench's `realistic_problems` (batch 100 = a collector's case, 80% of the actions "
+        "already safe: only 20 instances reach the solver) and `tight_problems`. us per instance; flagged = "
+        "instances flagged infeasible (hard: all of these are feasible, so every flag is false) or unsolved (soft).",
         "",
-        "| agents (n, K) | problem | batch | before fwd | after fwd | before fwd+bwd | after fwd+bwd | "
+        "| family | agents (n, K) | problem | batch | before fwd | after fwd | before fwd+bwd | after fwd+bwd | "
         "speed-up fwd+bwd | flagged before / after |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for agents, (n, k) in {3: (6, 6), 10: (20, 90)}.items():
-        for soft in (False, True):
-            for batch in (1024, 100):
-                problems = realistic_problems(batch, n, k) if batch == 1024 else collector_problems(batch, n, k)
-                cells = {name: measure(solve, *problems, soft, args.reps) for name, solve in solvers.items()}
-                b, a = cells["before"], cells["after"]
-                print(f"  {agents} agents {'soft' if soft else 'hard'} batch {batch}: before {b[1]:.1f}, "
-                      f"after {a[1]:.1f} us fwd+bwd", file=sys.stderr, flush=True)
-                lines.append(f"| {agents} ({n}, {k}) | {'soft' if soft else 'hard'} | {batch} | {b[0]:.1f} | "
-                             f"{a[0]:.1f} | {b[1]:.1f} | {a[1]:.1f} | {b[1] / a[1]:.2f}x | {b[2]} / {a[2]} |")
+    cases = [("realistic", agents, shape, soft, batch) for agents, shape in {3: (6, 6), 10: (20, 90)}.items()
+             for soft in (False, True) for batch in (1024, 100)]
+    cases += [("tight", 10, (20, 90), soft, 1024) for soft in (False, True)]
+    for family, agents, (n, k), soft, batch in cases:
+        if family == "tight":
+            problems = tight_problems(batch, n, k)
+        else:
+            problems = realistic_problems(batch, n, k) if batch == 1024 else collector_problems(batch, n, k)
+        cells = {name: measure(solve, *problems, soft, args.reps) for name, solve in solvers.items()}
+        b, a = cells["before"], cells["after"]
+        print(f"  {family} {agents} agents {'soft' if soft else 'hard'} batch {batch}: before {b[1]:.1f}, "
+              f"after {a[1]:.1f} us fwd+bwd", file=sys.stderr, flush=True)
+        lines.append(f"| {family} | {agents} ({n}, {k}) | {'soft' if soft else 'hard'} | {batch} | {b[0]:.1f} | "
+                     f"{a[0]:.1f} | {b[1]:.1f} | {a[1]:.1f} | {b[1] / a[1]:.2f}x | {b[2]} / {a[2]} |")
     body = "\n".join(lines)
     print(f"## {TITLE}\n\n{body}\n")
     if args.write:

@@ -20,13 +20,11 @@ from torch import Tensor
 
 from safe_torchrl.safety.solvers.problem import Problem, mtv
 
-_ROUNDING = 1e-13  # relative error allowance of the float64 sums below
-
-
-def farkas_certified(prob: Problem, y: Tensor, tol: float) -> Tensor:
+def farkas_certified(prob: Problem, y: Tensor, tol: float, rounding: float) -> Tensor:
     """Per instance [B] bool: ``y`` [B, K] (clamped at 0) proves the hard instance infeasible.
 
-    With both bounds the proof is exact up to float64 rounding (allowed for); an unbounded side
+    With both bounds the proof is exact up to float64 rounding (``rounding`` times the sums'
+    magnitude is allowed for); an unbounded side
     is handled approximately (module doc).
     """
     with torch.no_grad():
@@ -44,5 +42,5 @@ def farkas_certified(prob: Problem, y: Tensor, tol: float) -> Tensor:
         ok_unbounded = torch.where(unbounded, c.abs() <= tol, True).all(-1)
         value = term.sum(-1) - (y * prob.hn).sum(-1)
         magnitude = (c.abs() * torch.where(unbounded, 0.0, at).abs()).sum(-1) + (y * prob.hn.abs()).sum(-1)
-        allowance = tol * (1 + (y * prob.hn.abs()).sum(-1)) + _ROUNDING * magnitude
+        allowance = tol * (1 + (y * prob.hn.abs()).sum(-1)) + rounding * magnitude
         return ok_unbounded & (value > allowance) & (y.sum(-1) > 0.5)

@@ -210,5 +210,5 @@ class InteriorPoint:
     def certify(self) -> Tensor:
         """Latch the instances whose current row multipliers prove them infeasible; returns ``certified``."""
         y = self.sz[:, self.m:self.m + self.o2].to(self.prob.Gn.dtype)
-        self.certified |= farkas_certified(self.prob, y, self.opt.certificate_tol)
+        self.certified |= farkas_certified(self.prob, y, self.opt.certificate_tol, self.opt.certificate_rounding)
         return self.certified

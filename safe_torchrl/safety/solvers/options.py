@@ -51,10 +51,11 @@ class SolverOptions:
     keeps the result of the first checkpoint that solved it or proved it infeasible."""
 
     soft_tries_hard_first: bool = True
-    """CPU: a soft instance is first polished (as soft) from the hard interior point at the hard
-    schedule's first checkpoint. Where the hard problem is feasible and its multipliers stay under
-    rho/2 (the collector's usual case) that is the soft solution, reached in fewer and cheaper
-    iterations than the soft interior point's; the others start the soft one from scratch."""
+    """CPU: a soft instance is first polished (as soft) from the hard interior point at its first
+    checkpoint (in float32 with many rows, see ``float32_checkpoints_many_rows``). Where the hard
+    problem is feasible and its multipliers stay under rho/2 (the collector's usual case) that is
+    the soft solution, reached in fewer and cheaper iterations than the soft interior point's;
+    the others start the soft one from scratch."""
 
     checkpoint_pdas_rounds: int = 1
     """Active-set rounds of the polish at a checkpoint before the last."""
@@ -99,3 +100,6 @@ class SolverOptions:
     """An instance is proved infeasible when, for some y >= 0, min over the box of
     y^T (G_n a - h_n) exceeds ``certificate_tol * sum_k y_k (1 + |h_n,k|)`` (unit-norm rows):
     then no point of the box meets the rows within the shared row check's tolerance either."""
+
+    certificate_rounding: float = 1e-13
+    """Relative float64 rounding allowance of the certificate's sums (a few hundred terms)."""
