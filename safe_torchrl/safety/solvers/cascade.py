@@ -1,0 +1,216 @@
+"""The stages strung together: who gets polished when, what counts as finished, and the final answer.
+
+- **CPU (a cascade).** Reading a flag on the host costs nothing there, so each stage keeps only
+  the instances it did not finish for the next: with few rows, the clipped action's
+  classification first (most of a collector's instances end here); soft ones then try the
+  hard interior point's first checkpoint (polished as soft); then the interior point, which
+  stops at each checkpoint to polish, check and (hard) try a certificate, and goes on with the
+  rest. With many rows it runs in float32 first (half the memory traffic: only the
+  classification comes from it; the polish and checks are float64), the unfinished restart
+  in float64. Equality solves hold only the active rows (``compact``).
+- **Other devices (CUDA).** Selecting instances would be a host-device sync, so every instance
+  runs to the last checkpoint and keeps, by mask, the result of the first checkpoint that
+  finished it. Nothing in the forward syncs.
+
+An instance is finished when its polish passes the KKT check (``Status.SOLVED``) or, hard only,
+when the interior point's row multipliers prove it infeasible (``Status.INFEASIBLE``, see
+:mod:`.certificate`). One that neither does by the last checkpoint keeps that polish's point if
+it meets the rows (``Status.APPROXIMATE``), else the clipped action (``Status.UNSOLVED``): for
+hard, never flagged infeasible without the proof. The answer is always the equality solve of the
+classification that finished, through :class:`.ActiveSetProjection` when a gradient is wanted
+(CPU: each stage's last solve, merged by index; elsewhere one solve of the merged classifications).
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from safe_torchrl.safety.solvers.active_set import Polished, State, classify, cold_start, polish, reclassify
+from safe_torchrl.safety.solvers.implicit_backward import ActiveSetProjection
+from safe_torchrl.safety.solvers.interior_point import InteriorPoint
+from safe_torchrl.safety.solvers.options import SolverOptions
+from safe_torchrl.safety.solvers.problem import Problem, mv
+from safe_torchrl.safety.solvers.result import Status, clip_to_box, rows_satisfied
+
+_STATUS = torch.int8
+
+
+class _Board:
+    """The batch's current best per instance: a polish's result and a status (``a`` differentiable
+    where the polish's last solve was)."""
+
+    def __init__(self, prob: Problem):
+        B, K, n = prob.G.shape
+        dev = prob.a0.device
+        no = torch.zeros(B, K, dtype=torch.bool, device=dev)
+        no_n = torch.zeros(B, n, dtype=torch.bool, device=dev)
+        self.a = torch.zeros(B, n, dtype=prob.Gn.dtype, device=dev)
+        self.lam = torch.zeros(B, K, dtype=prob.Gn.dtype, device=dev)
+        self.st = State(no, no, no_n, no_n)
+        self.status = torch.full((B,), int(Status.UNSOLVED), dtype=_STATUS, device=dev)
+
+    def put(self, idx: Tensor, p: Polished, certified: Tensor) -> Tensor:
+        """Write ``p`` for the instances ``idx``; returns the finished ones among them [len(idx)] bool."""
+        self.a = self.a.index_put((idx,), p.a)
+        self.lam = self.lam.index_put((idx,), p.lam)
+        self.st = self.st.put(idx, p.st)
+        self.status = self.status.index_put((idx,), _status(p.ok, certified))
+        return p.ok | certified
+
+    def where(self, take: Tensor, p: Polished, certified: Tensor) -> None:
+        """Write ``p`` where ``take`` [B] (every instance present: no selection, no sync)."""
+        t = take.unsqueeze(-1)
+        self.a = torch.where(t, p.a, self.a)
+        self.lam = torch.where(t, p.lam, self.lam)
+        self.st = p.st.where(take, self.st)
+        self.status = torch.where(take, _status(p.ok, certified), self.status)
+
+
+def _status(ok: Tensor, certified: Tensor) -> Tensor:
+    status = torch.where(certified, int(Status.INFEASIBLE), int(Status.UNSOLVED))
+    return torch.where(ok, int(Status.SOLVED), status).to(_STATUS)
+
+
+def _no_certificate(p: Polished) -> Tensor:
+    return torch.zeros_like(p.ok)
+
+
+def _checkpoint(prob, ipm: InteriorPoint, *, soft: bool, rho: float, rounds: int, opt: SolverOptions,
+                compact: bool, last_solve, last: bool) -> tuple[Polished, Tensor]:
+    """Polish the interior point's current iterate; (hard) with whether it proved the instance
+    infeasible. At the ``last`` checkpoint an unsolved instance whose polished point violates the
+    rows keeps the interior point's iterate instead where that meets them (``APPROXIMATE``, no
+    gradient): on weakly active rows the iterate can be exact while no classification passes."""
+    with torch.no_grad():
+        a, lam, beta = ipm.point(prob.tight, prob.fixed)
+        st = classify(prob, a, lam, beta, rho)
+    p = polish(prob, st, lam, rho=rho, rounds=rounds, opt=opt, compact=compact, last_solve=last_solve)
+    certified = _no_certificate(p) if soft else ipm.certify() & ~p.ok
+    if last:
+        with torch.no_grad():
+            a_ipm = clip_to_box(a, prob.lo, prob.hi)
+            a_pol = clip_to_box(p.a.detach(), prob.lo, prob.hi)
+            slack = (lambda x: (mv(prob.G, x) - prob.h).clamp(min=0)) if soft else (lambda x: None)
+            use = (~p.ok & ~certified & ~rows_satisfied(prob.G, prob.h, a_pol, slack(a_pol))
+                   & rows_satisfied(prob.G, prob.h, a_ipm, slack(a_ipm)))
+        p.a = torch.where(use.unsqueeze(-1), a, p.a)
+    return p, certified
+
+
+def _differentiable(rho: float, opt: SolverOptions, compact: bool):
+    """A polish's last solve through :class:`ActiveSetProjection` (for ``polish(last_solve=...)``)."""
+
+    def last_solve(prob: Problem, st: State, lam: Tensor):
+        return ActiveSetProjection.apply(prob.a0, prob.G, prob.h, prob.lo, prob.hi, prob, st, lam, rho, opt, compact)
+
+    return last_solve
+
+
+def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions, grad: bool) -> None:
+    """Each polish's last solve is the differentiable one where ``grad``: ``board.a`` is the answer."""
+    B, K, n = prob.G.shape
+    idx = torch.arange(B, device=prob.a0.device)  # the global indices of the unfinished instances
+    compact = K > opt.few_rows  # gathering the active rows pays off only with many rows
+    last_solve = _differentiable(rho, opt, compact) if grad else None
+    if K <= opt.few_rows:
+        p = polish(prob, *cold_start(prob, rho), rho=rho, rounds=opt.cold_pdas_rounds, opt=opt, compact=compact,
+                   last_solve=last_solve)
+        done = board.put(idx, p, _no_certificate(p))
+        for _ in range(opt.retry_pdas_rounds):
+            if bool(done.all()):
+                break
+            keep = (~done).nonzero().squeeze(1)
+            idx, prob, p = idx[keep], prob.pick(keep), _pick_polished(p, keep)
+            p = polish(prob, *reclassify(prob, p, rho), rho=rho, rounds=0, opt=opt, compact=compact,
+                       last_solve=last_solve)
+            done = board.put(idx, p, _no_certificate(p))
+        if bool(done.all()):
+            return
+        keep = (~done).nonzero().squeeze(1)
+        idx, prob = idx[keep], prob.pick(keep)
+    many = K > opt.few_rows
+    schedule = (opt.checkpoints_many_rows if many else opt.checkpoints_few_rows)
+    f32 = opt.float32_checkpoints_many_rows if many else ((), ())
+    stages = []  # (soft interior point, dtype, checkpoints); each starts from scratch on the unfinished
+    if soft and opt.soft_tries_hard_first:
+        # A hard-feasible soft problem whose multipliers stay under the cap has the hard solution;
+        # the hard interior point gets there in fewer, cheaper iterations. Polished as soft.
+        stages.append((False, torch.float32 if f32[0] else torch.float64, (f32[0] or schedule[0])[:1]))
+    if f32[int(soft)]:
+        stages.append((soft, torch.float32, f32[int(soft)]))
+    stages.append((soft, torch.float64, schedule[int(soft)]))
+    for number, (ipm_soft, dtype, checkpoints) in enumerate(stages):
+        final = number == len(stages) - 1
+        ipm = InteriorPoint(prob, soft=ipm_soft, rho=rho, options=opt, dtype=dtype)
+        iters = 0
+        for j, checkpoint in enumerate(checkpoints):
+            last = final and j == len(checkpoints) - 1
+            inverse = ipm_soft and checkpoint <= opt.fast_ipm_iters and n <= opt.small_n
+            ipm.run(checkpoint - iters, inverse=inverse)
+            iters = checkpoint
+            p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=compact,
+                                       last_solve=last_solve, last=last,
+                                       rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
+            done = board.put(idx, p, certified)
+            if last or bool(done.all()):
+                return
+            keep = (~done).nonzero().squeeze(1)
+            ipm.keep(keep)
+            idx, prob = idx[keep], prob.pick(keep)
+
+
+def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions) -> None:
+    checkpoints = opt.checkpoints_no_sync[int(soft)]
+    ipm = InteriorPoint(prob, soft=soft, rho=rho, options=opt)
+    finished = torch.zeros_like(board.status, dtype=torch.bool)
+    iters = 0
+    for number, checkpoint in enumerate(checkpoints):
+        last = number == len(checkpoints) - 1
+        ipm.run(checkpoint - iters)
+        iters = checkpoint
+        p, certified = _checkpoint(prob, ipm, soft=soft, rho=rho, opt=opt, compact=False, last_solve=None, last=last,
+                                   rounds=opt.final_pdas_rounds if last else opt.checkpoint_pdas_rounds)
+        now = p.ok | certified
+        board.where(~finished & (now | last), p, certified)
+        finished = finished | now
+
+
+def _pick_polished(p: Polished, idx: Tensor) -> Polished:
+    return Polished(p.a[idx], p.lam[idx], p.beta[idx], p.st.pick(idx), p.ok[idx])
+
+
+def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) -> tuple[Tensor, Tensor, Tensor]:
+    """``(action, slack, status)`` for ``prob`` (float64, differentiable in the caller's tensors)."""
+    B, K, n = prob.G.shape
+    lo, hi = prob.lo, prob.hi
+    if K == 0:  # no rows: the projection is the clip to the box
+        status = torch.full((B,), int(Status.SOLVED), dtype=_STATUS, device=prob.a0.device)
+        return clip_to_box(prob.a0, lo, hi), prob.h, status
+    rho_eff = rho if soft else 0.0
+    board = _Board(prob)
+    select = prob.a0.device.type in opt.cascade_devices
+    grad = torch.is_grad_enabled() and any(x is not None and x.requires_grad for x in (prob.a0, prob.G, prob.h, lo, hi))
+    if select:
+        _cascade(prob, board, soft=soft, rho=rho_eff, opt=opt, grad=grad)
+        a = board.a
+    else:  # one differentiable solve of the merged classifications: one autograd node, not one per checkpoint
+        _no_sync(prob, board, soft=soft, rho=rho_eff, opt=opt)
+        a = _differentiable(rho_eff, opt, False)(prob, board.st, board.lam)[0] if grad else board.a
+    safe = clip_to_box(a, lo, hi)
+    fallback = clip_to_box(prob.a0, lo, hi)
+    if soft:
+        slack = torch.where(board.st.penalized, (mv(prob.G, safe) - prob.h).clamp(min=0), 0.0)
+        rows_ok = rows_satisfied(prob.G, prob.h, safe, slack)
+    else:
+        slack = torch.zeros_like(prob.h)
+        rows_ok = rows_satisfied(prob.G, prob.h, safe)
+    status = board.status
+    unfinished = status == int(Status.UNSOLVED)
+    status = torch.where(unfinished & rows_ok, int(Status.APPROXIMATE), status)
+    status = torch.where((status == int(Status.SOLVED)) & ~rows_ok, int(Status.UNSOLVED), status).to(_STATUS)
+    use_fallback = (status == int(Status.UNSOLVED)) | (status == int(Status.INFEASIBLE))
+    safe = torch.where(use_fallback.unsqueeze(-1), fallback, safe)
+    if soft:
+        fallback_slack = (mv(prob.G, fallback) - prob.h).clamp(min=0).detach()
+        slack = torch.where(use_fallback.unsqueeze(-1), fallback_slack, slack)
+    return safe, slack, status
