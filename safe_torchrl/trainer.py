@@ -112,12 +112,26 @@ class Trainer:
         self.logger = get_logger(as_str(cfg.logger), logger_name=str(self.run_dir), experiment_name="log")
         self.logger.log_hparams(flat_config(cfg))
         self.history: list[dict] = []
-        self.faults = {"nonfinite_updates": 0, "checkpoint_failures": 0}
+        self.faults = {"nonfinite_updates": 0, "checkpoint_failures": 0, "projection_approximate": 0,
+                       "projection_unsolved": 0}
         self.train_rates = StepRates()
         self.tracker = EpisodeTracker(env_cfg.num_envs, env_cfg.agent_radius, build_constraint(cfg).positions)
         self.all_episodes = Episodes()
         self.start_iteration = 0  # > 0 once restored from a checkpoint
         self._resumed: dict | None = None  # what train() restores once its collector exists
+
+    def count_projection_faults(self) -> None:
+        """Add the safety layer's projections since the last call whose optimality was not certified
+        (``approximate``: rows met) or that were neither solved nor proved infeasible (``unsolved``)
+        to the fault counters, and warn about the latter."""
+        if self.safety_layer is None:
+            return
+        counts = self.safety_layer.pop_status_counts()
+        for status in ("approximate", "unsolved"):
+            self.faults[f"projection_{status}"] = self.faults.get(f"projection_{status}", 0) + counts[status]
+        if counts["unsolved"]:
+            log.warning("%d projections neither solved nor proved infeasible: their clipped actions were executed",
+                        counts["unsolved"])
 
     # -- training -------------------------------------------------------------
     def update(self) -> dict[str, float]:
@@ -175,6 +189,7 @@ class Trainer:
                 rates = StepRates().add(batch)  # this batch's step rates, once
                 self.train_rates.merge(rates)
                 self.buffer.extend(executed_transitions(batch))
+                self.count_projection_faults()
                 losses = self.update()
                 sigma = self.exploration.sigma
                 self.exploration.anneal(iteration + 1)  # sigma for the next batch
@@ -359,6 +374,7 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         metrics["wall_time_s"] = time.time() - start
         metrics["timing"] = timing
         if trainer is not None:
+            trainer.count_projection_faults()  # the test phase's
             metrics["faults"] = dict(trainer.faults)
             metrics["iterations"] = trainer.history
         write_metrics(metrics, run_dir)

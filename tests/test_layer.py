@@ -383,3 +383,16 @@ def test_neighbour_rows_are_the_full_rows_of_the_selected_pairs_and_padding_is_i
         alone = project(action[b:b + 1], G[b:b + 1, on].double(), h[b:b + 1, on].double(), soft=True, low=-1.0,
                         high=1.0)
         torch.testing.assert_close(out.action[b:b + 1], alone.action, atol=1e-9, rtol=0)
+
+
+def test_the_layer_counts_each_projection_outcome(fitted_model):
+    model, _ = fitted_model
+    layer = SafetyLayer(model, CollisionAvoidance(N_AGENTS, MARGIN), soft=False)
+    env = make_env(6, init="unsafe", max_steps=10, seed=0).append_transform(SafetyTransform(layer))
+    layer.pop_status_counts()  # whatever building the env projected
+    data = env.rollout(10)
+    counts = layer.pop_status_counts()
+    assert sum(counts.values()) == 60 and set(counts) == {"solved", "infeasible", "not_finite", "approximate",
+                                                          "unsolved"}
+    assert counts["infeasible"] == int(data["next", *keys.INFEASIBLE].sum())
+    assert sum(layer.pop_status_counts().values()) == 0  # popped: counting starts again

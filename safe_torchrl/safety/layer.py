@@ -27,7 +27,7 @@ from torchrl.envs import Transform
 from safe_torchrl import keys
 from safe_torchrl.constraints import ConstraintSignals
 from safe_torchrl.safety.model import ConstraintModel, linearize
-from safe_torchrl.safety.projection import project
+from safe_torchrl.safety.projection import Status, project
 from safe_torchrl.safety.solvers import SOLVER_NAMES
 
 APPLIED_ACTION = (keys.AGENTS, "applied_action")
@@ -108,6 +108,16 @@ class SafetyLayer(TensorDictModuleBase):
         self.infeasible_key, self.intervention_key = infeasible_key, intervention_key
         self.in_keys = [observation_key, action_key]
         self.out_keys = [action_key, raw_action_key, slack_key, infeasible_key, intervention_key]
+        self._status_counts = None  # projected instances per Status since the last pop_status_counts()
+
+    def pop_status_counts(self) -> dict[str, int]:
+        """How many instances the layer projected with each outcome (:class:`Status` names,
+        lower case) since the last call, and reset. ``approximate``: the rows are met, optimality
+        not certified; ``unsolved``: neither solved nor proved infeasible (the clipped action)."""
+        counts = self._status_counts
+        self._status_counts = None
+        values = counts.tolist() if counts is not None else [0] * len(Status)
+        return {status.name.lower(): int(v) for status, v in zip(Status, values)}
 
     def check_shapes(self, observation_shape, action_shape) -> None:
         """Refuse data the model was not fitted for, naming both numbers (per-agent
@@ -144,6 +154,9 @@ class SafetyLayer(TensorDictModuleBase):
             G, h = self.linearized_constraints(observation.reshape(-1, *observation.shape[-2:]))
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=self.low, high=self.high, solver=self.solver)
+        if result.status is not None:  # counted on the device: no host sync per step
+            counts = torch.bincount(result.status.long().flatten(), minlength=len(Status))
+            self._status_counts = counts if self._status_counts is None else self._status_counts + counts
         safe = result.action.reshape(raw.shape)
         tensordict.set(self.action_key, safe)
         tensordict.set(self.raw_action_key, raw)
