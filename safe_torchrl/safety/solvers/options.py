@@ -40,11 +40,14 @@ class SolverOptions:
     iterations; the benchmark's problems end by 10-12, tight ones (gaps 1e-3) by 16-20; a few
     degenerate ones need more, hence the long tail (each stop costs one polish of the rest)."""
 
-    float32_checkpoints_many_rows: tuple[tuple[int, ...], tuple[int, ...]] = ((10, 12), (12,))
+    float32_checkpoints_many_rows: tuple[tuple[int, ...], tuple[int, ...]] = ((10, 12), ())
     """CPU, above ``few_rows`` rows: (hard, soft) checkpoints of a first interior point in float32
     (~1.5x faster per iteration); the instances it leaves unfinished restart on the float64
     schedule. Its classification is as good as float64's up to ~12 iterations at K = 90, not later
-    (float32 resolution). Correctness never depends on it: polish and checks are float64."""
+    (float32 resolution). Correctness never depends on it: polish and checks are float64. None for
+    the soft interior point: the soft instances left by the hard-first stage are mostly the ones a
+    float32 soft run cannot classify either (tight family: 635 of 640 went on), so it only cost time;
+    the hard-first stage (``soft_tries_hard_first``) still runs in float32."""
 
     checkpoints_no_sync: tuple[tuple[int, ...], tuple[int, ...]] = ((12, 24, 40, 64), (24, 40, 64))
     """(hard, soft) checkpoints off ``cascade_devices``: every instance runs to the last, and each
