@@ -138,18 +138,23 @@ class InteriorPoint:
         a, sz, rp = self.a, self.sz, self.rp
         s, z = sz[:, :m], sz[:, m:]
         GT = G.transpose(1, 2)
+        # G x as a row vector times G^T laid out [B, n, K]: half the time of the column product
+        # (float32, K = 90); the copy is made once per run. Buffers reused by every iteration.
+        GTc = GT.contiguous()
+        WG, u = torch.empty_like(G), torch.empty_like(rp)
+        dsz, dsz2 = torch.empty_like(sz), torch.empty_like(sz)
         for _ in range(iters):
             W = z / s
             mu = (s * z).mean(-1, keepdim=True)
             w1 = W[:, :o2]
             if soft:
                 w2 = W[:, o2:o3]
-                inv12 = 1.0 / (w1 + w2)
+                inv12 = (w1 + w2).reciprocal_()
                 f = w1 * inv12
                 weff = w2 * f
             else:
                 weff = w1
-            M = torch.bmm(GT, weff.unsqueeze(-1) * G)  # G^T W G, plus the box's diagonal below
+            M = torch.bmm(GT, torch.mul(weff.unsqueeze(-1), G, out=WG))  # G^T W G, plus the box's diagonal below
             diag = M.diagonal(dim1=-2, dim2=-1)
             diag += 1.0
             if has_lo:
@@ -160,50 +165,53 @@ class InteriorPoint:
             d = a0 - a
             Wrp = W * rp
 
-            def newton(y):
-                """The step for the complementarity target making ``z + q = y`` (``q`` the dz before the C dx term)."""
+            def newton(y, out):
+                """The step for the complementarity target making ``z + q = y`` (``q`` the dz before
+                the C dx term), written to ``out`` ([ds | dz]); returns da."""
                 yr = y[:, :o2]
                 if soft:
                     rhs_e = yr + y[:, o2:o3] - half_rho
-                    yr = yr - f * rhs_e
-                rhs = d - mtv(G, yr)
+                    yr = torch.addcmul(yr, f, rhs_e, value=-1.0)
+                rhs = torch.baddbmm(d.unsqueeze(-2), yr.unsqueeze(-2), G, alpha=-1.0).squeeze(-2)  # d - G^T yr
                 if has_lo:
-                    rhs = rhs + y[:, o3:o4]
+                    rhs += y[:, o3:o4]
                 if has_hi:
-                    rhs = rhs - y[:, o4:m]
+                    rhs -= y[:, o4:m]
                 da = fac.solve(rhs)
-                Gda = mv(G, da)
+                Gda = torch.bmm(da.unsqueeze(-2), GTc).squeeze(-2)
                 # u = -C [da; de]; ds = u - rp, dz = y - z - W u.
                 if soft:
-                    de = (rhs_e + w1 * Gda) * inv12
-                    parts = [de - Gda, de]
+                    de = torch.mul(torch.addcmul(rhs_e, w1, Gda), inv12, out=u[:, o2:o3])
+                    torch.sub(de, Gda, out=u[:, :o2])
                 else:
-                    parts = [-Gda]
+                    torch.neg(Gda, out=u[:, :o2])
                 if has_lo:
-                    parts.append(da)
+                    u[:, o3:o4] = da
                 if has_hi:
-                    parts.append(-da)
-                u = torch.cat(parts, -1)
-                return da, torch.cat([u - rp, y - z - W * u], -1)
+                    torch.neg(da, out=u[:, o4:m])
+                torch.sub(u, rp, out=out[:, :m])
+                torch.sub(y, z, out=out[:, m:]).addcmul_(W, u, value=-1.0)
+                return da
 
             def max_step(dsz):
                 """Largest primal and dual steps in (0, 1] keeping s, z >= 0: [B, 2, 1]."""
                 worst = (dsz / sz).view(B, 2, m).amin(-1, keepdim=True)
-                return -1.0 / worst.clamp(max=-1.0)
+                return worst.clamp_(max=-1.0).reciprocal_().neg_()
 
-            _, dsz = newton(Wrp)
+            newton(Wrp, dsz)
             alpha = max_step(dsz)
             v = torch.addcmul(sz.view(B, 2, m), alpha, dsz.view(B, 2, m))
             mu_aff = (v[:, 0] * v[:, 1]).mean(-1, keepdim=True)
-            sigma = (mu_aff / mu).clamp(0, 1) ** 3
-            da, dsz2 = newton(torch.addcmul(sigma * mu, dsz[:, :m], dsz[:, m:], value=-1.0) / s + Wrp)
+            sigma = (mu_aff / mu).clamp_(0, 1).pow_(3)
+            y = torch.addcmul(sigma * mu, dsz[:, :m], dsz[:, m:], value=-1.0).div_(s).add_(Wrp)
+            da = newton(y, dsz2)
             alpha = self.opt.ipm_step_to_boundary * max_step(dsz2)
             # Converged, broken or certified instances stop moving: no NaN can arise from a vanishing slack.
             moving = (mu > self.opt.ipm_mu_min) & ~self.certified.unsqueeze(-1)
             alpha = torch.where(moving.unsqueeze(-1) & torch.isfinite(alpha), alpha, torch.zeros_like(alpha))
-            sz.view(B, 2, m).addcmul_(alpha, torch.nan_to_num(dsz2, nan=0.0, posinf=0.0, neginf=0.0).view(B, 2, m))
+            sz.view(B, 2, m).addcmul_(alpha, dsz2.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0).view(B, 2, m))
             alpha_p = alpha[:, 0]
-            a = torch.addcmul(a, alpha_p, torch.nan_to_num(da, nan=0.0, posinf=0.0, neginf=0.0))
+            a = torch.addcmul(a, alpha_p, da.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0))
             rp = rp * (1 - alpha_p)
         self.a, self.rp = a, rp
 
