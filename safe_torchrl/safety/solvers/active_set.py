@@ -77,15 +77,14 @@ def refine(Minv: Tensor, Gs: Tensor, a0f: Tensor, rn: Tensor, nu: Tensor, steps:
     """
     # Column vectors throughout ([B, n, 1], [B, K, 1]): each step is a few batched products.
     GsT = Gs.transpose(1, 2)
-    neg_Minv = -Minv
     a0f, rn, nu = a0f.unsqueeze(-1), rn.unsqueeze(-1), nu.unsqueeze(-1)
     x = torch.baddbmm(a0f, GsT, nu, alpha=-1.0)
     for _ in range(steps):
         rp = torch.baddbmm(rn, Gs, x, beta=-1.0)  # Gs x - rn
         w = torch.add(nu, rp, alpha=1.0 / reg)
-        dx = torch.bmm(neg_Minv, torch.baddbmm(x - a0f, GsT, w))  # -M^-1 (rd + Gs^T rp / reg)
-        nu = torch.baddbmm(w, Gs, dx, alpha=1.0 / reg)  # nu + (Gs dx + rp) / reg
-        x = x + dx
+        ndx = torch.bmm(Minv, torch.baddbmm(x - a0f, GsT, w))  # -dx = M^-1 (rd + Gs^T rp / reg)
+        nu = torch.baddbmm(w, Gs, ndx, alpha=-1.0 / reg)  # nu + (Gs dx + rp) / reg
+        x = x - ndx
     return x.squeeze(-1), nu.squeeze(-1)
 
 

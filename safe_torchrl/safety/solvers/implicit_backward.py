@@ -38,7 +38,7 @@ class ActiveSetProjection(torch.autograd.Function):
             w_nu = torch.zeros_like(nu).scatter(1, sys.rows, w_nu)
         grad_G = None
         if ctx.needs_input_grad[1]:  # -(nu w_a^T + w_nu a^T) per row, as one batched product
-            grad_G = -torch.bmm(torch.stack((nu, w_nu), -1), torch.stack((w_a, a), 1))
+            grad_G = torch.bmm(torch.stack((nu, w_nu), -1).neg_(), torch.stack((w_a, a), 1))
         grad_lo = grad_hi = None
         if ctx.needs_input_grad[3] or ctx.needs_input_grad[4]:
             w_box = (g - mtv(G, w_nu)) * (1 - sys.free)
