@@ -41,6 +41,10 @@ SLACK_TOL = 1e-6
 def diagnose(run_dir: str | Path) -> dict:
     run_dir = Path(run_dir)
     cfg, actor, layer = load_run(run_dir)
+    constraint = build_constraint(cfg)
+    if constraint.neighbours or constraint.unordered:  # refused before the replay, which takes minutes
+        raise ValueError(f"diagnose: {run_dir} has neighbour or unordered rows; diagnose sorts contacts by the "
+                         "rows of every ordered pair (safety.neighbours at its default)")
     rollout = test_rollout(cfg, actor, layer)
     contact = 2 * cfg.env.agent_radius
     obs, next_obs = rollout[keys.OBSERVATION], rollout["next", keys.OBSERVATION]
@@ -53,10 +57,6 @@ def diagnose(run_dir: str | Path) -> dict:
               "new_contacts": int(entering.sum())}
     if layer is None:
         return result  # no layer, no cause to sort by
-    constraint = build_constraint(cfg)
-    if constraint.neighbours or constraint.unordered:
-        raise ValueError(f"diagnose: {run_dir} has neighbour or unordered rows; diagnose sorts contacts by the "
-                         "rows of every ordered pair (safety.neighbours at its default)")
     per_agent = obs.reshape(-1, *obs.shape[-2:])
     g, drift = layer.model.sensitivities(per_agent, constraint.rows(per_agent))
     g, drift = g.reshape(*obs.shape[:2], *g.shape[1:]), drift.reshape(*obs.shape[:2], -1)
@@ -94,7 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write the results to this file")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    results = [diagnose(run) for run in args.runs]
+    try:
+        results = [diagnose(run) for run in args.runs]
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     for r in results:
         err = r.get("prediction_error_near_margin", {})
         print(f"{r['run']}: {r['test_collisions_total']} collision pair-steps, {r['new_contacts']} new contacts: "
