@@ -8,7 +8,8 @@ N's test set. Reported per (model, N): the mean squared error of the next distan
 ordered pairs, the share predicted within ``tol``, and, where it matters, over pairs closer
 than ``margin + 0.1``: the RMSE and the 99th percentile of the over-estimate (predicted
 minus true next distance: the direction that lets a collision through). Every fit uses the
-same epochs; the other teams' own fits use fewer episodes (``--own-episodes``). Prints the table; ``--write`` writes it to ``docs/PAIRWISE_MODEL.md``.
+same epochs; the other teams' own fits use fewer episodes (``--own-episodes``). Prints the
+table; ``--write`` writes it to ``docs/PAIRWISE_MODEL.md``.
 
     python -m safe_torchrl.bench.transfer --write
     python -m safe_torchrl.bench.transfer --teams 3 5 --episodes 40 --epochs 2   # quick, print only
