@@ -1,0 +1,6 @@
+- experiment=scale
+- env.n_agents=20
+- safety=soft
+- seed=1
+- threads=1
+- progress=False

@@ -1,0 +1,6 @@
+- experiment=scale
+- env.n_agents=10
+- safety=soft
+- seed=1
+- threads=1
+- progress=False
