@@ -85,15 +85,16 @@ def _command(args) -> str:
             + (" --write" if getattr(args, "write", False) else ""))
 
 
-def _time(fn, reps: int, warm_up: bool = True) -> float:
-    """Best wall time of ``reps`` calls (after one warm-up call unless told not), seconds."""
+def _time(fn, reps: int, warm_up: bool = True, clock=time.perf_counter) -> float:
+    """Best time of ``reps`` calls (after one warm-up call unless told not), seconds, by ``clock``
+    (wall time by default; ``time.process_time`` for this process's CPU time)."""
     if warm_up:
         fn()
     best = float("inf")
     for _ in range(reps):
-        start = time.perf_counter()
+        start = clock()
         fn()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, clock() - start)
     return best
 
 

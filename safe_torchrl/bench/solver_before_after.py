@@ -1,7 +1,7 @@
 """Before/after timing of the batched backend: ``python -m safe_torchrl.bench.solver_before_after [--write]``.
 
-Times the old single-module solver (a copy of it, ``--before``, default ``/work/batched_before.py``,
-imported as a module) against the current package, in one process, on the same problems, through
+Times the old single-module solver (a copy of it, ``--before``, default ``/work/batched_before.py``:
+``git show 24a761c:safe_torchrl/safety/solvers/batched.py > /work/batched_before.py``; imported as a module) against the current package, in one process, on the same problems, through
 the same front end as :func:`safe_torchrl.safety.project` (the already-safe instances skip the
 backend). Per-instance microseconds, forward and forward+backward (grad for the action and
 ``G``), hard and soft, at 3 agents (n=6, K=6) and 10 agents (n=20, K=90), batch 1024 and 100.
@@ -15,12 +15,11 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
+import time
 
 import torch
 
-import time
-
-from safe_torchrl.bench.projection import realistic_problems, tight_problems, write_section
+from safe_torchrl.bench.projection import _time, realistic_problems, tight_problems, write_section
 from safe_torchrl.safety.projection import _reporting, _solve_unsafe_only
 from safe_torchrl.safety.solvers import batched
 
@@ -50,13 +49,7 @@ def collector_problems(batch: int, n: int, k: int, safe_share: float = 0.8, seed
 def _cpu_time(fn, reps: int) -> float:
     """Least process CPU time of ``reps`` calls after a warm-up, seconds: on a shared machine the
     wall time of a one-thread run mostly measures the neighbours."""
-    fn()
-    best = float("inf")
-    for _ in range(reps):
-        start = time.process_time()
-        fn()
-        best = min(best, time.process_time() - start)
-    return best
+    return _time(fn, reps, clock=time.process_time)
 
 
 def measure(solve, action, G, h, soft: bool, reps: int):
