@@ -230,9 +230,3 @@ def cold_start(prob: Problem, rho: float) -> tuple[State, Tensor]:
         lam = torch.zeros_like(prob.hn)
         return classify(prob, a, lam, a0 - a, rho), lam
 
-
-def reclassify(prob: Problem, p: Polished, rho: float) -> tuple[State, Tensor]:
-    """The active-set correction of a polish's result: the next round's start."""
-    with torch.no_grad():
-        lam = p.lam * (p.st.active | p.st.penalized)
-        return classify(prob, p.a.detach(), lam, p.beta, rho), lam

@@ -25,7 +25,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_torchrl.safety.solvers.active_set import Polished, State, classify, cold_start, polish, reclassify
+from safe_torchrl.safety.solvers.active_set import Polished, State, classify, polish
+from safe_torchrl.safety.solvers.few_rows import few_rows_stage
 from safe_torchrl.safety.solvers.implicit_backward import ActiveSetProjection
 from safe_torchrl.safety.solvers.interior_point import InteriorPoint
 from safe_torchrl.safety.solvers.options import SolverOptions
@@ -113,17 +114,8 @@ def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
     compact = K > opt.few_rows  # gathering the active rows pays off only with many rows
     last_solve = _differentiable(rho, opt, compact) if grad else None
     if K <= opt.few_rows:
-        p = polish(prob, *cold_start(prob, rho), rho=rho, rounds=opt.cold_pdas_rounds, opt=opt, compact=compact,
-                   last_solve=last_solve)
+        p = few_rows_stage(prob, rho=rho, opt=opt, sync=True, grad=grad)
         done = board.put(idx, p, _no_certificate(p))
-        for _ in range(opt.retry_pdas_rounds):
-            if bool(done.all()):
-                break
-            keep = (~done).nonzero().squeeze(1)
-            idx, prob, p = idx[keep], prob.pick(keep), _pick_polished(p, keep)
-            p = polish(prob, *reclassify(prob, p, rho), rho=rho, rounds=0, opt=opt, compact=compact,
-                       last_solve=last_solve)
-            done = board.put(idx, p, _no_certificate(p))
         if bool(done.all()):
             return
         keep = (~done).nonzero().squeeze(1)
@@ -161,8 +153,12 @@ def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
 
 def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions) -> None:
     checkpoints = opt.checkpoints_no_sync[int(soft)]
-    ipm = InteriorPoint(prob, soft=soft, rho=rho, options=opt)
     finished = torch.zeros_like(board.status, dtype=torch.bool)
+    if prob.G.shape[1] <= opt.few_rows:
+        p = few_rows_stage(prob, rho=rho, opt=opt, sync=False, grad=False)
+        board.where(p.ok, p, _no_certificate(p))
+        finished = p.ok
+    ipm = InteriorPoint(prob, soft=soft, rho=rho, options=opt)
     iters = 0
     for number, checkpoint in enumerate(checkpoints):
         last = number == len(checkpoints) - 1
@@ -173,10 +169,6 @@ def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
         now = p.ok | certified
         board.where(~finished & (now | last), p, certified)
         finished = finished | now
-
-
-def _pick_polished(p: Polished, idx: Tensor) -> Polished:
-    return Polished(p.a[idx], p.lam[idx], p.beta[idx], p.st.pick(idx), p.ok[idx])
 
 
 def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) -> tuple[Tensor, Tensor, Tensor]:

@@ -23,11 +23,9 @@ class SolverOptions:
     interior point gets the ``*_few_rows`` checkpoints (with K = 6 ~2/3 of the benchmark's
     instances end at the first try; with K = 90 none does, so it is skipped there)."""
 
-    cold_pdas_rounds: int = 1
-    """Active-set rounds from the clipped action's classification (few rows only)."""
-
-    retry_pdas_rounds: int = 1
-    """Then this many more rounds, each checked, for the instances still unfinished (few rows)."""
+    few_rows_rounds: int = 6
+    """Few rows only: primal-dual active-set rounds of :mod:`.few_rows` from the clipped action's
+    classification (on the CPU it stops earlier, as soon as no classification changes)."""
 
     checkpoints_few_rows: tuple[tuple[int, ...], tuple[int, ...]] = ((5, 8, 12, 16, 24, 32, 48, 64),
                                                                      (5, 10, 16, 24, 32, 48, 64))
