@@ -95,6 +95,15 @@ class PairRows(NamedTuple):
     dense: bool
 
 
+@functools.lru_cache(maxsize=None)
+def _dense_rows(n_agents: int, unordered: bool, device: torch.device) -> PairRows:
+    """Every pair's rows (cached per device: the same for every batch; do not modify)."""
+    i, j = (unordered_pairs if unordered else ordered_pairs)(n_agents)
+    i, j = i.to(device), j.to(device)
+    index = i * (n_agents - 1) + j - (j > i).long()  # the position of (i, j) in ordered_pairs(n)
+    return PairRows(i, j, torch.ones_like(i, dtype=torch.bool), index, True)
+
+
 class CollisionAvoidance:
     """The paper's constraint set: d_ij(x') >= margin for every ordered pair, or for neighbours.
 
@@ -149,11 +158,11 @@ class CollisionAvoidance:
     def rows(self, observation: Tensor) -> PairRows:
         """The pairs of each env's rows (:class:`PairRows`)."""
         n, device = self.n_agents, observation.device
+        if not self.neighbours:
+            return _dense_rows(n, self.unordered, device)
         i, j = (unordered_pairs if self.unordered else ordered_pairs)(n)
         i, j = i.to(device), j.to(device)
         index = i * (n - 1) + j - (j > i).long()  # the position of (i, j) in ordered_pairs(n)
-        if not self.neighbours:
-            return PairRows(i, j, torch.ones_like(i, dtype=torch.bool), index, True)
         positions = self.positions(observation)
         distance = torch.cdist(positions, positions)  # [*B, N, N]
         keep = torch.ones_like(distance, dtype=torch.bool)

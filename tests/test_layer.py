@@ -396,3 +396,27 @@ def test_the_layer_counts_each_projection_outcome(fitted_model):
                                                           "unsolved"}
     assert counts["infeasible"] == int(data["next", *keys.INFEASIBLE].sum())
     assert sum(layer.pop_status_counts().values()) == 0  # popped: counting starts again
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("soft", [False, True])
+def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft):
+    """The layer's step on CUDA (rows, model, projection, status counts) makes no host-device sync:
+    under ``set_sync_debug_mode("error")`` any sync raises. The first call warms caches."""
+    from tensordict import TensorDict
+
+    constraint = CollisionAvoidance(N_AGENTS, MARGIN)
+    model = ConstraintModel(N_AGENTS * 10, N_AGENTS * 2, N_AGENTS * (N_AGENTS - 1), drift=True).to("cuda")
+    layer = SafetyLayer(model, constraint, soft=soft)
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    td = TensorDict({keys.OBSERVATION: torch.randn(256, N_AGENTS, 10, device="cuda", generator=gen),
+                     keys.ACTION: torch.rand(256, N_AGENTS, 2, device="cuda", generator=gen) * 2 - 1}, [256])
+    layer(td.clone())
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        out = layer(td.clone())
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert out[keys.ACTION].device.type == "cuda"
+    assert sum(layer.pop_status_counts().values()) == 2 * 256

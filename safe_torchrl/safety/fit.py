@@ -35,7 +35,8 @@ class FitReport:
     tol: float
     num_train: int
     num_val: int
-    epochs: int
+    epochs: int  # epochs run (fewer than asked when early stopping ended the fit)
+    best_epoch: int | None = None  # the epoch (1-based) whose weights were kept, with early stopping
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -86,6 +87,7 @@ def fit_constraint_model(
     seed: int = 0,
     threads: int | None = 1,
     progress: bool = True,
+    patience: int | None = None,
 ) -> tuple[ConstraintModel, FitReport]:
     """Fit the constraint model with Adam on Eq. (2) (paper values as defaults) and report the
     validation error.
@@ -114,6 +116,9 @@ def fit_constraint_model(
         raise ValueError(f"fit_constraint_model: val_fraction={val_fraction}; it must be in [0, 1).")
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"fit_constraint_model: epochs={epochs} and batch_size={batch_size} must be >= 1.")
+    if patience is not None and (patience < 1 or val_fraction == 0):
+        raise ValueError(f"fit_constraint_model: patience={patience} with val_fraction={val_fraction}; early "
+                         "stopping needs patience >= 1 and a validation share (val_fraction > 0), or patience=None.")
     if threads is not None and threads < 1:
         raise ValueError(f"fit_constraint_model: threads={threads}; use >= 1, or None for torch's setting.")
     before = torch.get_num_threads()
@@ -124,12 +129,24 @@ def fit_constraint_model(
             torch.manual_seed(seed)
             return _fit(data, constraint, kind=kind, hidden=hidden, drift=drift, lr=lr, batch_size=batch_size, epochs=epochs,
                         val_fraction=val_fraction, tol=tol, generator=torch.Generator().manual_seed(seed),
-                        progress=progress)
+                        progress=progress, patience=patience)
     finally:
         torch.set_num_threads(before)
 
 
-def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_fraction, tol, generator, progress):
+def _val_loss(model, val: Transitions, constraint, batch_size: int = 65536) -> float:
+    """Eq. (2)'s loss on ``val`` (sum over constraints of the mean squared error)."""
+    with torch.no_grad():
+        signal, next_signal = _signals(val, constraint)
+        total = torch.zeros(())
+        for start in range(0, len(val), batch_size):
+            sl = slice(start, start + batch_size)
+            total = total + (next_signal[sl] - _predict(model, val, sl, signal[sl], constraint)).pow(2).sum(0).sum()
+        return total.item() / len(val)
+
+
+def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_fraction, tol, generator, progress,
+         patience=None):
     train, val = data.split(val_fraction, generator)
     signal, next_signal = _signals(train, constraint)
     if kind == "pairwise":
@@ -140,23 +157,42 @@ def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_f
                                 hidden=hidden, drift=drift)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     bar = tqdm(range(epochs), desc="constraint model fit", unit="epoch", disable=not progress)
+    best, best_epoch, best_state, run = float("inf"), None, None, 0
     for epoch in bar:
         perm = torch.randperm(len(train), generator=generator)
-        total = 0.0
+        total = torch.zeros((), dtype=torch.float64)
         for start in range(0, len(train), batch_size):
             idx = perm[start : start + batch_size]
             loss = (next_signal[idx] - _predict(model, train, idx, signal[idx], constraint)).pow(2).mean(0).sum()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            total += loss.item() * len(idx)
-        bar.set_postfix(train_loss=f"{total / len(train):.3e}")
-        if epoch % 10 == 0 or epoch == epochs - 1:
-            log.info("constraint model epoch %d/%d: train loss %.3e", epoch + 1, epochs, total / len(train))
+            total += loss.detach() * len(idx)  # no host read per batch
+        run = epoch + 1
+        train_loss = total.item() / len(train)
+        postfix = {"train_loss": f"{train_loss:.3e}"}
+        stop = False
+        if patience is not None:
+            val_loss = _val_loss(model, val, constraint)
+            postfix["val_loss"] = f"{val_loss:.3e}"
+            if val_loss < best:
+                best, best_epoch = val_loss, run
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            stop = run - best_epoch >= patience
+        bar.set_postfix(postfix)
+        if epoch % 10 == 0 or epoch == epochs - 1 or stop:
+            log.info("constraint model epoch %d/%d: %s", run, epochs,
+                     ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in postfix.items()))
+        if stop:
+            log.info("constraint model: early stop after epoch %d, keeping epoch %d (val loss %.3e)",
+                     run, best_epoch, best)
+            break
+    if best_state is not None:
+        model.load_state_dict(best_state)
     model.requires_grad_(False)
     train_mse = evaluate(model, train, constraint, tol)[0].mean().item()
     eval_set = val if len(val) else train
     per_constraint, within, hold = evaluate(model, eval_set, constraint, tol)
     report = FitReport(train_mse, per_constraint.mean().item(), per_constraint.tolist(), within, hold, tol,
-                       len(train), len(val), epochs)
+                       len(train), len(val), run, best_epoch)
     return model, report

@@ -154,8 +154,10 @@ class SafetyLayer(TensorDictModuleBase):
             G, h = self.linearized_constraints(observation.reshape(-1, *observation.shape[-2:]))
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=self.low, high=self.high, solver=self.solver)
-        if result.status is not None:  # counted on the device: no host sync per step
-            counts = torch.bincount(result.status.long().flatten(), minlength=len(Status))
+        if result.status is not None:  # counted on the device: no host sync per step (bincount would sync)
+            status = result.status.long().flatten()
+            counts = torch.zeros(len(Status), dtype=torch.long, device=status.device).scatter_add_(
+                0, status, torch.ones_like(status))
             self._status_counts = counts if self._status_counts is None else self._status_counts + counts
         safe = result.action.reshape(raw.shape)
         tensordict.set(self.action_key, safe)

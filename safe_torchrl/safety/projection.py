@@ -38,6 +38,11 @@ __all__ = ["FEASIBILITY_TOL", "Projection", "Status", "clip_to_box", "project", 
 def _as_bound(bound, name: str, batch: int, n: int, like: Tensor) -> Tensor | None:
     if bound is None:
         return None
+    if isinstance(bound, (int, float)):  # the layers' case: checked here, no tensor ops
+        if not math.isfinite(bound):
+            raise ValueError(f"project: `{name}` has a non-finite value ({bound}); give finite bounds, "
+                             f"or {name}=None for no bound on that side.")
+        return like.new_full((1, 1), float(bound)).expand(batch, n)  # a fill on the device, no host copy
     if not torch.is_tensor(bound) or bound.device.type == "cpu":  # on CUDA this check would be a sync
         values = torch.as_tensor(bound, dtype=torch.float64)
         bad = values.flatten()[~torch.isfinite(values.flatten())]
@@ -101,12 +106,16 @@ def project(
     k = G.shape[1]
     if h.shape != (batch, k):
         raise ValueError(f"project: `h` must be [B={batch}, K={k}], got shape {tuple(h.shape)}.")
+    if isinstance(low, (int, float)) and isinstance(high, (int, float)) and low > high:
+        raise ValueError(f"project: the box is empty: low={low} > high={high}; check `low` and `high`.")
+    scalar_box = isinstance(low, (int, float, type(None))) and isinstance(high, (int, float, type(None)))
     low = _as_bound(low, "low", batch, n, action)
     high = _as_bound(high, "high", batch, n, action)
     # The empty-box check reads the bounds on the host, so it runs only for CPU bounds: on
     # CUDA it would be a host-device synchronisation on every call (there an empty box is
     # not detected; the backends return some point of the box's clip).
-    if low is not None and high is not None and low.device.type == "cpu" and bool((low > high).any()):
+    if (not scalar_box and low is not None and high is not None and low.device.type == "cpu"
+            and bool((low > high).any())):
         b, i = (low > high).nonzero()[0].tolist()
         raise ValueError(f"project: the box is empty: low={low[b, i].item()} > high={high[b, i].item()} "
                          f"(instance {b}, dimension {i}); check `low` and `high`.")

@@ -197,6 +197,8 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
         slack = torch.zeros_like(prob.h)
         rows_ok = rows_satisfied(prob.G, prob.h, safe)
     status = board.status
+    if select and bool((rows_ok & (status == int(Status.SOLVED))).all()):  # the usual case (a free read on the CPU)
+        return safe, slack, status
     unfinished = status == int(Status.UNSOLVED)
     status = torch.where(unfinished & rows_ok, int(Status.APPROXIMATE), status)
     status = torch.where((status == int(Status.SOLVED)) & ~rows_ok, int(Status.UNSOLVED), status).to(_STATUS)

@@ -11,10 +11,11 @@ classification on every instance at once, each round a fixed, short sequence of 
   coordinates, the inactive rows' block the identity);
 - reclassify from the point and its multipliers (:func:`.active_set.classify`).
 
-A classification that a round leaves unchanged is a KKT point (its multipliers have the right
-signs and its point meets the other rows and the box); the stage stops when no instance's
-classification changes, or after ``SolverOptions.few_rows_rounds`` rounds, and the caller checks
-the KKT conditions (:func:`.active_set.kkt_ok`) as for any polish. An instance that cycles, or
+A classification that a round leaves unchanged is a KKT point (the rule that classifies rows
+and coordinates is the KKT conditions' signs, see :func:`.active_set.classify`), so the check
+is that fixed point plus the accuracy of its equalities (:func:`_accurate`). On the CPU the
+rounds stop when no instance moves and, on large batches, go on with the moving instances only
+(:func:`_rounds`); at most ``SolverOptions.few_rows_rounds`` rounds. An instance that cycles, or
 whose active rows are linearly dependent (a singular factor gives non-finite values, which fail
 the check), is left for the interior point. The answer is the solve of the final classification
 alone, so it does not depend on the path that found it; under autograd that solve is plain torch
@@ -26,9 +27,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_torchrl.safety.solvers.active_set import Polished, State, classify, cold_start, kkt_ok
+from safe_torchrl.safety.solvers.active_set import Polished, State, classify, cold_start
 from safe_torchrl.safety.solvers.options import SolverOptions
 from safe_torchrl.safety.solvers.problem import Problem, mtv, mv
+
+RIDGE = 1e-10  # relative ridge of the row-space factor (see row_space_solve)
 
 
 def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Tensor | None, st: State,
@@ -37,9 +40,9 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
     [B, K] the row multipliers of ``1/2 ||a - a0||^2 (+ rho/2 sum eps)`` (``rho/2`` on penalized
     rows), ``beta`` [B, n] the signed box multipliers (0 on free coordinates).
 
-    Differentiable in every tensor argument (``beta`` only as far as the caller needs it). A row
-    held active whose free part is zero makes the factor singular: the result is then not
-    finite or fails the KKT check, and the instance goes on to the interior point.
+    Differentiable in every tensor argument (``beta`` only as far as the caller needs it). An
+    inconsistent classification (contradicting active rows, an active row whose free part is
+    zero) gives a point that fails the check, and the instance goes on to the interior point.
     """
     dtype = a0.dtype
     fixed = st.at_lo | st.at_hi
@@ -55,8 +58,14 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
     # (Ga Ga^T + diag(inactive)) nu = G target - h on the active rows, 0 elsewhere; Ga = active rows, free part.
     Ga = G * free.unsqueeze(-2) * active.unsqueeze(-1)
     S = torch.baddbmm(torch.diag_embed(1.0 - active), Ga, Ga.transpose(1, 2))
-    rhs = (mv(G, target) - h) * active
-    nu = torch.cholesky_solve(rhs.unsqueeze(-1), torch.linalg.cholesky_ex(S)[0]).squeeze(-1)
+    rhs = ((mv(G, target) - h) * active).unsqueeze(-1)
+    # Duplicate or parallel active rows make S singular: factor it with a ridge relative to each
+    # row's own scale, then one refinement step on the unregularized system (the ridge's bias is
+    # then ~ridge^2; a consistent singular system still has its exact solution G^T nu).
+    ridge = S.diagonal(dim1=-2, dim2=-1) * (RIDGE * active)
+    L = torch.linalg.cholesky_ex(S + torch.diag_embed(ridge))[0]
+    nu = torch.cholesky_solve(rhs, L)
+    nu = (nu + torch.cholesky_solve(rhs - torch.bmm(S, nu), L)).squeeze(-1)
     w = mtv(G, nu)
     a = target - free * w
     beta = a0e - a - w
@@ -78,31 +87,49 @@ def _changed(new: State, old: State) -> Tensor:
         (new.at_lo ^ old.at_lo) | (new.at_hi ^ old.at_hi)).any(-1)
 
 
+def _rounds(prob: Problem, st: State, solved, rounds: int, rho: float, opt: SolverOptions, sync: bool):
+    """Up to ``rounds`` active-set rounds from ``st`` (``solved`` its solve); returns the last
+    classification, its solve and whether it is a fixed point [B] (reclassifying its solve leaves it
+    unchanged). With ``sync``, the rounds stop when no instance moves, and once at most half of a
+    batch of more than ``opt.few_rows_narrow`` instances moves, only those go on (solved as a part)."""
+    for left in range(rounds, -1, -1):
+        new = classify(prob, *solved, rho)
+        moved = _changed(new, st)
+        if left == 0:
+            return st, solved, ~moved
+        if sync:
+            count = int(moved.sum())
+            if count == 0:
+                return st, solved, ~moved
+            if len(moved) > opt.few_rows_narrow and 2 * count <= len(moved):
+                keep = moved.nonzero().squeeze(1)
+                part = prob.pick(keep)
+                part_st = new.pick(keep)
+                part_st, part_solved, part_fixed = _rounds(part, part_st, _round(part, part_st, rho), left - 1, rho,
+                                                           opt, sync)
+                solved = tuple(x.index_put((keep,), y) for x, y in zip(solved, part_solved))
+                return st.put(keep, part_st), solved, (~moved).index_put((keep,), part_fixed)
+        st = new
+        solved = _round(prob, st, rho)
+
+
+def _accurate(prob: Problem, a: Tensor, st: State, tol: float) -> Tensor:
+    """[B] bool: ``a`` is finite and meets its active rows as equalities to ``tol`` (unit-norm rows,
+    relative to ``1 + |h_n|``). With a fixed point of the rounds this is the KKT check: the
+    classification rule then already holds the signs, the other rows and the box."""
+    residual = (mv(prob.Gn, a) - prob.hn).abs() <= tol * (1 + prob.hn.abs())
+    return (residual | ~st.active).all(-1) & torch.isfinite(a).all(-1)
+
+
 def few_rows_stage(prob: Problem, *, rho: float, opt: SolverOptions, sync: bool, grad: bool) -> Polished:
     """Active-set rounds from the clipped action's classification (module doc), then the final
-    classification's solve (through autograd where ``grad``) and its KKT check. ``sync`` (the CPU):
-    each round solves only the instances whose classification changed in the last one, and the
-    rounds stop when none did; else every round solves every instance."""
+    classification's solve (through autograd where ``grad``) and its check. ``sync`` (the CPU): the
+    rounds stop once no instance moves, and narrow to the instances that still move (:func:`_rounds`);
+    else every round solves every instance."""
     with torch.no_grad():
         st, _ = cold_start(prob, rho)
-        a, lam, beta = _round(prob, st, rho)
-        if sync:
-            idx, part, part_st, solved = None, prob, st, (a, lam, beta)
-        for _ in range(opt.few_rows_rounds):
-            if not sync:
-                st = classify(prob, a, lam, beta, rho)
-                a, lam, beta = _round(prob, st, rho)
-                continue
-            new = classify(part, *solved, rho)
-            moved = _changed(new, part_st).nonzero().squeeze(1)
-            if moved.numel() == 0:
-                break
-            idx = moved if idx is None else idx[moved]
-            part, part_st = prob.pick(idx), new.pick(moved)
-            solved = _round(part, part_st, rho)
-            st = st.put(idx, part_st)
-            a, lam, beta = (x.index_put((idx,), y) for x, y in zip((a, lam, beta), solved))
-        ok = kkt_ok(prob, a, lam, beta, st, rho, opt.kkt_tol)
+        st, (a, lam, beta), fixed = _rounds(prob, st, _round(prob, st, rho), opt.few_rows_rounds, rho, opt, sync)
+        ok = fixed & _accurate(prob, a, st, opt.kkt_tol)
     if grad:
         # The same solve through autograd, for the instances that passed; the others (theirs is
         # replaced later) solve a harmless stand-in, so that no singular factor reaches the backward.

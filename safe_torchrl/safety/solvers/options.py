@@ -27,6 +27,10 @@ class SolverOptions:
     """Few rows only: primal-dual active-set rounds of :mod:`.few_rows` from the clipped action's
     classification (on the CPU it stops earlier, as soon as no classification changes)."""
 
+    few_rows_narrow: int = 64
+    """CPU: once at most half of more than this many instances still change their classification, the
+    next rounds solve only those (below it, selecting costs more ops than the smaller solves save)."""
+
     checkpoints_few_rows: tuple[tuple[int, ...], tuple[int, ...]] = ((5, 8, 12, 16, 24, 32, 48, 64),
                                                                      (5, 10, 16, 24, 32, 48, 64))
     """(hard, soft) interior-point iteration counts at which the cascade polishes and checks; the

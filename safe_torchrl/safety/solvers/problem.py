@@ -58,11 +58,13 @@ class Problem:
                 tight = torch.zeros_like(a0, dtype=torch.bool)
                 fixed = torch.zeros_like(a0).detach()
             Gd = G.detach()
-            Gw = Gd * (~tight).to(F64).unsqueeze(-2) if bool(tight.any()) or a0.device.type != "cpu" else Gd
+            # On the CPU, reading whether any coordinate is tight is free and usually spares the masking.
+            masked = a0.device.type != "cpu" or bool(tight.any())
+            Gw = Gd * (~tight).to(F64).unsqueeze(-2) if masked else Gd
             norms = torch.linalg.vector_norm(Gw, dim=-1)
-            norms = torch.where(norms > 0, norms, torch.ones_like(norms))
+            norms = torch.where(norms > 0, norms, 1.0)
             Gn = Gw / norms.unsqueeze(-1)
-            hn = (h.detach() - mv(Gd, fixed)) / norms
+            hn = ((h.detach() - mv(Gd, fixed)) if masked else h.detach()) / norms
         return cls(a0, G, h, lo, hi, tight, fixed, norms, Gn, hn)
 
     def pick(self, idx: Tensor) -> "Problem":

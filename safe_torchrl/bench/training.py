@@ -1,0 +1,86 @@
+"""End-to-end cost of safety: ``python -m safe_torchrl.bench.training [--reps 3] [--episodes 500] [--write]``.
+
+Short trainings of ``experiment=default`` (``--episodes`` episodes: 5 iterations of 100 by
+default, with the default's periodic tests) for ``safety=none``, ``hard`` and ``soft``, in the
+three case studies (nominal, UI, ED), each a fresh ``train.py`` process with one torch thread.
+The variants are interleaved (none, hard, soft, then hard, soft, none, ...), so a change in the
+machine's load hits them alike; each cell is the median ``timing.train_s`` (training only: the
+constraint-model fit is in ``setup_s``) over ``--reps`` repetitions, with its range.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from safe_torchrl.bench.projection import write_section
+
+ROOT = Path(__file__).resolve().parents[2]
+CASES = {"nominal": [], "UI": ["env.init=unsafe", "safety.margin=0.35"], "ED": ["env.disturbance=1.0"]}
+VARIANTS = ("none", "hard", "soft")
+
+
+def train_seconds(out: Path, case: str, variant: str, episodes: int, seed: int, cache: Path) -> float:
+    """``timing.train_s`` of one short training run in its own process."""
+    run_dir = out / f"{case}_{variant}_{len(list(out.iterdir()))}"
+    command = [sys.executable, str(ROOT / "train.py"), f"safety={variant}", f"episodes={episodes}", f"seed={seed}",
+               "progress=false", "threads=1", "test_episodes=20", f"hydra.run.dir={run_dir}", *CASES[case]]
+    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(cache)}
+    subprocess.run(command, check=True, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return json.loads((run_dir / "metrics.json").read_text())["timing"]["train_s"]
+
+
+def training_time(args) -> tuple[str, str]:
+    seconds = {(case, v): [] for case in CASES for v in VARIANTS}
+    with tempfile.TemporaryDirectory() as tmp:
+        out, cache = Path(tmp) / "runs", Path(args.cache or Path(tmp) / "models")
+        out.mkdir()
+        for rep in range(args.reps):
+            for case in CASES:
+                order = VARIANTS[rep % 3:] + VARIANTS[:rep % 3]
+                for variant in order:
+                    t = train_seconds(out, case, variant, args.episodes, args.seed, cache)
+                    seconds[case, variant].append(t)
+                    print(f"  rep {rep + 1} {case} {variant}: train_s {t:.1f}", file=sys.stderr, flush=True)
+    med = {k: statistics.median(v) for k, v in seconds.items()}
+    cell = lambda k: f"{med[k]:.1f} ({min(seconds[k]):.1f}-{max(seconds[k]):.1f})"  # noqa: E731
+    lines = [
+        f"Command: `python -m safe_torchrl.bench.training --reps {args.reps} --episodes {args.episodes}"
+        + (" --write" if args.write else "") + f"`; load average before the run {args.load:.1f} on "
+        f"{os.cpu_count()} cores.  ",
+        f"`experiment=default` with `episodes={args.episodes}` ({args.episodes // 100} iterations), "
+        f"`seed={args.seed}`, `threads=1`, `test_episodes=20`; each run a fresh `train.py`; variants interleaved. "
+        "Cells: median `train_s` in seconds (range) over the repetitions; ratios of medians.",
+        "",
+        "| case | none s | hard s | hard / none | soft s | soft / none |",
+        "|---|---|---|---|---|---|",
+    ]
+    for case in CASES:
+        none = med[case, "none"]
+        lines.append(f"| {case} | {cell((case, 'none'))} | {cell((case, 'hard'))} | {med[case, 'hard'] / none:.2f}x | "
+                     f"{cell((case, 'soft'))} | {med[case, 'soft'] / none:.2f}x |")
+    return "Training time, end to end", "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=3, help="repetitions of each (case, variant)")
+    parser.add_argument("--episodes", type=int, default=500, help="episodes per run (100 per iteration)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cache", help="constraint-model cache directory (default: a fresh temporary one)")
+    parser.add_argument("--write", action="store_true", help="also write the section into docs/BENCHMARKS.md")
+    args = parser.parse_args(argv)
+    args.load = os.getloadavg()[0]
+    title, body = training_time(args)
+    print(f"## {title}\n\n{body}\n")
+    if args.write:
+        write_section(title, body)
+
+
+if __name__ == "__main__":
+    main()
