@@ -80,7 +80,7 @@ def constraint_model(cfg: DictConfig):
         return fit_constraint_model(data, fit_constraint, kind="pairwise" if pairwise else "per_pair",
                                     hidden=m.pairwise_hidden if pairwise else m.hidden, drift=m.drift, lr=m.lr,
                                     batch_size=m.batch_size, epochs=m.epochs, val_fraction=m.val_fraction,
-                                    seed=m.seed, threads=None,
+                                    seed=m.seed, threads=None, patience=m.get("patience"),
                                     progress=bool(cfg.progress))  # the run's own thread setting
 
     return cached_constraint_model(constraint_model_config(cfg), m.cache_dir, fit)

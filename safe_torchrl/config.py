@@ -87,6 +87,9 @@ class ConstraintModelConfig:
     lr: float = 5e-4
     batch_size: int = 256
     epochs: int = 100
+    # Early stopping: stop once the validation loss has not improved for this many epochs and keep
+    # the best epoch's weights (null: every epoch, the last weights: the paper's fit).
+    patience: Optional[int] = None
     val_fraction: float = 0.1
     seed: int = 0
     cache_dir: str = "${oc.env:SAFE_TORCHRL_CACHE,'~/.cache/safe_torchrl'}"
@@ -310,6 +313,10 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(model.lr > 0, "safety.model.lr", model.lr, "a learning rate must be > 0 (the paper uses 5e-4)")
     _check(model.seed >= 0, "safety.model.seed", model.seed, "use a seed >= 0")
     _check(0 <= model.val_fraction < 1, "safety.model.val_fraction", model.val_fraction, "it must be in [0, 1)")
+    _check(model.patience is None or model.patience >= 1, "safety.model.patience", model.patience,
+           "use >= 1 epochs, or null for no early stopping")
+    _check(model.patience is None or model.val_fraction > 0, "safety.model.patience", model.patience,
+           "early stopping needs a validation share: set safety.model.val_fraction > 0, or patience=null")
     _check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
     _check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
     for key in ("batch_size", "buffer_size"):

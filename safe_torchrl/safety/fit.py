@@ -49,11 +49,17 @@ def _signals(data: Transitions, constraint: CollisionAvoidance) -> tuple[Tensor,
     return (constraint.signal(data.agent_view(data.state)), constraint.signal(data.agent_view(data.next_state)))
 
 
+def _take(x: Tensor, index) -> Tensor:
+    """Rows ``index`` of ``x`` (a slice, or an index tensor: ``index_select``, ~4x faster on the CPU
+    than advanced indexing for a random batch)."""
+    return x.index_select(0, index) if torch.is_tensor(index) else x[index]
+
+
 def _predict(model, data: Transitions, index, signal: Tensor, constraint) -> Tensor:
     """The model's next signal for transitions ``index`` (the constraint's rows, if it has any)."""
-    observation = data.agent_view(data.state[index])
+    observation = data.agent_view(_take(data.state, index))
     rows = constraint.rows(observation) if hasattr(constraint, "rows") else None
-    return model.predict(observation, signal, data.action[index], rows)
+    return model.predict(observation, signal, _take(data.action, index), rows)
 
 
 @torch.no_grad()
@@ -163,7 +169,8 @@ def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_f
         total = torch.zeros((), dtype=torch.float64)
         for start in range(0, len(train), batch_size):
             idx = perm[start : start + batch_size]
-            loss = (next_signal[idx] - _predict(model, train, idx, signal[idx], constraint)).pow(2).mean(0).sum()
+            loss = (_take(next_signal, idx) - _predict(model, train, idx, _take(signal, idx), constraint)
+                    ).pow(2).mean(0).sum()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

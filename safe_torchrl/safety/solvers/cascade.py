@@ -50,8 +50,11 @@ class _Board:
         self.st = State(no, no, no_n, no_n)
         self.status = torch.full((B,), int(Status.UNSOLVED), dtype=_STATUS, device=dev)
 
-    def put(self, idx: Tensor, p: Polished, certified: Tensor) -> Tensor:
-        """Write ``p`` for the instances ``idx``; returns the finished ones among them [len(idx)] bool."""
+    def put(self, idx: Tensor | None, p: Polished, certified: Tensor) -> Tensor:
+        """Write ``p`` for the instances ``idx`` (None: all); returns the finished ones among them [len(idx)] bool."""
+        if idx is None:
+            self.a, self.lam, self.st, self.status = p.a, p.lam, p.st, _status(p.ok, certified)
+            return p.ok | certified
         self.a = self.a.index_put((idx,), p.a)
         self.lam = self.lam.index_put((idx,), p.lam)
         self.st = self.st.put(idx, p.st)
@@ -115,7 +118,7 @@ def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
     last_solve = _differentiable(rho, opt, compact) if grad else None
     if K <= opt.few_rows:
         p = few_rows_stage(prob, rho=rho, opt=opt, sync=True, grad=grad)
-        done = board.put(idx, p, _no_certificate(p))
+        done = board.put(None, p, _no_certificate(p))
         if bool(done.all()):
             return
         keep = (~done).nonzero().squeeze(1)
@@ -189,7 +192,6 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
         _no_sync(prob, board, soft=soft, rho=rho_eff, opt=opt)
         a = _differentiable(rho_eff, opt, False)(prob, board.st, board.lam)[0] if grad else board.a
     safe = clip_to_box(a, lo, hi)
-    fallback = clip_to_box(prob.a0, lo, hi)
     if soft:
         slack = torch.where(board.st.penalized, (mv(prob.G, safe) - prob.h).clamp(min=0), 0.0)
         rows_ok = rows_satisfied(prob.G, prob.h, safe, slack)
@@ -199,6 +201,7 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
     status = board.status
     if select and bool((rows_ok & (status == int(Status.SOLVED))).all()):  # the usual case (a free read on the CPU)
         return safe, slack, status
+    fallback = clip_to_box(prob.a0, lo, hi)
     unfinished = status == int(Status.UNSOLVED)
     status = torch.where(unfinished & rows_ok, int(Status.APPROXIMATE), status)
     status = torch.where((status == int(Status.SOLVED)) & ~rows_ok, int(Status.UNSOLVED), status).to(_STATUS)
