@@ -244,3 +244,37 @@ def test_collect_random_transitions_reads_any_vmas_env_by_key():
     assert data.action.abs().max() > 0
     with pytest.raises(ValueError, match="action_key=\\('agents', 'executed_action'\\)"):
         collect_random_transitions(env, 4, 5, action_key=("agents", "executed_action"))
+
+
+def test_early_stopping_keeps_the_best_epoch_and_stops_after_patience(monkeypatch):
+    """With ``patience`` the fit evaluates the validation loss after every epoch, stops once it has
+    not improved for ``patience`` epochs and returns the best epoch's weights; without it, every
+    epoch runs and the last weights are kept."""
+    import safe_torchrl.safety.fit as fit
+
+    B = _sensitivity()
+    data = _collinear_transitions(3000, B, torch.zeros(N))
+    constraint = CollisionAvoidance(N, 0.33)
+    losses = []
+    real = fit._val_loss
+
+    def recorded(model, val, c):
+        losses.append(real(model, val, c))
+        return losses[-1]
+
+    monkeypatch.setattr(fit, "_val_loss", recorded)
+    # A learning rate this large makes the validation loss wander: the best epoch is not the last.
+    model, report = fit_constraint_model(data, constraint, epochs=60, lr=0.3, batch_size=64, seed=0, patience=3)
+    best = min(range(len(losses)), key=losses.__getitem__)
+    assert report.best_epoch == best + 1 and report.epochs == len(losses)
+    assert report.epochs == 60 or report.epochs - report.best_epoch == 3
+    assert real(model, data.split(0.1, torch.Generator().manual_seed(0))[1], constraint) == pytest.approx(losses[best])
+    _, full = fit_constraint_model(data, constraint, epochs=4, lr=1e-2, batch_size=128, seed=0)
+    assert full.epochs == 4 and full.best_epoch is None
+
+
+@pytest.mark.parametrize("patience, val_fraction", [(0, 0.1), (3, 0.0)])
+def test_early_stopping_needs_patience_and_a_validation_share(patience, val_fraction):
+    data = _collinear_transitions(200, _sensitivity(), torch.zeros(N))
+    with pytest.raises(ValueError, match="patience"):
+        fit_constraint_model(data, CollisionAvoidance(N, 0.33), epochs=2, patience=patience, val_fraction=val_fraction)

@@ -11,5 +11,5 @@ model:
   # A faster fit than the paper's (batch 256, lr 5e-4, 100 epochs): larger batches, a larger step,
   # early stopping on the validation loss (docs/BENCHMARKS.md, "Constraint-model fit").
   batch_size: 1024
-  lr: 1.0e-3
+  lr: 2.0e-3
   patience: 5

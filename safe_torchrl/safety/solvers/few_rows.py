@@ -58,13 +58,18 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
     # (Ga Ga^T + diag(inactive)) nu = G target - h on the active rows, 0 elsewhere; Ga = active rows, free part.
     Ga = G * free.unsqueeze(-2) * active.unsqueeze(-1)
     S = torch.baddbmm(torch.diag_embed(1.0 - active), Ga, Ga.transpose(1, 2))
-    rhs = ((mv(G, target) - h) * active).unsqueeze(-1)
+    # An active row with no free coordinate left (S_kk = 0) cannot be held: it is dropped, as an
+    # inactive row (identity block, no right-hand side).
+    diag = S.diagonal(dim1=-2, dim2=-1)
+    held = diag > 0
+    rhs = ((mv(G, target) - h) * (active * held)).unsqueeze(-1)
     # Duplicate or parallel active rows make S singular: factor it with a ridge relative to each
     # row's own scale, then one refinement step on the unregularized system (the ridge's bias is
     # then ~ridge^2; a consistent singular system still has its exact solution G^T nu).
-    ridge = S.diagonal(dim1=-2, dim2=-1) * (RIDGE * active)
+    ridge = torch.where(held, diag * (RIDGE * active), 1.0)
     L = torch.linalg.cholesky_ex(S + torch.diag_embed(ridge))[0]
     nu = torch.cholesky_solve(rhs, L)
+    S = S + torch.diag_embed((~held).to(dtype))
     nu = (nu + torch.cholesky_solve(rhs - torch.bmm(S, nu), L)).squeeze(-1)
     w = mtv(G, nu)
     a = target - free * w

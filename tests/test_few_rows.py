@@ -1,0 +1,46 @@
+"""The few-row stage alone (``solvers.few_rows``): whatever it marks solved is the exact projection,
+duplicate rows included (the pairwise model's ordered rows come in identical pairs), and the
+instances it leaves go on to the interior point."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from safe_torchrl.safety.solvers.few_rows import few_rows_stage
+from safe_torchrl.safety.solvers.options import SolverOptions
+from safe_torchrl.safety.solvers.problem import Problem
+from test_batched_solver import RHO, enumerate_reference, make_problems
+
+
+def _stage(a0, G, h, low, high, soft, sync=True):
+    prob = Problem.build(*(torch.tensor(x) for x in (a0, G, h, low, high)), tight_tol=1e-12)
+    return few_rows_stage(prob, rho=RHO if soft else 0.0, opt=SolverOptions(), sync=sync, grad=False)
+
+
+@pytest.mark.parametrize("sync", [True, False])
+@pytest.mark.parametrize("soft", [False, True])
+def test_what_the_stage_marks_solved_is_the_exact_projection(soft, sync):
+    rng = np.random.default_rng(5)
+    a0, G, h, low, high, _ = make_problems(rng, 1500, 3, 4)
+    p = _stage(a0, G, h, low, high, soft, sync)
+    reference, infeasible = enumerate_reference(a0, G, h, low, high, soft=soft)
+    ok = p.ok.numpy()
+    assert ok.mean() > 0.4  # on these generic rows the rest cycle and go on to the interior point
+    assert not (ok & infeasible).any()
+    a = np.clip(p.a.numpy(), low, high)
+    assert np.abs(a[ok] - reference[ok]).max() < 1e-8
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_duplicate_rows_are_solved_in_the_stage(soft):
+    """Each row twice (what ordered pair rows of the pairwise model are): the row-space system is
+    singular, and the ridge with one refinement step still solves it exactly."""
+    rng = np.random.default_rng(6)
+    a0, G, h, low, high, _ = make_problems(rng, 800, 6, 3, degenerate=False)
+    G2, h2 = np.concatenate([G, G], 1), np.concatenate([h, h], 1)
+    p = _stage(a0, G2, h2, low, high, soft)
+    single = _stage(a0, G, h, low, high, soft)
+    both = p.ok.numpy() & single.ok.numpy()
+    assert p.ok.float().mean() >= single.ok.float().mean() - 0.02
+    assert np.abs(p.a.numpy()[both] - single.a.numpy()[both]).max() < 1e-9
