@@ -25,45 +25,52 @@ CASES = {"nominal": [], "UI": ["env.init=unsafe", "safety.margin=0.35"], "ED": [
 VARIANTS = ("none", "hard", "soft")
 
 
-def train_seconds(out: Path, case: str, variant: str, episodes: int, seed: int, cache: Path) -> float:
-    """``timing.train_s`` of one short training run in its own process."""
+def train_seconds(out: Path, case: str, variant: str, episodes: int, seed: int, cache: Path, root: Path = ROOT) -> float:
+    """``timing.train_s`` of one short training run in its own process (``root``: the checkout whose
+    ``train.py`` runs, e.g. an older commit's worktree for a before/after)."""
     run_dir = out / f"{case}_{variant}_{len(list(out.iterdir()))}"
-    command = [sys.executable, str(ROOT / "train.py"), f"safety={variant}", f"episodes={episodes}", f"seed={seed}",
+    command = [sys.executable, str(root / "train.py"), f"safety={variant}", f"episodes={episodes}", f"seed={seed}",
                "progress=false", "threads=1", "test_episodes=20", f"hydra.run.dir={run_dir}", *CASES[case]]
     env = {**os.environ, "SAFE_TORCHRL_CACHE": str(cache)}
-    subprocess.run(command, check=True, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(command, check=True, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return json.loads((run_dir / "metrics.json").read_text())["timing"]["train_s"]
 
 
 def training_time(args) -> tuple[str, str]:
-    seconds = {(case, v): [] for case in CASES for v in VARIANTS}
+    roots = [Path(r) for r in (args.root or [str(ROOT)])]
+    seconds = {(root, case, v): [] for root in roots for case in CASES for v in VARIANTS}
     with tempfile.TemporaryDirectory() as tmp:
-        out, cache = Path(tmp) / "runs", Path(args.cache or Path(tmp) / "models")
+        out = Path(tmp) / "runs"
         out.mkdir()
         for rep in range(args.reps):
             for case in CASES:
                 order = VARIANTS[rep % 3:] + VARIANTS[:rep % 3]
                 for variant in order:
-                    t = train_seconds(out, case, variant, args.episodes, args.seed, cache)
-                    seconds[case, variant].append(t)
-                    print(f"  rep {rep + 1} {case} {variant}: train_s {t:.1f}", file=sys.stderr, flush=True)
+                    for number, root in enumerate(roots):
+                        cache = Path(args.cache) if args.cache else Path(tmp) / f"models{number}"
+                        t = train_seconds(out, case, variant, args.episodes, args.seed, cache, root)
+                        seconds[root, case, variant].append(t)
+                        print(f"  rep {rep + 1} {root.name} {case} {variant}: train_s {t:.1f}", file=sys.stderr,
+                              flush=True)
     med = {k: statistics.median(v) for k, v in seconds.items()}
     cell = lambda k: f"{med[k]:.1f} ({min(seconds[k]):.1f}-{max(seconds[k]):.1f})"  # noqa: E731
     lines = [
         f"Command: `python -m safe_torchrl.bench.training --reps {args.reps} --episodes {args.episodes}"
-        + (" --write" if args.write else "") + f"`; load average before the run {args.load:.1f} on "
-        f"{os.cpu_count()} cores.  ",
+        + "".join(f" --root {r}" for r in (args.root or [])) + (" --write" if args.write else "")
+        + f"`; load average before the run {args.load:.1f} on {os.cpu_count()} cores.  ",
         f"`experiment=default` with `episodes={args.episodes}` ({args.episodes // 100} iterations), "
-        f"`seed={args.seed}`, `threads=1`, `test_episodes=20`; each run a fresh `train.py`; variants interleaved. "
-        "Cells: median `train_s` in seconds (range) over the repetitions; ratios of medians.",
+        f"`seed={args.seed}`, `threads=1`, `test_episodes=20`; each run a fresh `train.py`; variants (and "
+        "checkouts) interleaved. Cells: median `train_s` in seconds (range) over the repetitions; ratios of medians.",
         "",
-        "| case | none s | hard s | hard / none | soft s | soft / none |",
-        "|---|---|---|---|---|---|",
+        "| checkout | case | none s | hard s | hard / none | soft s | soft / none |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for case in CASES:
-        none = med[case, "none"]
-        lines.append(f"| {case} | {cell((case, 'none'))} | {cell((case, 'hard'))} | {med[case, 'hard'] / none:.2f}x | "
-                     f"{cell((case, 'soft'))} | {med[case, 'soft'] / none:.2f}x |")
+    for root in roots:
+        for case in CASES:
+            none = med[root, case, "none"]
+            lines.append(f"| {root.name} | {case} | {cell((root, case, 'none'))} | {cell((root, case, 'hard'))} | "
+                         f"{med[root, case, 'hard'] / none:.2f}x | {cell((root, case, 'soft'))} | "
+                         f"{med[root, case, 'soft'] / none:.2f}x |")
     return "Training time, end to end", "\n".join(lines)
 
 
@@ -73,6 +80,8 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=500, help="episodes per run (100 per iteration)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache", help="constraint-model cache directory (default: a fresh temporary one)")
+    parser.add_argument("--root", action="append", help="a checkout whose train.py runs (repeat it to compare "
+                        "checkouts, interleaved; default: this one)")
     parser.add_argument("--write", action="store_true", help="also write the section into docs/BENCHMARKS.md")
     args = parser.parse_args(argv)
     args.load = os.getloadavg()[0]
