@@ -44,3 +44,18 @@ def test_duplicate_rows_are_solved_in_the_stage(soft):
     both = p.ok.numpy() & single.ok.numpy()
     assert p.ok.float().mean() >= single.ok.float().mean() - 0.02
     assert np.abs(p.a.numpy()[both] - single.a.numpy()[both]).max() < 1e-9
+
+
+def test_the_sync_free_solves_used_off_the_cpu_match_lapack():
+    """Off the CPU the solver replaces ``cholesky_solve`` / ``inv_ex`` (which read error codes on the
+    host: a sync on CUDA) by triangular solves from the Cholesky factor; same values."""
+    from safe_torchrl.safety.solvers.problem import triangular_cholesky_solve
+
+    gen = torch.Generator().manual_seed(0)
+    A = torch.randn(64, 6, 6, generator=gen, dtype=torch.float64)
+    M = A @ A.mT + 0.1 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(64, 6, 2, generator=gen, dtype=torch.float64)
+    L = torch.linalg.cholesky(M)
+    assert torch.allclose(triangular_cholesky_solve(b, L), torch.cholesky_solve(b, L), atol=1e-10)
+    eye = torch.eye(6, dtype=torch.float64).expand_as(M)
+    assert torch.allclose(triangular_cholesky_solve(eye, L), torch.linalg.inv(M), atol=1e-8)

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from safe_torchrl.safety.solvers.options import SolverOptions
-from safe_torchrl.safety.solvers.problem import F64, Problem, mtv, mv
+from safe_torchrl.safety.solvers.problem import F64, Problem, mtv, mv, spd_inverse
 
 
 @dataclass
@@ -140,10 +140,7 @@ def equality_solve(prob: Problem, st: State, lam0: Tensor, rho: float, opt: Solv
     rn = (he - mv(Ge, bnd)) * scale
     M = torch.bmm(Gs.transpose(1, 2), Gs) / opt.reg  # I + Gs^T Gs / reg
     M.diagonal(dim1=-2, dim2=-1).add_(1.0)
-    if n <= opt.small_n:
-        Minv = torch.linalg.inv_ex(M)[0]
-    else:
-        Minv = torch.cholesky_inverse(torch.linalg.cholesky_ex(M)[0])
+    Minv = spd_inverse(M, cholesky=n > opt.small_n)
     nun0 = torch.where(active, torch.nan_to_num(lam0) / norms * free_norms, 0.0)
     x, nun = refine(Minv, Gs, a0e * free, rn, nun0, opt.refine_steps, opt.reg)
     a = torch.addcmul(bnd, x, free)

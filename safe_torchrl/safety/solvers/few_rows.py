@@ -29,7 +29,7 @@ from torch import Tensor
 
 from safe_torchrl.safety.solvers.active_set import Polished, State, classify, cold_start
 from safe_torchrl.safety.solvers.options import SolverOptions
-from safe_torchrl.safety.solvers.problem import Problem, mtv, mv
+from safe_torchrl.safety.solvers.problem import Problem, cholesky_solve, mtv, mv
 
 RIDGE = 1e-10  # relative ridge of the row-space factor (see row_space_solve)
 
@@ -68,9 +68,9 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
     # then ~ridge^2; a consistent singular system still has its exact solution G^T nu).
     ridge = torch.where(held, diag * (RIDGE * active), 1.0)
     L = torch.linalg.cholesky_ex(S + torch.diag_embed(ridge))[0]
-    nu = torch.cholesky_solve(rhs, L)
+    nu = cholesky_solve(rhs, L)
     S = S + torch.diag_embed((~held).to(dtype))
-    nu = (nu + torch.cholesky_solve(rhs - torch.bmm(S, nu), L)).squeeze(-1)
+    nu = (nu + cholesky_solve(rhs - torch.bmm(S, nu), L)).squeeze(-1)
     w = mtv(G, nu)
     a = target - free * w
     beta = a0e - a - w

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from safe_torchrl.safety.solvers.certificate import farkas_certified
 from safe_torchrl.safety.solvers.options import SolverOptions
-from safe_torchrl.safety.solvers.problem import Problem, mtv, mv
+from safe_torchrl.safety.solvers.problem import Problem, cholesky_solve, mtv, mv, spd_inverse
 
 
 class _SPD:
@@ -23,13 +23,13 @@ class _SPD:
 
     def __init__(self, M: Tensor, inverse: bool):
         self.inverse = inverse
-        self.F = torch.linalg.inv_ex(M)[0] if inverse else torch.linalg.cholesky_ex(M)[0]
+        self.F = spd_inverse(M, cholesky=False) if inverse else torch.linalg.cholesky_ex(M)[0]
 
     def solve(self, b: Tensor) -> Tensor:
         """Solve M x = b for b [B, n]."""
         if self.inverse:
             return (self.F @ b.unsqueeze(-1)).squeeze(-1)
-        return torch.cholesky_solve(b.unsqueeze(-1), self.F).squeeze(-1)
+        return cholesky_solve(b.unsqueeze(-1), self.F).squeeze(-1)
 
 
 class InteriorPoint:

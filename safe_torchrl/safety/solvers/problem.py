@@ -25,6 +25,32 @@ def mtv(G: Tensor, v: Tensor) -> Tensor:
     return torch.bmm(v.unsqueeze(-2), G).squeeze(-2)
 
 
+def cholesky_solve(b: Tensor, L: Tensor) -> Tensor:
+    """``M^-1 b`` for ``b`` [B, n, k] from the Cholesky factor ``L`` of ``M``. On the CPU, LAPACK's
+    solve; elsewhere two triangular solves: ``torch.cholesky_solve`` checks LAPACK's error codes
+    on the host (``_linalg_check_errors``), a host-device sync on CUDA, and these do not."""
+    if L.device.type == "cpu":
+        return torch.cholesky_solve(b, L)
+    return triangular_cholesky_solve(b, L)
+
+
+def triangular_cholesky_solve(b: Tensor, L: Tensor) -> Tensor:
+    """``M^-1 b`` from ``L`` by two triangular solves (what :func:`cholesky_solve` does off the CPU)."""
+    return torch.linalg.solve_triangular(L.mT, torch.linalg.solve_triangular(L, b, upper=False), upper=True)
+
+
+def spd_inverse(M: Tensor, cholesky: bool) -> Tensor:
+    """The inverse of the SPD matrices ``M`` [B, n, n] (never raises). On the CPU by LAPACK (``cholesky``:
+    from a Cholesky factor, else ``inv_ex``); elsewhere from the Cholesky factor by triangular
+    solves, which do not read error codes on the host (``inv_ex`` and ``cholesky_inverse`` do: a
+    sync on CUDA)."""
+    if M.device.type == "cpu":
+        return torch.cholesky_inverse(torch.linalg.cholesky_ex(M)[0]) if cholesky else torch.linalg.inv_ex(M)[0]
+    L = torch.linalg.cholesky_ex(M)[0]
+    eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device).expand_as(M)
+    return triangular_cholesky_solve(eye, L)
+
+
 @dataclass
 class Problem:
     """One batch of projections. ``a0, G, h, lo, hi``: the caller's, in float64 (may require grad;
