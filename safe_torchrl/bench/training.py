@@ -1,7 +1,7 @@
 """End-to-end cost of safety: ``python -m safe_torchrl.bench.training [--reps 3] [--episodes 500] [--write]``.
 
 Short trainings of ``experiment=default`` (``--episodes`` episodes: 5 iterations of 100 by
-default, with the default's periodic tests) for ``safety=none``, ``hard`` and ``soft``, in the
+default; no periodic tests, so ``train_s`` is collection and updates only) for ``safety=none``, ``hard`` and ``soft``, in the
 three case studies (nominal, UI, ED), each a fresh ``train.py`` process with one torch thread.
 The variants are interleaved (none, hard, soft, then hard, soft, none, ...), so a change in the
 machine's load hits them alike; each cell is the median ``timing.train_s`` (training only: the
@@ -30,7 +30,8 @@ def train_seconds(out: Path, case: str, variant: str, episodes: int, seed: int, 
     ``train.py`` runs, e.g. an older commit's worktree for a before/after)."""
     run_dir = out / f"{case}_{variant}_{len(list(out.iterdir()))}"
     command = [sys.executable, str(root / "train.py"), f"safety={variant}", f"episodes={episodes}", f"seed={seed}",
-               "progress=false", "threads=1", "test_episodes=20", f"hydra.run.dir={run_dir}", *CASES[case]]
+               "progress=false", "threads=1", "test_episodes=20",
+               "test_every=0", f"hydra.run.dir={run_dir}", *CASES[case]]
     env = {**os.environ, "SAFE_TORCHRL_CACHE": str(cache)}
     subprocess.run(command, check=True, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return json.loads((run_dir / "metrics.json").read_text())["timing"]["train_s"]
@@ -59,7 +60,7 @@ def training_time(args) -> tuple[str, str]:
         + "".join(f" --root {r}" for r in (args.root or [])) + (" --write" if args.write else "")
         + f"`; load average before the run {args.load:.1f} on {os.cpu_count()} cores.  ",
         f"`experiment=default` with `episodes={args.episodes}` ({args.episodes // 100} iterations), "
-        f"`seed={args.seed}`, `threads=1`, `test_episodes=20`; each run a fresh `train.py`; variants (and "
+        f"`seed={args.seed}`, `threads=1`, `test_every=0`, `test_episodes=20`; each run a fresh `train.py`; variants (and "
         "checkouts) interleaved. Cells: median `train_s` in seconds (range) over the repetitions; ratios of medians.",
         "",
         "| checkout | case | none s | hard s | hard / none | soft s | soft / none |",
