@@ -8,8 +8,7 @@ robust: true
 error_margin: 0.02
 model:
   drift: true
-  # A faster fit than the paper's (batch 256, lr 5e-4, 100 epochs): larger batches, a larger step,
-  # early stopping on the validation loss (docs/BENCHMARKS.md, "Constraint-model fit").
-  batch_size: 1024
+  # A faster fit than the paper's (lr 5e-4, 100 epochs): a 4x larger step and early stopping on the
+  # validation loss (docs/BENCHMARKS.md, "Constraint-model fit"; docs/NOTES.md, issue 17).
   lr: 2.0e-3
   patience: 5

@@ -2,9 +2,10 @@
 
 Collects the data set D as ``experiment=paper_ui`` does (5000 episodes x 199 random-policy steps,
 500 envs, safe initialization, seed 0), then fits the per-pair model with drift on that one
-data set with the paper's settings (batch 256, lr 5e-4, 100 epochs, the last weights) and with
-ours (``conf/safety/soft.yaml``: batch 1024, lr 2e-3, early stopping with patience 5), one torch
-thread each, and reports each fit's wall time, epochs and validation accuracy.
+data set with the paper's settings (batch 256, lr 5e-4, 100 epochs, the last weights), with ours
+(``conf/safety/soft.yaml``: lr 2e-3, early stopping with patience 5) and with ours at batch 1024
+(faster per epoch, but fewer steps per epoch: under ``experiment=default``'s 20-epoch cap it fits
+worse, see docs/NOTES.md), one torch thread each, and reports each fit's wall time, epochs and validation accuracy.
 ``--episodes`` shrinks the data set for a quick look.
 """
 from __future__ import annotations
@@ -24,7 +25,8 @@ from safe_torchrl.safety.fit import fit_constraint_model
 from safe_torchrl.seeding import rng_preserved, seed_everything
 
 VARIANTS = {"paper (batch 256, lr 5e-4, 100 epochs)": dict(batch_size=256, lr=5e-4, patience=None),
-            "ours (batch 1024, lr 2e-3, patience 5)": dict(batch_size=1024, lr=2e-3, patience=5)}
+            "ours (batch 256, lr 2e-3, patience 5)": dict(batch_size=256, lr=2e-3, patience=5),
+            "batch 1024, lr 2e-3, patience 5": dict(batch_size=1024, lr=2e-3, patience=5)}
 
 
 def fit_speed(args) -> tuple[str, str]:
