@@ -92,13 +92,29 @@ def _changed(new: State, old: State) -> Tensor:
         (new.at_lo ^ old.at_lo) | (new.at_hi ^ old.at_hi)).any(-1)
 
 
+def _next(prob: Problem, st: State, solved, rho: float) -> State:
+    """The next classification: the primal-dual active-set rule (:func:`.active_set.classify`),
+    except where an active row's multiplier is negative, where only the most negative such row is
+    dropped. Two near-parallel rows held together (the paper's rows (i, j) and (j, i) are nearly
+    the same row) get large multipliers of opposite signs and a wild point; reclassifying
+    everything from that point cycles, dropping the one row does not."""
+    new = classify(prob, *solved, rho)
+    lam = solved[1]
+    negative = torch.where(st.active, lam, 0.0)
+    drop = negative.argmin(-1, keepdim=True)
+    has = negative.gather(-1, drop).squeeze(-1) < 0
+    one = torch.zeros_like(st.active).scatter_(-1, drop, True)
+    dropped = State(st.active & ~one, st.penalized, st.at_lo, st.at_hi)
+    return dropped.where(has, new)
+
+
 def _rounds(prob: Problem, st: State, solved, rounds: int, rho: float, opt: SolverOptions, sync: bool):
     """Up to ``rounds`` active-set rounds from ``st`` (``solved`` its solve); returns the last
     classification, its solve and whether it is a fixed point [B] (reclassifying its solve leaves it
     unchanged). With ``sync``, the rounds stop when no instance moves, and once at most half of a
     batch of more than ``opt.few_rows_narrow`` instances moves, only those go on (solved as a part)."""
     for left in range(rounds, -1, -1):
-        new = classify(prob, *solved, rho)
+        new = _next(prob, st, solved, rho)
         moved = _changed(new, st)
         if left == 0:
             return st, solved, ~moved
