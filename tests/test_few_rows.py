@@ -59,3 +59,26 @@ def test_the_sync_free_solves_used_off_the_cpu_match_lapack():
     assert torch.allclose(triangular_cholesky_solve(b, L), torch.cholesky_solve(b, L), atol=1e-10)
     eye = torch.eye(6, dtype=torch.float64).expand_as(M)
     assert torch.allclose(triangular_cholesky_solve(eye, L), torch.linalg.inv(M), atol=1e-8)
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_near_parallel_pairs_of_rows_converge_in_the_stage(soft, monkeypatch):
+    """Rows in near-parallel pairs (as the per-pair model's (i, j) and (j, i)): holding both gives
+    multipliers of opposite signs, and the stage drops the negative one instead of reclassifying
+    everything, which cycles. More instances end in the stage than with the plain rule, exactly."""
+    import safe_torchrl.safety.solvers.few_rows as few_rows
+    from safe_torchrl.safety.solvers.active_set import classify
+
+    rng = np.random.default_rng(7)
+    a0, G, h, low, high, _ = make_problems(rng, 1500, 3, 2, degenerate=False)
+    G2 = G + 0.02 * rng.normal(size=G.shape) * np.linalg.norm(G, axis=-1, keepdims=True)
+    h2 = h + 0.01 * rng.uniform(-1, 1, size=h.shape)
+    G, h = np.concatenate([G, G2], 1), np.concatenate([h, h2], 1)
+    p = _stage(a0, G, h, low, high, soft)
+    reference, infeasible = enumerate_reference(a0, G, h, low, high, soft=soft)
+    ok = p.ok.numpy()
+    a = np.clip(p.a.numpy(), low, high)
+    assert np.abs(a[ok] - reference[ok]).max() < 1e-8
+    monkeypatch.setattr(few_rows, "_next", lambda prob, st, solved, rho: classify(prob, *solved, rho))
+    plain = _stage(a0, G, h, low, high, soft).ok.numpy()
+    assert ok[~infeasible].mean() > plain[~infeasible].mean() + 0.1  # measured: 0.81 against 0.57-0.62
