@@ -17,7 +17,7 @@ import time
 
 import torch
 
-from safe_torchrl.bench.projection import write_section
+from safe_torchrl.bench.projection import publish
 from safe_torchrl.constraints import CollisionAvoidance
 from safe_torchrl.envs import make_env
 from safe_torchrl.safety.data import collect_random_transitions
@@ -71,10 +71,7 @@ def main(argv=None) -> None:
     parser.add_argument("--write", action="store_true", help="also write the section into docs/BENCHMARKS.md")
     args = parser.parse_args(argv)
     args.load = os.getloadavg()[0]
-    title, body = fit_speed(args)
-    print(f"## {title}\n\n{body}\n")
-    if args.write:
-        write_section(title, body)
+    publish(*fit_speed(args), args.write)
 
 
 if __name__ == "__main__":

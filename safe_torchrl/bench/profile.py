@@ -13,7 +13,6 @@ With ``--write`` each section replaces its own ``## <title>`` in ``docs/BENCHMAR
 """
 from __future__ import annotations
 
-import argparse
 import importlib
 import os
 import statistics
@@ -23,7 +22,7 @@ from collections import defaultdict
 
 import torch
 
-from safe_torchrl.bench.projection import _small_constraint_model, write_section
+from safe_torchrl.bench.projection import _small_constraint_model, actor_update_inputs, run_sections
 
 # (label, "module:attribute" or "module:Class.attribute") of the functions each stage is, in step order.
 STAGES = [
@@ -208,21 +207,14 @@ def actor_update_profile(args) -> tuple[str, str]:
     """The differentiable actor-update profile section."""
     from safe_torchrl import keys
     from safe_torchrl.bench.projection import _command, _time
-    from safe_torchrl.envs import make_env
-    from safe_torchrl.maddpg import make_actor, make_critic, make_loss
+    from safe_torchrl.maddpg import make_loss
     from safe_torchrl.safety.layer import SafetyLayer
 
     model, constraint = _small_constraint_model()
     reps = 3 if args.quick else 7
     rows = []
     for batch in (128, 1024):
-        env = make_env(batch, seed=0, init="unsafe")
-        data = env.reset()
-        gen = torch.Generator().manual_seed(0)
-        data.set(keys.ACTION, torch.rand(batch, 3, 2, generator=gen) * 2 - 1)
-        obs_dim = data[keys.OBSERVATION].shape[-1]
-        torch.manual_seed(0)
-        actor, critic = make_actor(3, obs_dim, 2, [100, 100]), make_critic(3, obs_dim, 2, [500, 500])
+        data, actor, critic = actor_update_inputs(batch)
         layer = SafetyLayer(model, constraint, soft=True, differentiable=True)
         plain, safe = make_loss(actor, critic, gamma=0.99), make_loss(actor, critic, gamma=0.99,
                                                                    action_projection=layer)
@@ -269,21 +261,7 @@ SECTIONS = [collector_step_profile, actor_update_profile]
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps and repetitions, 3 agents only")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument("--only", choices=[s.__name__ for s in SECTIONS], help="run one section")
-    parser.add_argument("--write", action="store_true", help="also write each section into docs/BENCHMARKS.md")
-    args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    for section in SECTIONS:
-        if args.only and section.__name__ != args.only:
-            continue
-        title, body = section(args)
-        print(f"## {title}\n\n{body}\n")
-        if args.write:
-            write_section(title, body)
-
+    run_sections(SECTIONS, argv, __doc__.splitlines()[0], "fewer steps and repetitions, 3 agents only")
 
 if __name__ == "__main__":
     main()

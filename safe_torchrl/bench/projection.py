@@ -316,11 +316,26 @@ def many_agent_collector(args) -> tuple[str, str]:
     return "Collector throughput at 20 agents", "\n".join(lines)
 
 
+def actor_update_inputs(batch: int):
+    """(data, actor, critic) of the actor-update benchmarks: ``init=unsafe`` start states (agents
+    close together: many rows projected) with uniform replay actions, and untrained 3-agent MADDPG
+    networks (actors 100x100, critics 500x500), the same on every call."""
+    from safe_torchrl import keys
+    from safe_torchrl.envs import make_env
+    from safe_torchrl.maddpg import make_actor, make_critic
+
+    data = make_env(batch, seed=0, init="unsafe").reset()
+    gen = torch.Generator().manual_seed(0)
+    data.set(keys.ACTION, torch.rand(batch, 3, 2, generator=gen) * 2 - 1)
+    obs_dim = data[keys.OBSERVATION].shape[-1]
+    torch.manual_seed(0)
+    return data, make_actor(3, obs_dim, 2, [100, 100]), make_critic(3, obs_dim, 2, [500, 500])
+
+
 def differentiable_actor_loss(args) -> tuple[str, str]:
     """One MADDPG actor update with the differentiable soft layer inside the loss, against none."""
     from safe_torchrl import keys
-    from safe_torchrl.envs import make_env
-    from safe_torchrl.maddpg import make_actor, make_critic, make_loss
+    from safe_torchrl.maddpg import make_loss
     from safe_torchrl.safety.layer import SafetyLayer
 
     model, constraint = _small_constraint_model()
@@ -328,13 +343,7 @@ def differentiable_actor_loss(args) -> tuple[str, str]:
     reps = 1 if args.quick else 3
     rows = []
     for batch in batches:
-        env = make_env(batch, seed=0, init="unsafe")  # agents close together: many rows projected
-        data = env.reset()
-        gen = torch.Generator().manual_seed(0)
-        data.set(keys.ACTION, torch.rand(batch, 3, 2, generator=gen) * 2 - 1)
-        obs_dim = data[keys.OBSERVATION].shape[-1]
-        torch.manual_seed(0)
-        actor, critic = make_actor(3, obs_dim, 2, [100, 100]), make_critic(3, obs_dim, 2, [500, 500])
+        data, actor, critic = actor_update_inputs(batch)
         cells, changed = {}, None
         for backend in (None, *BACKENDS):
             projection = None
@@ -390,23 +399,31 @@ def write_section(title: str, body: str, path: Path | None = None) -> None:
     path.write_text(text)
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="one repetition, cvxpylayers only up to batch 64 (< 1 min)")
+def publish(title: str, body: str, write: bool) -> None:
+    """Print a section; with ``write`` also replace it in docs/BENCHMARKS.md."""
+    print(f"## {title}\n\n{body}\n")
+    if write:
+        write_section(title, body)
+
+
+def run_sections(sections, argv, description: str, quick_help: str) -> None:
+    """The command line of a benchmark made of sections (``--quick``, ``--threads``, ``--only``,
+    ``--write``): run each (or the one named), print it, write it with ``--write``."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--quick", action="store_true", help=quick_help)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the solver section measures 1 vs 2)")
-    parser.add_argument("--only", choices=[s.__name__ for s in SECTIONS], help="run one section")
+    parser.add_argument("--only", choices=[s.__name__ for s in sections], help="run one section")
     parser.add_argument("--write", action="store_true",
                         help=f"also write each section into {BENCHMARKS_MD} (default: print only)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    for section in SECTIONS:
-        if args.only and section.__name__ != args.only:
-            continue
-        title, body = section(args)
-        print(f"## {title}\n\n{body}\n")
-        if args.write:
-            write_section(title, body)
+    for section in sections:
+        if not args.only or section.__name__ == args.only:
+            publish(*section(args), args.write)
 
+
+def main(argv=None) -> None:
+    run_sections(SECTIONS, argv, __doc__.splitlines()[0], "one repetition, cvxpylayers only up to batch 64 (< 1 min)")
 
 if __name__ == "__main__":
     main()

@@ -18,7 +18,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from safe_torchrl.bench.projection import write_section
+from safe_torchrl.bench.projection import publish
 
 ROOT = Path(__file__).resolve().parents[2]
 CASES = {"nominal": [], "UI": ["env.init=unsafe", "safety.margin=0.35"], "ED": ["env.disturbance=1.0"]}
@@ -86,10 +86,7 @@ def main(argv=None) -> None:
     parser.add_argument("--write", action="store_true", help="also write the section into docs/BENCHMARKS.md")
     args = parser.parse_args(argv)
     args.load = os.getloadavg()[0]
-    title, body = training_time(args)
-    print(f"## {title}\n\n{body}\n")
-    if args.write:
-        write_section(title, body)
+    publish(*training_time(args), args.write)
 
 
 if __name__ == "__main__":
