@@ -53,6 +53,6 @@ def test_fit_speed_bench_runs_small_and_writes_only_with_write(tmp_path, monkeyp
 
     target = tmp_path / "BENCHMARKS.md"
     monkeypatch.setattr(projection, "BENCHMARKS_MD", target)
-    fit_speed.main(["--episodes", "20"])
+    fit_speed.main(["--episodes", "8", "--epochs", "2"])
     out = capsys.readouterr().out
     assert "## Constraint-model fit" in out and "val_within_tol" in out and not target.exists()
