@@ -1,0 +1,6 @@
+- progress=false
+- threads=1
+- safety=soft
+- seed=307
+- env.init=unsafe
+- safety.margin=0.35

@@ -1,0 +1,7 @@
+- progress=false
+- threads=1
+- safety=soft
+- seed=307
+- safety.model.lr=5e-4
+- safety.model.patience=null
+- env.disturbance=1.0

@@ -1,0 +1,6 @@
+- progress=false
+- threads=1
+- safety=soft
+- seed=307
+- safety.model.lr=5e-4
+- safety.model.patience=null

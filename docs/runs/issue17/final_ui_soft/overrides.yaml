@@ -1,0 +1,8 @@
+- progress=false
+- threads=1
+- safety=soft
+- seed=307
+- safety.model.lr=5e-4
+- safety.model.patience=null
+- env.init=unsafe
+- safety.margin=0.35

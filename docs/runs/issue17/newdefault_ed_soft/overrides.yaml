@@ -1,0 +1,5 @@
+- progress=false
+- threads=1
+- safety=soft
+- seed=307
+- env.disturbance=1.0

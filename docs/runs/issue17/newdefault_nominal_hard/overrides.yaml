@@ -1,0 +1,4 @@
+- progress=false
+- threads=1
+- safety=hard
+- seed=307
