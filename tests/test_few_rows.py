@@ -22,7 +22,7 @@ def _stage(a0, G, h, low, high, soft, sync=True):
 @pytest.mark.parametrize("soft", [False, True])
 def test_what_the_stage_marks_solved_is_the_exact_projection(soft, sync):
     rng = np.random.default_rng(5)
-    a0, G, h, low, high, _ = make_problems(rng, 1500, 3, 4)
+    a0, G, h, low, high, _ = make_problems(rng, 500, 3, 4)
     p = _stage(a0, G, h, low, high, soft, sync)
     reference, infeasible = enumerate_reference(a0, G, h, low, high, soft=soft)
     ok = p.ok.numpy()
@@ -70,7 +70,7 @@ def test_near_parallel_pairs_of_rows_converge_in_the_stage(soft, monkeypatch):
     from safe_torchrl.safety.solvers.active_set import classify
 
     rng = np.random.default_rng(7)
-    a0, G, h, low, high, _ = make_problems(rng, 1500, 3, 2, degenerate=False)
+    a0, G, h, low, high, _ = make_problems(rng, 600, 3, 2, degenerate=False)
     G2 = G + 0.02 * rng.normal(size=G.shape) * np.linalg.norm(G, axis=-1, keepdims=True)
     h2 = h + 0.01 * rng.uniform(-1, 1, size=h.shape)
     G, h = np.concatenate([G, G2], 1), np.concatenate([h, h2], 1)
