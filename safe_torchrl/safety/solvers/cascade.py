@@ -1,8 +1,8 @@
 """The stages strung together: who gets polished when, what counts as finished, and the final answer.
 
 - **CPU (a cascade).** Reading a flag on the host costs nothing there, so each stage keeps only
-  the instances it did not finish for the next: with few rows, the clipped action's
-  classification first (most of a collector's instances end here); soft ones then try the
+  the instances it did not finish for the next: with few rows, the active-set rounds of
+  :mod:`.few_rows` first (nearly every collector instance ends there); soft ones then try the
   hard interior point's first checkpoint (polished as soft); then the interior point, which
   stops at each checkpoint to polish, check and (hard) try a certificate, and goes on with the
   rest. With many rows it runs in float32 first (half the memory traffic: only the
@@ -10,7 +10,8 @@
   in float64. Equality solves hold only the active rows (``compact``).
 - **Other devices (CUDA).** Selecting instances would be a host-device sync, so every instance
   runs to the last checkpoint and keeps, by mask, the result of the first checkpoint that
-  finished it. Nothing in the forward syncs.
+  finished it (with few rows, :mod:`.few_rows`' fixed number of rounds first). Nothing in the
+  forward syncs.
 
 An instance is finished when its polish passes the KKT check (``Status.SOLVED``) or, hard only,
 when the interior point's row multipliers prove it infeasible (``Status.INFEASIBLE``, see

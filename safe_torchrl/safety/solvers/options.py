@@ -19,9 +19,9 @@ class SolverOptions:
     every instance runs every stage and results are merged by mask (``()`` forces that path)."""
 
     few_rows: int = 12
-    """Up to this many rows the clipped action's classification is tried first, and the
-    interior point gets the ``*_few_rows`` checkpoints (with K = 6 ~2/3 of the benchmark's
-    instances end at the first try; with K = 90 none does, so it is skipped there)."""
+    """Up to this many rows the active-set rounds of :mod:`.few_rows` run first (each a K x K
+    factor, cheap only while K is small), and the interior point gets the ``*_few_rows``
+    checkpoints for what they leave."""
 
     few_rows_rounds: int = 6
     """Few rows only: primal-dual active-set rounds of :mod:`.few_rows` from the clipped action's
