@@ -251,6 +251,8 @@ def _check_device(device: str) -> None:
         raise ValueError(f"config: device={device!r} is invalid: it is not a torch device; use 'cpu' or "
                          "'cuda[:i]'") from None
     _check(parsed.type in ("cpu", "cuda"), "device", device, "use 'cpu' or 'cuda[:i]'")
+    _check(parsed.type != "cpu" or parsed.index in (None, 0), "device", device,
+           "torch has one CPU device; use device=cpu (threads= sets how many cores it uses)")
     if parsed.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         _check(count > 0, "device", device, "torch sees no CUDA device here; use device=cpu")
@@ -272,7 +274,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
         _check(not (isinstance(value, float) and not math.isfinite(value)), key, value,
                "every number must be finite")
     env, safety, algo = cfg.env, cfg.safety, cfg.algo
-    _check(cfg.seed >= 0, "seed", cfg.seed, "use a seed >= 0")
+    _check(0 <= cfg.seed <= 2**32 - 1, "seed", cfg.seed, "use a seed in 0..2**32 - 1 (4294967295), as numpy and "
+           "VMAS require")
     _check(env.n_agents >= 2, "env.n_agents", env.n_agents, "at least 2 agents are needed")
     _check(env.disturbance >= 0, "env.disturbance", env.disturbance, "use a disturbance bound >= 0")
     _check(env.max_steps >= 1, "env.max_steps", env.max_steps, "episodes need at least 1 step")

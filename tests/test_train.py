@@ -164,6 +164,10 @@ def test_wrong_override_fails_at_start_up_with_a_clear_message(override, message
     ("safety.neighbours.radius=0.3", "safety.neighbours.radius=0.3"),
     ("safety.model.fit_agents=5", "safety.model.fit_agents=5"),  # per_pair serves its own team only
     ("env.spawn_half_width=0", "env.spawn_half_width=0"),
+    ("seed=4294967296", "seed=4294967296"),  # numpy and VMAS take seeds below 2**32
+    ("device=cpu:1", "device='cpu:1'"),
+    ("safety.model.patience=0", "safety.model.patience=0"),
+    ("safety.model.val_fraction=0", "safety.model.patience=5"),  # our presets stop early on a validation share
 ])
 def test_validate_refuses_bad_values_by_name(override, key):
     with pytest.raises(ValueError, match=re.escape(key)):
