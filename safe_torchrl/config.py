@@ -124,7 +124,7 @@ class SafetyConfig:
 
 @dataclass
 class AlgoConfig:
-    """MADDPG with the values of the authors' code (REFERENCE.md)."""
+    """MADDPG with the values of the authors' code (docs/PAPER.md)."""
 
     name: AlgoName = AlgoName.maddpg
     actor_hidden: list[int] = field(default_factory=lambda: [100, 100])

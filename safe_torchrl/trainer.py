@@ -1,4 +1,4 @@
-"""Safe MADDPG training: the loop of DESIGN.md, readable top to bottom.
+"""Safe MADDPG training: the loop, readable top to bottom.
 
 collect ``env.num_envs`` episodes in parallel (one block of the paper's schedule)
 -> metrics -> store the executed actions -> ``algo.updates_per_iteration``

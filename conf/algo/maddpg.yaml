@@ -1,4 +1,4 @@
-# MADDPG, values of the authors' code (REFERENCE.md).
+# MADDPG, values of the authors' code (docs/PAPER.md).
 name: maddpg
 actor_hidden: [100, 100]
 critic_hidden: [500, 500]

@@ -1,4 +1,4 @@
-# VMAS navigation with the paper's settings (REFERENCE.md). Case studies:
+# VMAS navigation with the paper's settings (docs/PAPER.md). Case studies:
 #   env.init=unsafe        unsafe initialization (UI)
 #   env.disturbance=1.0    exogenous disturbance (ED)
 n_agents: 3
