@@ -158,11 +158,10 @@ class CollisionAvoidance:
     def rows(self, observation: Tensor) -> PairRows:
         """The pairs of each env's rows (:class:`PairRows`)."""
         n, device = self.n_agents, observation.device
+        dense = _dense_rows(n, self.unordered, device)
         if not self.neighbours:
-            return _dense_rows(n, self.unordered, device)
-        i, j = (unordered_pairs if self.unordered else ordered_pairs)(n)
-        i, j = i.to(device), j.to(device)
-        index = i * (n - 1) + j - (j > i).long()  # the position of (i, j) in ordered_pairs(n)
+            return dense
+        i, j, index = dense.i, dense.j, dense.index
         positions = self.positions(observation)
         distance = torch.cdist(positions, positions)  # [*B, N, N]
         keep = torch.ones_like(distance, dtype=torch.bool)

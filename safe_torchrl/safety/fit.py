@@ -62,18 +62,22 @@ def _predict(model, data: Transitions, index, signal: Tensor, constraint) -> Ten
     return model.predict(observation, signal, _take(data.action, index), rows)
 
 
+def _errors(model, data: Transitions, constraint, batch_size: int):
+    """The prediction errors c(x') - predicted [chunk, K] over ``data``, chunk by chunk (no grad);
+    returns (the chunks, signal, next signal)."""
+    signal, next_signal = _signals(data, constraint)
+    with torch.no_grad():
+        chunks = [next_signal[sl] - _predict(model, data, sl, signal[sl], constraint)
+                  for sl in (slice(start, start + batch_size) for start in range(0, len(data), batch_size))]
+    return chunks, signal, next_signal
+
+
 @torch.no_grad()
 def evaluate(model: ConstraintModel, data: Transitions, constraint: CollisionAvoidance, tol: float = 0.01,
              batch_size: int = 65536) -> tuple[Tensor, float, float]:
     """(per-constraint MSE [K], share within tol, share within tol of c(x') = c(x))."""
-    signal, next_signal = _signals(data, constraint)
-    sq_err, within = [], []
-    for start in range(0, len(data), batch_size):
-        sl = slice(start, start + batch_size)
-        err = next_signal[sl] - _predict(model, data, sl, signal[sl], constraint)
-        sq_err.append(err.pow(2))
-        within.append(err.abs() < tol)
-    sq_err, within = torch.cat(sq_err), torch.cat(within)
+    chunks, signal, next_signal = _errors(model, data, constraint, batch_size)
+    sq_err, within = torch.cat([e.pow(2) for e in chunks]), torch.cat([e.abs() < tol for e in chunks])
     hold = ((next_signal - signal).abs() < tol).float().mean().item()
     return sq_err.mean(0), within.float().mean().item(), hold
 
@@ -142,13 +146,10 @@ def fit_constraint_model(
 
 def _val_loss(model, val: Transitions, constraint, batch_size: int = 65536) -> float:
     """Eq. (2)'s loss on ``val`` (sum over constraints of the mean squared error)."""
-    with torch.no_grad():
-        signal, next_signal = _signals(val, constraint)
-        total = torch.zeros(())
-        for start in range(0, len(val), batch_size):
-            sl = slice(start, start + batch_size)
-            total = total + (next_signal[sl] - _predict(model, val, sl, signal[sl], constraint)).pow(2).sum(0).sum()
-        return total.item() / len(val)
+    total = torch.zeros(())
+    for err in _errors(model, val, constraint, batch_size)[0]:
+        total = total + err.pow(2).sum(0).sum()
+    return total.item() / len(val)
 
 
 def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_fraction, tol, generator, progress,

@@ -9,15 +9,15 @@ classification on every instance at once, each round a fixed, short sequence of 
   penalized at their cap) and solve the equality QP in the row space: ``x = a0e - Ga^T nu`` with
   ``(Ga Ga^T) nu = Ga a0e - r``, one K x K Cholesky factor (``Ga`` the active rows on the free
   coordinates, the inactive rows' block the identity);
-- reclassify from the point and its multipliers (:func:`.active_set.classify`).
+- reclassify from the point and its multipliers (:func:`.active_set.classify`), except that where
+  an active row's multiplier is negative only the most negative such row is dropped (:func:`_next`).
 
 A classification that a round leaves unchanged is a KKT point (the rule that classifies rows
 and coordinates is the KKT conditions' signs, see :func:`.active_set.classify`), so the check
 is that fixed point plus the accuracy of its equalities (:func:`_accurate`). On the CPU the
 rounds stop when no instance moves and, on large batches, go on with the moving instances only
 (:func:`_rounds`); at most ``SolverOptions.few_rows_rounds`` rounds. An instance that cycles, or
-whose active rows are linearly dependent (a singular factor gives non-finite values, which fail
-the check), is left for the interior point. The answer is the solve of the final classification
+whose classification is inconsistent (its point fails the check), is left for the interior point. The answer is the solve of the final classification
 alone, so it does not depend on the path that found it; under autograd that solve is plain torch
 ops on the caller's tensors, whose derivative is the implicit one (the KKT system is linear once
 the classification is fixed).
@@ -155,8 +155,7 @@ def few_rows_stage(prob: Problem, *, rho: float, opt: SolverOptions, sync: bool,
         # The same solve through autograd, for the instances that passed; the others (theirs is
         # replaced later) solve a harmless stand-in, so that no singular factor reaches the backward.
         nothing = torch.zeros_like(st.active)
-        none_fixed = torch.zeros_like(st.at_lo)
-        held = st.where(ok, State(nothing, nothing, prob.tight, none_fixed))
-        a_grad, _, _ = row_space_solve(prob.a0, prob.G, prob.h, prob.lo, prob.hi, held, rho)
+        stand_in = State(nothing, nothing, prob.tight, torch.zeros_like(st.at_lo))
+        a_grad, _, _ = row_space_solve(prob.a0, prob.G, prob.h, prob.lo, prob.hi, st.where(ok, stand_in), rho)
         a = torch.where(ok.unsqueeze(-1), a_grad, a)
     return Polished(a, lam, beta, st, ok)
