@@ -91,4 +91,4 @@ def build_safety_layer(cfg: DictConfig, model, *, differentiable: bool = False) 
     return SafetyLayer(model, build_constraint(cfg), soft=as_str(s.strategy) == "soft",
                        rho=s.rho, solver=as_str(s.solver), decay=s.decay,
                        disturbance=float(cfg.env.disturbance) if s.robust else 0.0, error_margin=s.error_margin,
-                       differentiable=differentiable)
+                       differentiable=differentiable, on_infeasible=as_str(s.infeasible))

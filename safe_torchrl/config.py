@@ -35,6 +35,16 @@ class Solver(str, Enum):
     cvxpylayers = "cvxpylayers"
 
 
+class OnInfeasible(str, Enum):
+    raw = "raw"
+    least_violation = "least_violation"
+
+
+class NoisePlacement(str, Enum):
+    before_layer = "before_layer"
+    after_layer = "after_layer"
+
+
 class ModelKind(str, Enum):
     per_pair = "per_pair"
     pairwise = "pairwise"
@@ -111,8 +121,9 @@ class SafetyConfig:
 
     strategy: Strategy = Strategy.soft
     margin: float = 0.33
-    rho: float = 1000.0
+    rho: float = 500.0  # against 1/2 ||safe - raw||^2: the authors' code's 1000 is safety=paper_soft's
     solver: Solver = Solver.batched
+    infeasible: OnInfeasible = OnInfeasible.raw  # hard: what an infeasible QP executes
     # The rows (defaults: soft's, conf/safety/soft.yaml; the paper's: conf/safety/paper_*.yaml).
     decay: float = 0.5  # share of the gap to the margin one step may close; 1 = the paper's constraint
     robust: bool = True  # tighten every row by the worst case of env.disturbance (robust rows)
@@ -139,7 +150,8 @@ class AlgoConfig:
     ou_theta: float = 0.15
     ou_sigma_init: float = 0.7
     ou_sigma_end: float = 0.05
-    max_grad_norm: Optional[float] = None
+    max_grad_norm: Optional[float] = None  # per agent and per critic
+    noise: NoisePlacement = NoisePlacement.before_layer  # the exploration noise before or after the safety layer
 
 
 @dataclass
@@ -287,7 +299,7 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
     _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
-    _check(safety.rho > 0, "safety.rho", safety.rho, "the soft penalty weight must be > 0 (the paper uses 1000)")
+    _check(safety.rho > 0, "safety.rho", safety.rho, "the soft penalty weight must be > 0 (against 1/2 ||a - a0||^2; the authors' code uses 1000)")
     _check(as_str(safety.strategy) == "none" or safety.margin >= 2 * env.agent_radius, "safety.margin",
            safety.margin,
            f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "

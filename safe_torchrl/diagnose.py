@@ -31,7 +31,8 @@ from safe_torchrl import keys
 from safe_torchrl.builders import build_constraint
 from safe_torchrl.constraints import ordered_pairs, pairwise_distances
 from safe_torchrl.evaluate import load_run
-from safe_torchrl.trainer import test_rollout
+from safe_torchrl.metrics import first_episode_mask
+from safe_torchrl.trainer import evaluation_rollout
 
 CAUSES = ("infeasible", "slack", "disturbance", "model_error")
 SLACK_TOL = 1e-6
@@ -45,15 +46,17 @@ def diagnose(run_dir: str | Path) -> dict:
     if constraint.neighbours or constraint.unordered:  # refused before the replay, which takes minutes
         raise ValueError(f"diagnose: {run_dir} has neighbour or unordered rows; diagnose sorts contacts by the "
                          "rows of every ordered pair (safety.neighbours at its default)")
-    rollout = test_rollout(cfg, actor, layer)
+    rollout = evaluation_rollout(cfg, actor, layer)
     contact = 2 * cfg.env.agent_radius
     obs, next_obs = rollout[keys.OBSERVATION], rollout["next", keys.OBSERVATION]
     distance, next_distance = pairwise_distances(obs[..., :2]), pairwise_distances(next_obs[..., :2])
     n = cfg.env.n_agents
     i, j = ordered_pairs(n)
     upper = (i < j).nonzero().squeeze(-1)  # each unordered pair once: its (i < j) row
-    entering = (distance[..., upper] >= contact) & (next_distance[..., upper] < contact)  # [B, T, P]
-    result = {"run": str(run_dir), "test_collisions_total": int((next_distance[..., upper] < contact).sum()),
+    counted = first_episode_mask(rollout)[..., None]  # each env's first episode, as the test phase counts
+    entering = (distance[..., upper] >= contact) & (next_distance[..., upper] < contact) & counted  # [B, T, P]
+    result = {"run": str(run_dir),
+              "test_collisions_total": int(((next_distance[..., upper] < contact) & counted).sum()),
               "new_contacts": int(entering.sum())}
     if layer is None:
         return result  # no layer, no cause to sort by

@@ -31,7 +31,7 @@ from safe_torchrl.config import ConfigSchema, Strategy, as_str, validate
 from safe_torchrl.constraints import colliding_pairs
 from safe_torchrl.maddpg import make_actor
 from safe_torchrl.safety.store import load_constraint_model
-from safe_torchrl.trainer import test_metrics, test_rollout
+from safe_torchrl.trainer import evaluation_metrics, evaluation_rollout
 
 log = logging.getLogger(__name__)
 # What a run made before these keys existed computed (not today's defaults).
@@ -79,9 +79,9 @@ def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | 
     episodes = cfg.test_episodes if episodes is None else episodes
     if episodes < 1:
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
-    rollout = test_rollout(cfg, actor, layer, episodes)
+    rollout = evaluation_rollout(cfg, actor, layer, episodes)
     results = {"run": str(run_dir), "episodes": episodes, "safety": as_str(cfg.safety.strategy),
-               "device": cfg.device, "seed": cfg.seed + 10_000, **test_metrics(cfg, rollout)}
+               "device": cfg.device, "seed": cfg.seed + 10_000, **evaluation_metrics(cfg, rollout)}
     if video:
         results["video"] = str(write_video(rollout.to("cpu"), cfg, run_dir / "eval.gif", video_episodes))
     (run_dir / "eval.json").write_text(json.dumps(results, indent=2))

@@ -64,6 +64,27 @@ def make_critic(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int],
     )
 
 
+def clip_grad_norm_per_agent(params, max_norm: float) -> Tensor:
+    """Clip the gradient of each agent's network to ``max_norm`` on its own; returns the norms [N].
+
+    ``MultiAgentMLP`` (``share_params=False``) stacks the agents' parameters along a leading
+    agent dimension, so one ``clip_grad_norm_`` over them would let one agent's large gradient
+    shrink every agent's step. Here agent i's norm is over slice i of every parameter, and
+    only that slice is scaled (torch's rule: ``max_norm / (norm + 1e-6)``, at most 1)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(0)
+    n = grads[0].shape[0]
+    if any(g.ndim == 0 or g.shape[0] != n for g in grads):
+        raise ValueError(f"clip_grad_norm_per_agent: every parameter needs a leading agent dimension of {n}, got "
+                         f"shapes {[tuple(g.shape) for g in grads]}")
+    norms = torch.stack([g.detach().reshape(n, -1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
+    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.reshape(n, *([1] * (g.ndim - 1))).to(g.dtype))
+    return norms
+
+
 def own_action_only(own: Tensor, others: Tensor) -> Tensor:
     """One joint action per agent: row i holds agent i's ``own`` action and the
     ``others`` (detached) everywhere else. [*B, N, m] x2 -> [*B, N, N, m]."""

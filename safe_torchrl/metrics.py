@@ -82,14 +82,21 @@ class EpisodeTracker:
         for name in self._STATE:
             setattr(self, name, state[name])
 
-    def update(self, batch: TensorDictBase) -> Episodes:
-        """Consume a batch [E, T] (env, time); return the episodes it completed."""
+    def update(self, batch: TensorDictBase, mask: Tensor | None = None) -> Episodes:
+        """Consume a batch [E, T] (env, time); return the episodes it completed.
+
+        ``mask`` [E, T] bool (default: every step): only these steps count; an env whose
+        later steps are masked out emits nothing for them (see :func:`first_episode_mask`)."""
         batch = batch.to("cpu")
         reward = batch.get(("next", *keys.REWARD)).squeeze(-1).mean(-1)  # [E, T]
         before = colliding_pairs(self.positions(batch.get(keys.OBSERVATION)), self.radius)  # [E, T, P]
         after = colliding_pairs(self.positions(batch.get(("next", *keys.OBSERVATION))), self.radius)
         infeasible = safety_telemetry(batch)["infeasible"].long()
         done = batch.get(("next", "done")).reshape(batch.shape)
+        if mask is not None:
+            mask = mask.to("cpu")
+            reward, infeasible, done = reward * mask, infeasible * mask, done & mask
+            before, after = before & mask[..., None], after & mask[..., None]
         if self.overlap is None:
             self.overlap = torch.zeros_like(before[:, 0])
         finished = Episodes()
@@ -111,6 +118,14 @@ class EpisodeTracker:
                     acc[ended] = 0
                 self.starting |= ended
         return finished
+
+
+def first_episode_mask(rollout: TensorDictBase) -> Tensor:
+    """[E, T] bool: the steps of each env's first episode in a rollout [E, T] (up to and
+    including its first done). A rollout that goes on after an env is done restarts that env;
+    masking the rest counts each env as exactly one episode, whatever its length."""
+    done = rollout.get(("next", "done")).reshape(rollout.shape).to("cpu").long()
+    return (done.cumsum(1) - done) == 0
 
 
 def summarize(episodes: Episodes, prefix: str) -> dict[str, float]:

@@ -39,8 +39,8 @@ from safe_torchrl.checkpoint import (EnvSnapshot, check_resumable, load_checkpoi
 from safe_torchrl.config import as_str, flatten, validate
 from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
-from safe_torchrl.maddpg import make_actor, make_critic, make_loss
-from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, summarize
+from safe_torchrl.maddpg import clip_grad_norm_per_agent, make_actor, make_critic, make_loss
+from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
 from safe_torchrl.plots import plot_training
 from safe_torchrl.safety.store import save_constraint_model
 from safe_torchrl.seeding import get_rng_state, rng_preserved, seed_everything, set_rng_state
@@ -100,7 +100,10 @@ class Trainer:
         self.exploration = OrnsteinUhlenbeckNoise(theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
                                                   sigma_end=algo.ou_sigma_end, annealing_steps=self.iterations,
                                                   device=self.device)
-        explore = [self.actor, self.exploration] + ([self.safety_layer] if self.safety_layer else [])
+        # algo.noise: ours filters the noise through the layer; the paper's Algorithm 1 adds it to the safe action.
+        layer = [self.safety_layer] if self.safety_layer else []
+        explore = ([self.actor, *layer, self.exploration] if as_str(algo.noise) == "after_layer"
+                   else [self.actor, self.exploration, *layer])
         self.policy = TensorDictSequential(*explore)
         self.loss = make_loss(self.actor, self.critic, gamma=algo.gamma, action_projection=projection)
         self.target_update = SoftUpdate(self.loss, tau=algo.tau)
@@ -153,8 +156,8 @@ class Trainer:
             (loss_value + loss_actor).backward()  # disjoint parameters: the actor loss sees a detached critic
             for optim, params in ((self.critic_optim, self.loss.value_network_params),
                                   (self.actor_optim, self.loss.actor_network_params)):
-                if algo.max_grad_norm:
-                    torch.nn.utils.clip_grad_norm_(list(params.flatten_keys().values()), algo.max_grad_norm)
+                if algo.max_grad_norm:  # each agent's actor and critic alone: one agent cannot shrink another's step
+                    clip_grad_norm_per_agent(params.flatten_keys().values(), algo.max_grad_norm)
                 optim.step()
             self.target_update.step()
             sums["loss_actor"] += loss_actor.item()
@@ -268,7 +271,7 @@ class Trainer:
         num_episodes = self.cfg.test_episodes if num_episodes is None else num_episodes
         if num_episodes == 0:
             return summarize(Episodes(), "test")
-        return test_metrics(self.cfg, test_rollout(self.cfg, self.actor, self.safety_layer, num_episodes))
+        return evaluation_metrics(self.cfg, evaluation_rollout(self.cfg, self.actor, self.safety_layer, num_episodes))
 
     def periodic_test_due(self, iteration: int) -> bool:
         every = self.cfg.test_every
@@ -298,9 +301,10 @@ def flat_config(cfg: DictConfig) -> dict[str, str | int | float | bool]:
 
 
 @torch.no_grad()
-def test_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: int | None = None) -> TensorDictBase:
-    """The test phase's rollout: ``num_episodes`` (default ``test_episodes``) episodes in
-    parallel, no exploration noise, the safety layer (if any) after the actor.
+def evaluation_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: int | None = None) -> TensorDictBase:
+    """The test phase's rollout: ``num_episodes`` (default ``test_episodes``) envs in parallel
+    for ``env.max_steps`` steps, no exploration noise, the safety layer (if any) after the actor;
+    :func:`evaluation_metrics` counts each env's first episode.
 
     Runs on its own streams (seed + 10000) under rng_preserved(): the test phase neither
     depends on nor changes the training streams, and a saved run's test phase can be
@@ -316,10 +320,17 @@ def test_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: int | 
     return rollout
 
 
-def test_metrics(cfg: DictConfig, rollout: TensorDictBase) -> dict[str, float]:
-    """The ``test/*`` metrics of a test rollout [E, T]: episode sums and step rates."""
-    episodes = EpisodeTracker(rollout.shape[0], cfg.env.agent_radius, build_constraint(cfg).positions).update(rollout)
-    return {**summarize(episodes, "test"), **{f"test/{k}": v for k, v in StepRates().add(rollout).rates().items()}}
+def evaluation_metrics(cfg: DictConfig, rollout: TensorDictBase) -> dict[str, float]:
+    """The ``test/*`` metrics of a test rollout [E, T]: episode sums and step rates of each env's
+    first episode, so ``test/episodes`` is E exactly (an env done early is not counted again)."""
+    mask = first_episode_mask(rollout)
+    tracker = EpisodeTracker(rollout.shape[0], cfg.env.agent_radius, build_constraint(cfg).positions)
+    episodes = tracker.update(rollout, mask)
+    if len(episodes) != rollout.shape[0]:
+        raise RuntimeError(f"the test rollout of {rollout.shape[1]} steps finished {len(episodes)} of "
+                           f"{rollout.shape[0]} episodes; it must run env.max_steps steps")
+    rates = StepRates().add(rollout[mask.to(rollout.device)])
+    return {**summarize(episodes, "test"), **{f"test/{k}": v for k, v in rates.rates().items()}}
 
 
 def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict:

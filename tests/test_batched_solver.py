@@ -169,7 +169,7 @@ def _t(*arrays):
 
 
 def _batched(a0, G, h, low, high, soft):
-    return project(*_t(a0, G, h), soft=soft, rho=RHO, low=torch.tensor(low), high=torch.tensor(high), solver="batched")
+    return project(*_t(a0, G, h), soft=soft, rho=RHO / 2, low=torch.tensor(low), high=torch.tensor(high), solver="batched")
 
 
 @pytest.mark.parametrize("seed", [None, 12, 13])

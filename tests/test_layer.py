@@ -79,7 +79,7 @@ def test_layer_in_a_rollout_equals_project(solver, soft, constraint):
     torch.testing.assert_close(rollout.get(("next", *keys.EXECUTED_ACTION)), safe)
     # the safe action is project() of the raw action on G, h built from the positions
     G, h = expected_G_h(obs, g)
-    ref = project(flat(raw), G, h, soft=soft, rho=1000.0, low=-1.0, high=1.0, solver=solver)
+    ref = project(flat(raw), G, h, soft=soft, rho=500.0, low=-1.0, high=1.0, solver=solver)
     torch.testing.assert_close(flat(safe), ref.action, atol=1e-5, rtol=0)
     torch.testing.assert_close(rollout.get(keys.SLACK).reshape(-1, K), ref.slack, atol=1e-5, rtol=0)
     assert torch.equal(rollout.get(keys.INFEASIBLE).reshape(-1), ref.infeasible)
@@ -129,7 +129,7 @@ def test_transform_records_the_executed_action(solver, constraint):
     policy_action = rollout.get(keys.ACTION)  # what the policy wrote: kept as the policy's action
     torch.testing.assert_close(policy_action, actor(rollout.select(keys.OBSERVATION).clone()).get(keys.ACTION))
     G, h = expected_G_h(rollout.get(keys.OBSERVATION), g)
-    ref = project(flat(policy_action), G, h, soft=True, rho=1000.0, low=-1.0, high=1.0, solver=solver)
+    ref = project(flat(policy_action), G, h, soft=True, rho=500.0, low=-1.0, high=1.0, solver=solver)
     torch.testing.assert_close(flat(applied), ref.action, atol=1e-5, rtol=0)
     torch.testing.assert_close(rollout.get(("next", *keys.SLACK)).reshape(-1, K), ref.slack, atol=1e-5, rtol=0)
     assert rollout.get(("next", *keys.INTERVENTION)).max() > 1e-2
@@ -155,7 +155,7 @@ def test_collector_with_the_module_stores_the_applied_action(constraint):
     torch.testing.assert_close(stored, batch.get(("next", *keys.EXECUTED_ACTION)))  # stored = applied
     raw = batch.get(keys.RAW_ACTION)
     G, h = expected_G_h(batch.get(keys.OBSERVATION), g)
-    ref = project(flat(raw), G, h, soft=True, rho=1000.0, low=-1.0, high=1.0)
+    ref = project(flat(raw), G, h, soft=True, rho=500.0, low=-1.0, high=1.0)
     torch.testing.assert_close(flat(stored), ref.action, atol=1e-5, rtol=0)
     assert (stored - raw).abs().max() > 1e-2
     assert batch.get(keys.SLACK).shape == (4, 8, K)
@@ -170,7 +170,7 @@ def test_collector_with_the_transform_stores_the_applied_action(constraint):
     applied = batch.get(("next", *APPLIED_ACTION))
     torch.testing.assert_close(applied, batch.get(("next", *keys.EXECUTED_ACTION)))
     G, h = expected_G_h(batch.get(keys.OBSERVATION), g)
-    ref = project(flat(batch.get(keys.ACTION)), G, h, soft=True, rho=1000.0, low=-1.0, high=1.0)
+    ref = project(flat(batch.get(keys.ACTION)), G, h, soft=True, rho=500.0, low=-1.0, high=1.0)
     torch.testing.assert_close(flat(applied), ref.action, atol=1e-5, rtol=0)
     assert (applied - batch.get(keys.ACTION)).abs().max() > 1e-2
 

@@ -45,10 +45,10 @@ def reference(a0, G, h, *, soft, rho=None, low=None, high=None):
     if soft:
         eps = cp.Variable(h.shape[0])
         cons += [G @ a <= h + eps, eps >= 0]
-        objective = cp.sum_squares(a - a0) + rho * cp.sum(eps)
+        objective = 0.5 * cp.sum_squares(a - a0) + rho * cp.sum(eps)  # project's rho: against 1/2 ||a - a0||^2
     else:
         cons += [G @ a <= h]
-        objective = cp.sum_squares(a - a0)
+        objective = 0.5 * cp.sum_squares(a - a0)
     if low is not None:
         cons.append(a >= np.asarray(low, dtype=np.float64))
     if high is not None:

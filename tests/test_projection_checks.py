@@ -83,7 +83,7 @@ def _reference(a0, G, h, soft: bool, rho: float):
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_solves_huge_actions_and_badly_scaled_rows(soft, row_scaling, solver):
     a0, G, h = _extreme_problems(row_scaling)
-    out = project(a0, G, h, soft=soft, rho=1000.0, low=-1.0, high=1.0, solver=solver)
+    out = project(a0, G, h, soft=soft, rho=500.0, low=-1.0, high=1.0, solver=solver)  # 1000 in the reference's form
     assert not out.infeasible.any()  # every instance is feasible
     assert rows_satisfied(G, h, out.action, out.slack if soft else None).all()
     torch.testing.assert_close(out.action, _reference(a0, G, h, soft, 1000.0), atol=1e-6, rtol=0)
@@ -94,7 +94,7 @@ def test_never_passes_off_a_violating_soft_answer(solver):
     """Soft, rows scaled 1e+-30: per-row penalties from 1e-27 to 1e33, beyond any reference.
     Whatever comes back unflagged meets its rows with its slack, inside the box."""
     a0, G, h = _extreme_problems(row_scaling=True)
-    out = project(a0, G, h, soft=True, rho=1000.0, low=-1.0, high=1.0, solver=solver)
+    out = project(a0, G, h, soft=True, rho=500.0, low=-1.0, high=1.0, solver=solver)  # 1000 in the reference's form
     solved = ~out.infeasible
     assert rows_satisfied(G[solved], h[solved], out.action[solved], out.slack[solved]).all()
     assert torch.isfinite(out.action).all() and out.action.abs().max() <= 1.0 and (out.slack >= 0).all()

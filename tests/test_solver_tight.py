@@ -90,7 +90,7 @@ def check(a0, G, h, *, soft: bool, rho: float = 1000.0, options=None, expect_inf
     assert ref_infeasible.sum() == (0 if soft else expect_infeasible)
     t = [torch.tensor(x) for x in (a0, G, h)]
     if options is None:
-        out = project(*t, soft=soft, rho=rho, low=-1.0, high=1.0)
+        out = project(*t, soft=soft, rho=rho / 2, low=-1.0, high=1.0)  # project's rho is against 1/2 ||a - a0||^2
     else:
         box = torch.ones_like(t[0])
         out = batched.solve(*t, soft=soft, rho=rho, low=-box, high=box, options=options)

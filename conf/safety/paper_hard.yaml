@@ -1,9 +1,15 @@
-# Hard MADDPG with the paper's rows: c(x) + g(x)^T a <= C (Eq. 3), no drift term, no decay,
-# no robust tightening, no reserve; infeasible -> clipped raw action.
-strategy: hard
-margin: 0.33
-decay: 1.0
-robust: false
-error_margin: 0.0
-model:
-  drift: false
+# @package _global_
+# Hard MADDPG as the paper runs it: the paper's rows (Eq. 3: c(x) + g(x)^T a <= C, no drift term,
+# no decay, no robust tightening, no reserve), an infeasible QP executes the clipped raw action,
+# and Algorithm 1's order (the exploration noise is added after the layer) (docs/PAPER.md).
+safety:
+  strategy: hard
+  margin: 0.33
+  infeasible: raw
+  decay: 1.0
+  robust: false
+  error_margin: 0.0
+  model:
+    drift: false
+algo:
+  noise: after_layer

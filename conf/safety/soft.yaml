@@ -3,7 +3,7 @@
 # 0.02 reserve for model error. The paper's rows: safety=paper_soft.
 strategy: soft
 margin: 0.33
-rho: 1000.0
+rho: 500.0  # against 1/2 ||a - a0||^2 (1000 in the earlier ||a - a0||^2 form)
 decay: 0.5
 robust: true
 error_margin: 0.02

@@ -27,7 +27,7 @@ from torchrl.envs import Transform
 from safe_torchrl import keys
 from safe_torchrl.constraints import ConstraintSignals
 from safe_torchrl.safety.model import ConstraintModel, linearize
-from safe_torchrl.safety.projection import Status, project
+from safe_torchrl.safety.projection import ON_INFEASIBLE, Status, project
 from safe_torchrl.safety.solvers import SOLVER_NAMES
 
 APPLIED_ACTION = (keys.AGENTS, "applied_action")
@@ -43,7 +43,8 @@ class SafetyLayer(TensorDictModuleBase):
         constraint: the constraint signals c(x) and their bound C (any
             :class:`~safe_torchrl.constraints.ConstraintSignals`, e.g. ``CollisionAvoidance``).
         soft: solve the soft (slack + L1 penalty) problem; else the hard one.
-        rho: the soft problem's penalty weight (> 0).
+        rho: the soft problem's penalty weight (> 0), against 1/2 ||safe - raw||^2
+            (:func:`~safe_torchrl.safety.projection.project`).
         low, high: the per-dimension action box; ``None`` (default): [-1, 1] as a policy
             module, the env's action-spec bounds under :class:`SafetyTransform`.
         solver: projection backend, see :func:`safe_torchrl.safety.project`.
@@ -52,6 +53,9 @@ class SafetyLayer(TensorDictModuleBase):
         differentiable: keep the autograd graph from the safe action back to the
             raw action (for a loss through the projection); otherwise the raw
             action is detached before projecting.
+        on_infeasible: hard only: ``"raw"`` (the paper's fallback: an infeasible QP executes the
+            clipped raw action) or ``"least_violation"`` (the action of least total row
+            violation); either way the step is flagged infeasible.
 
     Example (an unfitted model, for shapes; fit one with ``fit_constraint_model``):
         >>> from tensordict.nn import TensorDictSequential
@@ -67,15 +71,18 @@ class SafetyLayer(TensorDictModuleBase):
     """
 
     def __init__(self, model: ConstraintModel, constraint: ConstraintSignals, *, soft: bool = True,
-                 rho: float = 1000.0, low: float | None = None, high: float | None = None, solver: str = "batched",
+                 rho: float = 500.0, low: float | None = None, high: float | None = None, solver: str = "batched",
                  decay: float = 1.0, disturbance: float = 0.0, error_margin: float = 0.0,
-                 differentiable: bool = False,
+                 differentiable: bool = False, on_infeasible: str = "raw",
                  observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
         super().__init__()
-        if not rho > 0:
-            raise ValueError(f"SafetyLayer: rho={rho}; the soft penalty weight must be > 0 (the paper uses 1000).")
+        if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not (math.isfinite(rho) and rho > 0):
+            raise ValueError(f"SafetyLayer: rho={rho!r}; the soft penalty weight must be a finite number > 0 "
+                             f"(the authors' code uses 1000).")
+        if on_infeasible not in ON_INFEASIBLE:
+            raise ValueError(f"SafetyLayer: on_infeasible={on_infeasible!r}; choose one of {ON_INFEASIBLE}.")
         if solver not in SOLVER_NAMES:
             raise ValueError(f"SafetyLayer: unknown solver {solver!r}; choose one of {sorted(SOLVER_NAMES)}.")
         if not 0 < decay <= 1:
@@ -89,8 +96,9 @@ class SafetyLayer(TensorDictModuleBase):
         self.box_from_env = low is None and high is None  # SafetyTransform reads the env's bounds
         low = -1.0 if low is None else low
         high = 1.0 if high is None else high
-        if not low < high:
-            raise ValueError(f"SafetyLayer: the action box low={low}, high={high} is empty.")
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            raise ValueError(f"SafetyLayer: the action box low={low}, high={high} must be finite and non-empty "
+                             f"(low < high).")
         # A per-pair model numbers its networks by constraint; with pair rows, by ordered pair.
         wanted = (constraint.n_agents * (constraint.n_agents - 1) if hasattr(constraint, "rows")
                   else constraint.num_constraints)
@@ -102,6 +110,7 @@ class SafetyLayer(TensorDictModuleBase):
         self.constraint = constraint
         self.soft, self.rho, self.low, self.high = soft, float(rho), float(low), float(high)
         self.solver, self.differentiable, self.decay = solver, differentiable, float(decay)
+        self.on_infeasible = on_infeasible
         self.disturbance, self.error_margin = float(disturbance), float(error_margin)
         self.observation_key, self.action_key = observation_key, action_key
         self.raw_action_key, self.slack_key = raw_action_key, slack_key
@@ -153,7 +162,7 @@ class SafetyLayer(TensorDictModuleBase):
         with torch.no_grad():
             G, h = self.linearized_constraints(observation.reshape(-1, *observation.shape[-2:]))
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
-                         low=self.low, high=self.high, solver=self.solver)
+                         low=self.low, high=self.high, solver=self.solver, on_infeasible=self.on_infeasible)
         if result.status is not None:  # counted on the device: no host sync per step (bincount would sync)
             status = result.status.long().flatten()
             counts = torch.zeros(len(Status), dtype=torch.long, device=status.device).scatter_add_(

@@ -5,15 +5,20 @@ Given proposed actions ``action`` [B, n] and linearized constraints ``G a <= h``
 safe set (the paper's Eq. (3), "hard") or the closest action under an exact L1
 penalty on the constraint violation (the paper's Eq. (4), "soft"):
 
-- hard: argmin_a ||a - action||^2            s.t. G a <= h,       low <= a <= high
-- soft: argmin_{a, eps} ||a - action||^2 + rho * sum(eps)
-                                             s.t. G a <= h + eps, eps >= 0,
-                                                  low <= a <= high
+- hard: argmin_a 1/2 ||a - action||^2            s.t. G a <= h,       low <= a <= high
+- soft: argmin_{a, eps} 1/2 ||a - action||^2 + rho * sum(eps)
+                                                 s.t. G a <= h + eps, eps >= 0,
+                                                      low <= a <= high
 
+``rho`` has the usual QP meaning (1/2 x'Px + q'x, as qpsolvers, OSQP and the authors' code
+write it): rho = 1000 here is 2000 in the paper's printed form ||a - action||^2 + rho ||eps||_1.
 The soft problem is always feasible; it equals the hard one whenever the hard one
 is feasible and ``rho`` exceeds the largest Lagrange multiplier (exact penalty).
-A hard instance that is infeasible returns its unprojected action clipped to the box and
-is flagged in ``infeasible``; so is an instance with a non-finite input (NaNs read as 0).
+A hard instance that is infeasible is flagged in ``infeasible`` and returns, by
+``on_infeasible``, its unprojected action clipped to the box (``"raw"``, the paper's
+fallback) or the action of least total row violation (``"least_violation"``: the soft
+problem with ``LEAST_VIOLATION_RHO``, its slack reported). A non-finite input is flagged
+too and returns its clipped action (NaNs read as 0).
 The call never raises for a bad instance. Every backend checks its answer
 (:func:`rows_satisfied`): a result that violates its rows or is not finite is never
 returned as solved. :attr:`Projection.status` (:class:`Status`) tells the cases apart;
@@ -32,7 +37,13 @@ from torch import Tensor
 from safe_torchrl.safety.solvers import SOLVER_NAMES, get_solver
 from safe_torchrl.safety.solvers.result import FEASIBILITY_TOL, Projection, Status, clip_to_box, rows_satisfied
 
-__all__ = ["FEASIBILITY_TOL", "Projection", "Status", "clip_to_box", "project", "rows_satisfied"]
+__all__ = ["FEASIBILITY_TOL", "LEAST_VIOLATION_RHO", "ON_INFEASIBLE", "Projection", "Status", "clip_to_box",
+           "project", "rows_satisfied"]
+
+ON_INFEASIBLE = ("raw", "least_violation")
+# The penalty of the least-violation fallback: large against any multiplier of a well-posed
+# row (|g| ~ 0.01-1), so each unit of violation costs more than any move the box allows.
+LEAST_VIOLATION_RHO = 1e6
 
 
 def _as_bound(bound, name: str, batch: int, n: int, like: Tensor) -> Tensor | None:
@@ -66,10 +77,11 @@ def project(
     h: Tensor,
     *,
     soft: bool,
-    rho: float = 1000.0,
+    rho: float = 500.0,
     low=None,
     high=None,
     solver: str = "batched",
+    on_infeasible: str = "raw",
 ) -> Projection:
     """Project ``action`` onto the linearized safe set ``G a <= h`` (see module doc).
 
@@ -79,9 +91,13 @@ def project(
         G: constraint rows [B, K, n].
         h: constraint bounds [B, K].
         soft: solve the slack-penalized problem instead of the hard one.
-        rho: L1 penalty weight of the soft problem (> 0); ignored when hard.
+        rho: L1 penalty weight of the soft problem (> 0), against 1/2 ||a - action||^2;
+            ignored when hard.
         low, high: action box, shape [n], [B, n] or scalar, finite; None = unbounded.
         solver: backend name, one of ``SOLVER_NAMES`` (default ``"batched"``).
+        on_infeasible: hard only: what an instance not solved (proved infeasible, or
+            ``Status.UNSOLVED``) returns, ``"raw"`` (its clipped action) or
+            ``"least_violation"`` (see the module doc); its status and flag stay.
 
     Returns:
         :class:`Projection` ``(action, slack, infeasible, status)``, differentiable with
@@ -95,12 +111,26 @@ def project(
     """
     if solver not in SOLVER_NAMES:
         raise ValueError(f"project: unknown solver {solver!r}; choose one of {sorted(SOLVER_NAMES)}.")
-    if not (rho > 0 and math.isfinite(rho)):
-        raise ValueError(f"project: rho={rho}; the soft problem's L1 penalty weight must be finite and > 0.")
+    if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not (rho > 0 and math.isfinite(rho)):
+        raise ValueError(f"project: rho={rho!r}; the soft problem's L1 penalty weight must be a finite "
+                         "number > 0.")
+    if on_infeasible not in ON_INFEASIBLE:
+        raise ValueError(f"project: on_infeasible={on_infeasible!r}; choose one of {ON_INFEASIBLE}.")
+    result = _project(action, G, h, soft=soft, rho=2.0 * float(rho), low=low, high=high, solver=solver)
+    if soft or on_infeasible == "raw":
+        return result
+    return _least_violation(result, action, G, h, low=low, high=high, solver=solver)
+
+
+def _project(action, G, h, *, soft, rho, low, high, solver) -> Projection:
+    """:func:`project` with the backends' ``rho`` (against ||a - action||^2, twice the public one)."""
     action, G, h = _common_dtype(action, G, h)
     if action.ndim != 2:
         raise ValueError(f"project: `action` must be [B, n], got shape {tuple(action.shape)}.")
     batch, n = action.shape
+    if n == 0:
+        raise ValueError("project: `action` has shape [B, 0]: there is no action to project; give at least "
+                         "one action dimension.")
     if G.ndim != 3 or G.shape[0] != batch or G.shape[2] != n:
         raise ValueError(f"project: `G` must be [B={batch}, K, n={n}], got shape {tuple(G.shape)}.")
     k = G.shape[1]
@@ -126,12 +156,12 @@ def project(
     # clipped action (NaNs read as 0): a NaN never reaches a solver or the env.
     finite = torch.isfinite(action).all(1) & torch.isfinite(G).all(2).all(1) & torch.isfinite(h).all(1)
     if action.device.type == "cpu" and bool(finite.all()):  # the usual case: nothing to mask (a free check here)
-        return _solve_unsafe_only(_reporting(get_solver(solver)), action, G, h, soft=soft, rho=float(rho),
+        return _solve_unsafe_only(_reporting(get_solver(solver)), action, G, h, soft=soft, rho=rho,
                                   low=low, high=high)
     safe_action = torch.where(finite[:, None], action, torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0))
     G = torch.where(finite[:, None, None], G, torch.zeros_like(G))
     h = torch.where(finite[:, None], h, torch.ones_like(h))
-    result = _solve_unsafe_only(_reporting(get_solver(solver)), safe_action, G, h, soft=soft, rho=float(rho),
+    result = _solve_unsafe_only(_reporting(get_solver(solver)), safe_action, G, h, soft=soft, rho=rho,
                                 low=low, high=high)
     return Projection(
         torch.where(finite[:, None], result.action, clip_to_box(safe_action, low, high)),
@@ -139,6 +169,34 @@ def project(
         result.infeasible | ~finite,
         torch.where(finite, result.status, torch.full_like(result.status, int(Status.NOT_FINITE))),
     )
+
+
+def _least_violation(result: Projection, action, G, h, *, low, high, solver) -> Projection:
+    """``result`` (hard) with each instance it did not solve (infeasible or unsolved, finite input)
+    given the least-violation action and its slack; status and flag unchanged. On the CPU only
+    those instances are re-solved; elsewhere every instance is (no host sync) and kept by mask."""
+    failed = (result.status == int(Status.INFEASIBLE)) | (result.status == int(Status.UNSOLVED))
+    on_cpu = result.action.device.type == "cpu"
+    if on_cpu and not bool(failed.any()):
+        return result
+    action, G, h = _common_dtype(action, G, h)
+    idx = failed.nonzero().squeeze(1) if on_cpu else None
+    pick = (lambda x: x[idx]) if on_cpu else (lambda x: x)
+
+    def pick_bound(bound):
+        if bound is None or isinstance(bound, (int, float)):
+            return bound
+        bound = torch.as_tensor(bound)
+        return pick(bound) if bound.ndim == 2 else bound
+
+    soft = _project(pick(action), pick(G), pick(h), soft=True, rho=2.0 * LEAST_VIOLATION_RHO,
+                    low=pick_bound(low), high=pick_bound(high), solver=solver)
+    if on_cpu:
+        return result._replace(action=result.action.index_put((idx,), soft.action),
+                               slack=result.slack.index_put((idx,), soft.slack))
+    take = failed.unsqueeze(-1)
+    return result._replace(action=torch.where(take, soft.action, result.action),
+                           slack=torch.where(take, soft.slack, result.slack))
 
 
 def _reporting(solve):

@@ -1,0 +1,216 @@
+"""Where we say "the paper's", the paper's algorithm; where we count, exact counts.
+
+The noise order of Algorithm 1, the penalty's scale, exactly ``test_episodes`` test episodes,
+per-agent gradient clipping, and what an infeasible hard QP executes.
+"""
+from pathlib import Path
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+
+from safe_torchrl import keys
+from safe_torchrl.config import register_configs, validate
+from safe_torchrl.maddpg import clip_grad_norm_per_agent, make_actor
+from safe_torchrl.metrics import first_episode_mask
+from safe_torchrl.safety.projection import LEAST_VIOLATION_RHO, Status, project
+from safe_torchrl.trainer import Trainer, evaluation_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+register_configs()
+
+
+def _cfg(*overrides, cache=None):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["experiment=smoke", *overrides])
+    if cache is not None:
+        cfg.safety.model.cache_dir = str(cache)
+    validate(cfg)
+    return cfg
+
+
+# -- noise order ---------------------------------------------------------------------------------
+
+def test_the_paper_presets_add_the_noise_after_the_layer_and_ours_before():
+    for group, where in [("paper_hard", "after_layer"), ("paper_soft", "after_layer"), ("hard", "before_layer"),
+                         ("soft", "before_layer"), ("none", "before_layer")]:
+        assert _cfg(f"safety={group}").algo.noise.value == where, group
+    assert _cfg("safety=paper_soft", "algo.noise=before_layer").algo.noise.value == "before_layer"
+
+
+@pytest.mark.parametrize("noise", ["before_layer", "after_layer"])
+def test_the_layer_sees_the_noisy_action_only_when_the_noise_goes_first(noise, tmp_path):
+    trainer = Trainer(_cfg("safety=soft", f"algo.noise={noise}", cache=tmp_path / "cache"), tmp_path / "run")
+    td = trainer.env.reset()
+    out = trainer.policy(td.clone())
+    actor_action = trainer.actor(td.clone()).get(keys.ACTION)
+    raw = out.get(keys.RAW_ACTION)  # what the layer was given
+    if noise == "after_layer":  # Algorithm 1: project pi(x), then add the noise to the safe action
+        torch.testing.assert_close(raw, actor_action)
+        safe_plus_noise = (out.get(keys.ACTION) - out.get(keys.EXPLORATION_NOISE)).abs()
+        assert (out.get(keys.ACTION) != raw).any() and safe_plus_noise.max() <= 1.0 + 1e-6
+    else:  # ours: the layer filters the noise too
+        torch.testing.assert_close(raw, (actor_action + out.get(keys.EXPLORATION_NOISE)).clamp(-1, 1))
+
+
+# -- the penalty's scale -------------------------------------------------------------------------
+
+def test_rho_weighs_the_slack_against_half_the_squared_distance():
+    """min 1/2 (a - 1)^2 + rho * eps s.t. a <= eps: a = 1 - rho for rho < 1 (the form of the authors'
+    code and of qpsolvers/OSQP; ||a - 1||^2 + rho * eps would give 1 - rho / 2)."""
+    a0, G, h = torch.tensor([[1.0]]), torch.tensor([[[1.0]]]), torch.tensor([[0.0]])
+    for rho in (0.1, 0.25, 0.6):
+        out = project(a0.double(), G.double(), h.double(), soft=True, rho=rho, low=-2.0, high=2.0)
+        assert out.action.item() == pytest.approx(1 - rho, abs=1e-9)
+        assert out.slack.item() == pytest.approx(1 - rho, abs=1e-9)
+
+
+def test_the_paper_soft_preset_has_the_authors_rho_and_ours_keeps_its_value():
+    assert _cfg("safety=paper_soft").safety.rho == 1000.0  # the authors' code: 1/2 ||.||^2 + 1000 ||eps||_1
+    assert _cfg("safety=soft").safety.rho == 500.0  # the same problem our rows always solved (1000 in ||.||^2 form)
+
+
+# -- exactly test_episodes episodes ----------------------------------------------------------------
+
+def _rollout(done_at: list[list[int]], steps: int, n_agents: int = 3) -> TensorDict:
+    """A test rollout [E, T] with the env's real keys: env e is done at the steps in done_at[e]
+    (and restarts after each); reward 1 per step; agents far apart (no collision)."""
+    E = len(done_at)
+    done = torch.zeros(E, steps, 1, dtype=torch.bool)
+    for e, ts in enumerate(done_at):
+        done[e, ts] = True
+    obs = torch.zeros(E, steps, n_agents, 18)
+    obs[..., 0] = torch.arange(n_agents, dtype=torch.float32) * 2.0  # 2 apart: no pair overlaps
+    return TensorDict({
+        keys.OBSERVATION: obs,
+        "next": TensorDict({keys.OBSERVATION: obs.clone(), keys.REWARD: torch.ones(E, steps, n_agents, 1),
+                            "done": done, "terminated": done.clone()}, [E, steps]),
+    }, [E, steps])
+
+
+def test_an_env_done_early_is_counted_once():
+    """Env 0 terminates at step 2 and again at 5, env 1 at step 4, env 2 times out at the last step:
+    3 episodes, each env's first, with returns 3, 5 and 8 (per-agent reward 1 per step)."""
+    cfg = _cfg("env.max_steps=8")
+    rollout = _rollout([[2, 5, 7], [4, 7], [7]], steps=8)
+    mask = first_episode_mask(rollout)
+    assert mask.sum(1).tolist() == [3, 5, 8]
+    metrics = evaluation_metrics(cfg, rollout)
+    assert metrics["test/episodes"] == 3
+    assert metrics["test/reward_mean"] == pytest.approx((3 + 5 + 8) / 3)
+
+
+def test_a_rollout_that_misses_an_episode_end_is_refused():
+    with pytest.raises(RuntimeError, match="finished 1 of 2 episodes"):
+        evaluation_metrics(_cfg(), _rollout([[3], []], steps=6))
+
+
+def test_the_test_phase_runs_exactly_test_episodes_with_early_terminations(tmp_path):
+    """A goal tolerance larger than the arena ends most episodes at once; an env that is done
+    is not counted again, so test/episodes is test_episodes."""
+    cfg = _cfg("safety=none", "env.goal_tolerance=10.0", "test_episodes=5")
+    metrics = Trainer(cfg, tmp_path / "run").test()
+    assert metrics["test/episodes"] == 5
+
+
+# -- per-agent gradient clipping -----------------------------------------------------------------
+
+def _clipped_grads(scale_agent0: float) -> list[torch.Tensor]:
+    torch.manual_seed(0)
+    actor = make_actor(3, 10, 2, [16])
+    obs = torch.randn(32, 3, 10)
+    out = actor(TensorDict({keys.OBSERVATION: obs}, [32])).get(keys.ACTION)  # [32, 3, 2]
+    weights = torch.tensor([scale_agent0, 1.0, 1.0])
+    (out.pow(2).sum((0, 2)) * weights).sum().backward()
+    params = list(actor.parameters())
+    norms = clip_grad_norm_per_agent(params, max_norm=0.05)
+    assert norms.shape == (3,)
+    return [p.grad.clone() for p in params]
+
+
+def test_one_agents_large_gradient_leaves_the_others_clipped_steps_unchanged():
+    base, scaled = _clipped_grads(1.0), _clipped_grads(1000.0)
+    for g0, g1 in zip(base, scaled):
+        torch.testing.assert_close(g0[1:], g1[1:], rtol=0, atol=0)  # agents 1 and 2: bit for bit
+    norm = torch.stack([g[0].pow(2).sum() for g in scaled]).sum().sqrt()
+    assert norm == pytest.approx(0.05, rel=1e-4)  # agent 0 is clipped to max_norm on its own
+
+
+def test_per_agent_clipping_refuses_parameters_without_an_agent_dimension():
+    p = torch.nn.Parameter(torch.ones(3, 2))
+    q = torch.nn.Parameter(torch.ones(4))
+    (p.sum() + q.sum()).backward()
+    with pytest.raises(ValueError, match="leading agent dimension of 3"):
+        clip_grad_norm_per_agent([p, q], 1.0)
+
+
+# -- what an infeasible hard QP executes --------------------------------------------------------
+
+def _least_violation_reference(a0, G, h, low, high):
+    """Two stages with Clarabel at 1e-10: the least total violation over the box, then the closest
+    point with that violation."""
+    a = cp.Variable(a0.shape[0])
+    violation = cp.sum(cp.pos(G @ a - h))
+    box = [a >= low, a <= high]
+    first = cp.Problem(cp.Minimize(violation), box)
+    first.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    best = first.value
+    second = cp.Problem(cp.Minimize(cp.sum_squares(a - a0)), box + [violation <= best + 1e-9])
+    second.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    return a.value, best
+
+
+def _infeasible_problems(batch: int, seed: int):
+    """Random instances in [-1, 1]^6 with 6 rows, each made infeasible by a pair of opposed rows."""
+    gen = torch.Generator().manual_seed(seed)
+    n, k = 6, 6
+    a0 = torch.rand(batch, n, generator=gen, dtype=torch.float64) * 2 - 1
+    G = torch.randn(batch, k, n, generator=gen, dtype=torch.float64)
+    h = torch.rand(batch, k, generator=gen, dtype=torch.float64) * 0.5
+    G[:, 1] = -G[:, 0]
+    h[:, 1] = -h[:, 0] - 0.3  # g.a <= h0 and g.a >= h0 + 0.3: empty
+    return a0, G, h
+
+
+@pytest.mark.parametrize("solver", ["batched", "cvxpylayers"])
+def test_least_violation_executes_the_action_of_least_total_row_violation(solver):
+    a0, G, h = _infeasible_problems(6, seed=3)
+    raw = project(a0, G, h, soft=False, low=-1.0, high=1.0, solver=solver)
+    least = project(a0, G, h, soft=False, low=-1.0, high=1.0, solver=solver, on_infeasible="least_violation")
+    assert raw.infeasible.all() and least.infeasible.all()  # still flagged and counted as infeasible
+    assert (least.status == int(Status.INFEASIBLE)).all()
+    torch.testing.assert_close(raw.action, a0.clamp(-1, 1))  # the paper's fallback
+    for b in range(a0.shape[0]):
+        ref, best = _least_violation_reference(a0[b].numpy(), G[b].numpy(), h[b].numpy(), -1.0, 1.0)
+        violation = (G[b] @ least.action[b] - h[b]).clamp(min=0)
+        assert violation.sum().item() == pytest.approx(best, abs=1e-6)
+        # cvxpylayers (Clarabel) is less accurate with penalties of 1e6 per unit of violation
+        np.testing.assert_allclose(least.action[b].numpy(), ref, atol=1e-4 if solver == "batched" else 2e-3)
+        torch.testing.assert_close(least.slack[b], violation, atol=1e-6, rtol=0)  # the slack says by how much
+        assert violation.sum() < (G[b] @ raw.action[b] - h[b]).clamp(min=0).sum()
+
+
+def test_least_violation_leaves_solved_instances_alone():
+    a0, G, h = _infeasible_problems(4, seed=1)
+    h[2:] = 5.0  # instances 2 and 3: every row slack, the answer is a0 itself
+    G[2:, 1] = G[2:, 0]
+    out = project(a0, G, h, soft=False, low=-1.0, high=1.0, on_infeasible="least_violation")
+    assert out.infeasible.tolist() == [True, True, False, False]
+    torch.testing.assert_close(out.action[2:], a0[2:])
+    assert (out.slack[2:] == 0).all()
+
+
+def test_least_violation_rho_dominates_every_move_in_the_box():
+    assert LEAST_VIOLATION_RHO >= 1e5
+
+
+def test_the_infeasible_setting_reaches_the_layer(tmp_path):
+    with pytest.raises(ValueError, match="on_infeasible='nearest'"):
+        project(torch.zeros(1, 2), torch.zeros(1, 1, 2), torch.zeros(1, 1), soft=False, on_infeasible="nearest")
+    trainer = Trainer(_cfg("safety=hard", "safety.infeasible=least_violation", cache=tmp_path / "cache"),
+                      tmp_path / "run")
+    assert trainer.safety_layer.on_infeasible == "least_violation"
+    assert _cfg("safety=paper_hard").safety.infeasible.value == "raw"
