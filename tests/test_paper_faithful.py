@@ -214,3 +214,83 @@ def test_the_infeasible_setting_reaches_the_layer(tmp_path):
                       tmp_path / "run")
     assert trainer.safety_layer.on_infeasible == "least_violation"
     assert _cfg("safety=paper_hard").safety.infeasible.value == "raw"
+
+
+# -- a soft instance the solver does not finish ---------------------------------------------------
+
+def test_a_soft_instance_the_solver_does_not_finish_keeps_its_best_point_with_its_slack():
+    """The batched backend starved (one interior-point iteration, no active-set rounds): every
+    instance is unfinished. A soft problem always has an answer, so each comes back APPROXIMATE,
+    meeting its rows with its slack, no worse by the soft objective than the clipped action (the
+    old fallback), and better than it on most instances."""
+    from safe_torchrl.safety.solvers import batched
+    from safe_torchrl.safety.solvers.options import SolverOptions
+    from safe_torchrl.safety.solvers.result import rows_satisfied
+
+    gen = torch.Generator().manual_seed(4)
+    B, K, n = 16, 20, 6
+    a0 = 1.5 * torch.randn(B, n, generator=gen, dtype=torch.float64)
+    G = torch.randn(B, K, n, generator=gen, dtype=torch.float64)
+    h = torch.randn(B, K, generator=gen, dtype=torch.float64) - 0.5
+    starved = SolverOptions(checkpoints_many_rows=((1,), (1,)), float32_checkpoints_many_rows=((), ()),
+                            soft_tries_hard_first=False, checkpoint_pdas_rounds=0, final_pdas_rounds=0)
+    box = torch.ones(B, n, dtype=torch.float64)
+    rho = 20.0
+    out = batched.solve(a0, G, h, soft=True, rho=rho, low=-box, high=box, options=starved)
+    assert (out.status == int(Status.APPROXIMATE)).all() and not out.infeasible.any()
+    assert rows_satisfied(G, h, out.action, out.slack).all() and (out.action.abs() <= 1).all()
+
+    def objective(a):
+        return ((a - a0) ** 2).sum(-1) + rho * (torch.einsum("bkn,bn->bk", G, a) - h).clamp(min=0).sum(-1)
+
+    clip = a0.clamp(-1, 1)
+    assert (objective(out.action) <= objective(clip) + 1e-12).all()
+    assert (objective(out.action) < objective(clip) - 1e-6).float().mean() > 0.5
+    exact = batched.solve(a0, G, h, soft=True, rho=rho, low=-box, high=box)  # unstarved: the optimum
+    assert (exact.status == int(Status.SOLVED)).all()
+    assert (objective(exact.action) <= objective(out.action) + 1e-9).all()
+
+
+# -- the cvxpylayers backend's contract -----------------------------------------------------------
+
+def test_cvxpylayers_flags_infeasible_only_with_a_checked_certificate():
+    a0, G, h = _infeasible_problems(4, seed=2)
+    out = project(a0, G, h, soft=False, low=-1.0, high=1.0, solver="cvxpylayers")
+    assert out.infeasible.all() and (out.status == int(Status.INFEASIBLE)).all()
+
+
+def test_cvxpylayers_without_a_proof_is_unsolved_not_infeasible(monkeypatch):
+    """Phase 1 calls a feasible instance infeasible (injected): without a Farkas certificate the
+    instance is UNSOLVED (clipped action, not flagged), the others are solved."""
+    from safe_torchrl.safety.solvers import cvxpylayers as backend
+
+    a0 = torch.tensor([[0.9, 0.9], [0.9, 0.9]], dtype=torch.float64)
+    G = torch.tensor([[[1.0, 0.0]], [[1.0, 0.0]]], dtype=torch.float64)
+    h = torch.tensor([[0.5], [0.5]], dtype=torch.float64)
+    monkeypatch.setattr(backend, "_infeasible", lambda *args: torch.tensor([True, False]))
+    out = project(a0, G, h, soft=False, low=-1.0, high=1.0, solver="cvxpylayers")
+    assert out.status.tolist() == [int(Status.UNSOLVED), int(Status.SOLVED)]
+    assert out.infeasible.tolist() == [False, False]
+    torch.testing.assert_close(out.action[1], torch.tensor([0.5, 0.9], dtype=torch.float64), atol=1e-6, rtol=0)
+
+
+def test_cvxpylayers_solver_failures_are_unsolved_or_approximate_never_infeasible(monkeypatch):
+    """Clarabel fails on every instance (injected): hard instances are UNSOLVED (the clipped
+    action, not flagged); soft ones keep the clip with the slack that meets their rows
+    (APPROXIMATE, not flagged)."""
+    from safe_torchrl.safety.solvers import cvxpylayers as backend
+    from safe_torchrl.safety.solvers.result import rows_satisfied
+
+    def fail(layer, params):
+        raise RuntimeError("solver failed")
+
+    monkeypatch.setattr(backend, "_solve_layer", fail)
+    a0 = torch.tensor([[0.9, 0.9], [1.5, -0.2]], dtype=torch.float64)
+    G = torch.tensor([[[1.0, 0.0]], [[1.0, 1.0]]], dtype=torch.float64)
+    h = torch.tensor([[0.5], [0.1]], dtype=torch.float64)
+    hard = project(a0, G, h, soft=False, low=-1.0, high=1.0, solver="cvxpylayers")
+    assert (hard.status == int(Status.UNSOLVED)).all() and not hard.infeasible.any()
+    torch.testing.assert_close(hard.action, a0.clamp(-1, 1))
+    soft = project(a0, G, h, soft=True, rho=10.0, low=-1.0, high=1.0, solver="cvxpylayers")
+    assert (soft.status == int(Status.APPROXIMATE)).all() and not soft.infeasible.any()
+    assert rows_satisfied(G, h, soft.action, soft.slack).all()

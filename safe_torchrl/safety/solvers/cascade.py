@@ -16,8 +16,9 @@
 An instance is finished when its polish passes the KKT check (``Status.SOLVED``) or, hard only,
 when the interior point's row multipliers prove it infeasible (``Status.INFEASIBLE``, see
 :mod:`.certificate`). One that neither does by the last checkpoint keeps that polish's point if
-it meets the rows (``Status.APPROXIMATE``), else the clipped action (``Status.UNSOLVED``): for
-hard, never flagged infeasible without the proof. The answer is always the equality solve of the
+it meets the rows (``Status.APPROXIMATE``), else (hard) the clipped action (``Status.UNSOLVED``):
+never flagged infeasible without the proof. A soft instance always has an answer: one not solved
+keeps the better of that point and the clip, with the slack that makes its rows hold (``APPROXIMATE``). The answer is always the equality solve of the
 classification that finished, through :class:`.ActiveSetProjection` when a gradient is wanted
 (CPU: each stage's last solve, merged by index; elsewhere one solve of the merged classifications).
 """
@@ -206,9 +207,36 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
     unfinished = status == int(Status.UNSOLVED)
     status = torch.where(unfinished & rows_ok, int(Status.APPROXIMATE), status)
     status = torch.where((status == int(Status.SOLVED)) & ~rows_ok, int(Status.UNSOLVED), status).to(_STATUS)
+    if soft:
+        return _best_soft_point(prob, safe, slack, status, fallback, rho)
     use_fallback = (status == int(Status.UNSOLVED)) | (status == int(Status.INFEASIBLE))
     safe = torch.where(use_fallback.unsqueeze(-1), fallback, safe)
-    if soft:
-        fallback_slack = (mv(prob.G, fallback) - prob.h).clamp(min=0).detach()
-        slack = torch.where(use_fallback.unsqueeze(-1), fallback_slack, slack)
+    return safe, slack, status
+
+
+def _best_soft_point(prob: Problem, safe: Tensor, slack: Tensor, status: Tensor, fallback: Tensor,
+                     rho: float) -> tuple[Tensor, Tensor, Tensor]:
+    """A soft problem always has a solution, and every point of the box meets its rows with the
+    slack ``(G a - h)+``: an instance not solved keeps the better (by the soft objective) of the
+    solver's point and the clipped action, with that slack, as ``APPROXIMATE`` (never the raw
+    action by default)."""
+    unsolved = status == int(Status.UNSOLVED)
+
+    def with_slack(a):
+        return (mv(prob.G, a) - prob.h).clamp(min=0)
+
+    def objective(a, eps):
+        return ((a - prob.a0) ** 2).sum(-1) + rho * eps.sum(-1)
+
+    with torch.no_grad():
+        own_slack, clip_slack = with_slack(safe), with_slack(fallback)
+        own_ok = torch.isfinite(safe).all(-1) & torch.isfinite(own_slack).all(-1)
+        better = own_ok & (torch.nan_to_num(objective(safe, own_slack), nan=torch.inf)
+                           <= objective(fallback, clip_slack))
+    keep = (unsolved & better).unsqueeze(-1)
+    use_clip = (unsolved & ~better).unsqueeze(-1)
+    slack = torch.where(keep, with_slack(safe), torch.where(use_clip, clip_slack.detach(), slack))
+    safe = torch.where(use_clip, fallback, safe)
+    finite = torch.isfinite(safe).all(-1) & torch.isfinite(slack).all(-1)
+    status = torch.where(unsolved & finite, int(Status.APPROXIMATE), status).to(_STATUS)
     return safe, slack, status

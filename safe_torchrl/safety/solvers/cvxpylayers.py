@@ -3,9 +3,14 @@
 The problem is built once per (n, K, soft, box, rho) and cached. Hard problems
 get a batched phase-1 feasibility check first (min t s.t. G a - h <= t, box),
 because a single infeasible instance makes the whole cvxpylayers batch raise;
-infeasible instances are replaced by a trivially feasible stand-in problem,
-solved with the rest, and then given their clipped unprojected action. Should the
-batch still fail, instances are solved one by one and the failures flagged.
+the instances it calls infeasible are replaced by a trivially feasible stand-in
+problem, solved with the rest, and given their clipped unprojected action. The batched
+backend's contract holds: an instance is flagged infeasible (``Status.INFEASIBLE``) only
+with a proof, a Farkas certificate from the dual LP (:func:`_certificate_layer`) checked
+in closed form by :func:`~.certificate.farkas_certified`; phase 1's verdict without one,
+or a solver failure, is ``Status.UNSOLVED``. Should the batch fail, instances are solved
+one by one. A soft instance always has an answer: one that fails keeps the better of its
+point and the clip with the slack that meets its rows (``Status.APPROXIMATE``).
 
 Every instance is solved in an equivalent, well-scaled form: each row of
 ``G a <= h`` divided by its norm (the soft penalty reweighted per row so the
@@ -26,7 +31,10 @@ import torch
 from cvxpylayers.torch import CvxpyLayer
 from torch import Tensor
 
-from safe_torchrl.safety.solvers.result import FEASIBILITY_TOL, Projection, clip_to_box, rows_satisfied
+from safe_torchrl.safety.solvers.certificate import farkas_certified
+from safe_torchrl.safety.solvers.options import SolverOptions
+from safe_torchrl.safety.solvers.problem import Problem
+from safe_torchrl.safety.solvers.result import FEASIBILITY_TOL, Projection, Status, clip_to_box, rows_satisfied
 
 SOLVER = None  # diffcp, which solves with the method in SOLVER_ARGS
 SOLVER_ARGS = {"solve_method": "Clarabel", "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8}
@@ -74,6 +82,55 @@ def _phase1_layer(n: int, k: int, box_low: bool, box_high: bool) -> CvxpyLayer:
     return CvxpyLayer(problem, parameters=params, variables=[t], solver=SOLVER, solver_args=SOLVER_ARGS)
 
 
+@functools.lru_cache(maxsize=64)
+def _certificate_layer(n: int, k: int, box_low: bool, box_high: bool) -> CvxpyLayer:
+    """The dual of phase 1: row multipliers y >= 0 (sum 1) and box multipliers p, q >= 0 with
+    G^T y = p - q, minimizing h.y - low.p + high.q. A negative value is a Farkas proof that
+    {G a <= h, box} is empty; the returned y is checked by :func:`farkas_certified`."""
+    y = cp.Variable(k, nonneg=True)
+    G, h = cp.Parameter((k, n)), cp.Parameter(k)
+    low, high = _box_params(n, box_low, box_high)
+    p = cp.Variable(n, nonneg=True) if box_low else None
+    q = cp.Variable(n, nonneg=True) if box_high else None
+    balance, objective = G.T @ y, h @ y
+    if box_low:
+        balance, objective = balance - p, objective - low @ p
+    if box_high:
+        balance, objective = balance + q, objective + high @ q
+    problem = cp.Problem(cp.Minimize(objective), [balance == 0, cp.sum(y) == 1])
+    params = [G, h] + [b for b in (low, high) if b is not None]
+    return CvxpyLayer(problem, parameters=params, variables=[y], solver=SOLVER, solver_args=SOLVER_ARGS)
+
+
+def _certified(G: Tensor, h: Tensor, low, high, candidates: Tensor) -> Tensor:
+    """Per instance [B] bool: among ``candidates``, those with a checked Farkas certificate."""
+    certified = torch.zeros_like(candidates)
+    idx = candidates.nonzero().squeeze(1)
+    if idx.numel() == 0:
+        return certified
+    layer = _certificate_layer(G.shape[2], G.shape[1], low is not None, high is not None)
+    sub = [G[idx].detach(), h[idx].detach()] + [b[idx].detach() for b in _bounds(low, high)]
+    try:
+        (y,) = _solve_layer(layer, sub)
+    except Exception:  # noqa: BLE001 - one by one; an instance whose LP fails has no proof
+        y = torch.zeros(len(idx), G.shape[1], dtype=G.dtype)
+        for i in range(len(idx)):
+            try:
+                y[i] = _solve_layer(layer, [x[i:i + 1] for x in sub])[0][0]
+            except Exception:  # noqa: BLE001
+                pass
+    opt = SolverOptions()
+    prob = Problem.build(torch.zeros_like(sub[0][:, 0]), sub[0], sub[1], *_box_args(sub, low, high),
+                         opt.tight_tol)
+    certified[idx] = farkas_certified(prob, y.to(G.dtype), opt.certificate_tol, opt.certificate_rounding)
+    return certified
+
+
+def _box_args(sub, low, high):
+    rest = iter(sub[2:])
+    return (next(rest) if low is not None else None), (next(rest) if high is not None else None)
+
+
 def _bounds(low, high):
     return [b for b in (low, high) if b is not None]
 
@@ -108,14 +165,16 @@ def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, 
     scale = a0.detach().abs().amax(-1).clamp_min(1.0)
     layer = _projection_layer(n, k, soft, low is not None, high is not None)
     fallback = clip_to_box(a0, lowd, highd)
-    infeasible = torch.zeros(batch, dtype=torch.bool, device=action.device)
+    failed = torch.zeros(batch, dtype=torch.bool, device=action.device)  # no answer from the solver
+    certified = torch.zeros_like(failed)
     h_solve = h_unit
     if not soft:
-        infeasible = _infeasible(G_unit, h_unit, lowd, highd).to(action.device)
-        if infeasible.any():
+        failed = _infeasible(G_unit, h_unit, lowd, highd).to(action.device)
+        if failed.any():
+            certified = _certified(G_unit, h_unit, lowd, highd, failed)
             # A feasible stand-in (the clipped action satisfies it) keeps the batch solvable.
             stand_in = torch.einsum("bkn,bn->bk", G_unit, fallback).detach() + 1.0
-            h_solve = torch.where(infeasible[:, None], stand_in, h_unit)
+            h_solve = torch.where(failed[:, None], stand_in, h_unit)
     params = [a0 / scale[:, None], 1.0 / scale, G_unit, h_solve]
     if soft:
         params.append(rho * norms / scale[:, None])
@@ -123,20 +182,42 @@ def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, 
     try:
         out = _solve_layer(layer, params)
     except Exception:  # noqa: BLE001 - any solver failure is handled per instance
-        out, failed = _solve_one_by_one(layer, params, soft, k)
-        infeasible = infeasible | failed.to(action.device)
+        out, one_failed = _solve_one_by_one(layer, params, soft, k)
+        failed = failed | one_failed.to(action.device)
     safe = clip_to_box(out[0], lowd, highd)
     slack = (out[1].clamp_min(0.0) * norms if soft
              else torch.zeros(batch, k, dtype=torch.float64, device=action.device))
-    # The answer is checked like the batched backend's: an instance whose result is not
-    # finite or violates its rows (the slack included) is flagged as not solved.
-    unsolved = ~rows_satisfied(Gd, hd, torch.nan_to_num(safe, nan=float("inf")), slack if soft else None)
-    infeasible = infeasible | unsolved | ~torch.isfinite(slack).all(-1)
-    safe = torch.where(infeasible[:, None], fallback, safe)
-    if soft:  # a flagged soft instance keeps the box's clip, with the slack that makes its rows hold
-        fallback_slack = (torch.einsum("bkn,bn->bk", Gd, fallback) - hd).clamp_min(0.0)
-        slack = torch.where(infeasible[:, None], fallback_slack.detach(), slack)
-    return Projection(safe.to(dtype), slack.to(dtype), infeasible)
+    # The answer is checked like the batched backend's: one that is not finite or violates its
+    # rows (the slack included) is not solved.
+    rows_ok = rows_satisfied(Gd, hd, torch.nan_to_num(safe, nan=float("inf")), slack if soft else None)
+    failed = failed | ~rows_ok | ~torch.isfinite(slack).all(-1)
+    if soft:
+        return _soft_answer(a0, Gd, hd, safe, slack, fallback, failed, rho, dtype)
+    status = torch.where(certified, int(Status.INFEASIBLE),
+                         torch.where(failed, int(Status.UNSOLVED), int(Status.SOLVED))).to(torch.int8)
+    safe = torch.where(failed[:, None], fallback, safe)
+    return Projection(safe.to(dtype), slack.to(dtype), certified, status)
+
+
+def _soft_answer(a0, G, h, safe, slack, fallback, failed, rho, dtype) -> Projection:
+    """A soft instance without a checked answer keeps the better (by the soft objective) of its
+    point and the clip, with the slack that meets its rows, as ``APPROXIMATE``."""
+    def violation(a):
+        return (torch.einsum("bkn,bn->bk", G, a) - h).clamp_min(0.0)
+
+    def objective(a):
+        return ((a - a0) ** 2).sum(-1) + rho * violation(a).sum(-1)
+
+    with torch.no_grad():
+        own = torch.nan_to_num(safe.detach(), nan=float("inf"))
+        better = torch.isfinite(own).all(-1) & (torch.nan_to_num(objective(own), nan=float("inf"))
+                                                <= objective(fallback.detach()))
+    use_clip = (failed & ~better)[:, None]
+    keep = (failed & better)[:, None]
+    answer = torch.where(use_clip, fallback, safe)
+    slack = torch.where(keep | use_clip, violation(answer).detach(), slack)
+    status = torch.where(failed, int(Status.APPROXIMATE), int(Status.SOLVED)).to(torch.int8)
+    return Projection(answer.to(dtype), slack.to(dtype), torch.zeros_like(failed), status)
 
 
 def _solve_one_by_one(layer, params, soft: bool, k: int):

@@ -15,18 +15,19 @@ class Status(IntEnum):
     """Per-instance outcome of a projection, the values of :attr:`Projection.status`."""
 
     SOLVED = 0  #: the optimum: the returned action passed the optimality (KKT) check, or was safe already
-    INFEASIBLE = 1  #: hard only: proved infeasible (a Farkas certificate); the clipped action is returned
+    INFEASIBLE = 1  #: hard only: proved infeasible (a Farkas certificate); the clipped (or least-violation) action
     NOT_FINITE = 2  #: a non-finite input; the clipped action (NaNs read as 0) is returned
-    APPROXIMATE = 3  #: optimality not certified, but the returned action meets the rows (with its slack)
-    UNSOLVED = 4  #: neither solved nor proved infeasible: the clipped action, which violates some row
+    APPROXIMATE = 3  #: optimality not certified, but the returned action meets the rows (soft: with its slack)
+    UNSOLVED = 4  #: hard: neither solved nor proved infeasible (the clipped action, which violates some row)
 
 
 class Projection(NamedTuple):
     """Result of :func:`~safe_torchrl.safety.projection.project`.
 
-    ``action`` [B, n] the safe action; ``slack`` [B, K] (zeros for hard); ``infeasible`` [B]:
-    hard, proved infeasible or a non-finite input; soft, not solved (the answer failed the
-    row check) or a non-finite input. ``status`` [B] int8 (:class:`Status`) says which case
+    ``action`` [B, n] the safe action; ``slack`` [B, K] (zeros for hard, except least-violation
+    answers); ``infeasible`` [B]: hard, proved infeasible or a non-finite input; soft, a
+    non-finite input or answer (a soft problem always has a solution: one not solved to
+    optimality comes back ``APPROXIMATE``, its rows met with its slack). ``status`` [B] int8 (:class:`Status`) says which case
     each instance is, e.g. for a layer to log instances neither solved nor proved infeasible
     (``Status.UNSOLVED``); None where a backend does not report it.
     """
