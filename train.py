@@ -5,6 +5,9 @@
     python train.py experiment=paper_ed safety=hard
     python train.py -m safety=none,hard,soft seed=0,1,2
     python train.py resume=outputs/<date>/<time>_default_soft_seed0 [episodes=4000]
+
+Exit codes: 0 done; 2 refused (a setting, a checkpoint or a cache file; the message names it);
+3 the results could not be written (the message says where the metrics are).
 """
 import sys
 
@@ -12,14 +15,15 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from safe_torchrl.config import register_configs, resume_config, validate
+from safe_torchrl.config import register_configs, validate
+from safe_torchrl.resume import resume_config
 
 register_configs()
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float:
-    from safe_torchrl.checkpoint import CheckpointError
+    from safe_torchrl.errors import RunOutputError, SafeTorchRLError
 
     try:
         validate(cfg)  # before any compute
@@ -33,7 +37,10 @@ def main(cfg: DictConfig) -> float:
 
     try:
         metrics = train(cfg, cfg.resume or HydraConfig.get().runtime.output_dir, resume=bool(cfg.resume))
-    except CheckpointError as error:
+    except RunOutputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(3)
+    except SafeTorchRLError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     return metrics.get("test/reward_mean", float("nan"))

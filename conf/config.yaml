@@ -43,7 +43,7 @@ hydra:
       $CONFIG
   callbacks:
     validate:  # every run and every sweep point is validated before anything runs
-      _target_: safe_torchrl.config.ValidateOnStart
+      _target_: safe_torchrl.callbacks.ValidateOnStart
   job:
     chdir: false
   # A resumed run (resume=<run dir>) continues in its own directory; Hydra's record of the

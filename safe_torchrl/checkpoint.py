@@ -24,13 +24,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Transform
 
-from safe_torchrl.config import flatten
+from safe_torchrl.errors import SafeTorchRLError
+
 
 CHECKPOINT = "checkpoint.pt"
 FORMAT_VERSION = 1
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(SafeTorchRLError, RuntimeError):
     """A checkpoint that cannot be resumed from (missing, damaged, or of another run)."""
 
 
@@ -89,26 +90,6 @@ class EnvSnapshot(Transform):
             entity.set_rot(saved["rot"], batch_index=None)
             entity.set_ang_vel(saved["ang_vel"], batch_index=None)
         self.parent.base_env._env.steps = state["steps"].clone()
-
-
-# Settings a resumed run may change: they do not change what the run computes (``episodes``
-# may be raised, to extend the run).
-RESUMABLE_CHANGES = {"episodes", "progress", "threads", "logger", "resume", "device", "checkpoint_every",
-                     "test_every", "test_episodes_periodic", "safety.model.cache_dir"}
-
-
-def check_resumable(stored: dict, requested: dict, iterations_done: int, num_envs: int) -> None:
-    """Refuse, by name, a setting that differs from the checkpointed run's and would change
-    its meaning, or ``episodes`` below what the run has already done."""
-    before, now = flatten(stored), flatten(requested)
-    changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
-    if changed:
-        detail = ", ".join(f"{k}={now.get(k)!r} (the run has {before.get(k)!r})" for k in changed)
-        raise CheckpointError(f"cannot resume with changed settings: {detail}; drop these overrides "
-                              f"(only {sorted(RESUMABLE_CHANGES)} may change)")
-    if requested["episodes"] < iterations_done * num_envs:
-        raise CheckpointError(f"episodes={requested['episodes']} is below the {iterations_done * num_envs} "
-                              f"episodes the run has already collected; episodes may only be raised")
 
 
 def rng_to_tensors(state: dict) -> dict:

@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import sys
+import os
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
-from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 
@@ -198,23 +197,50 @@ def register_configs() -> None:
     cs.store(name="config_schema", node=ConfigSchema)
 
 
-def resume_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:
-    """The config of the run ``cfg.resume`` names: the one stored in its checkpoint, with the
-    command line's ``overrides`` (other than ``resume``) applied on top. Whether they may
-    change it is decided against the checkpoint (:func:`safe_torchrl.checkpoint.check_resumable`)."""
-    from safe_torchrl.checkpoint import CheckpointError, load_checkpoint
+# Random sequential placement of disks (what VMAS does for a safe start, retrying each agent
+# until it is far enough from the ones placed) jams near a covered share of ~0.55 of the
+# square and slows down long before: refuse settings above this share.
+MAX_PLACEMENT_COVERAGE = 0.3
 
-    try:
-        stored = load_checkpoint(cfg.resume)["config"]
-    except CheckpointError as error:
-        raise ValueError(f"config: resume={cfg.resume!r} is invalid: {error}") from None
-    stored = OmegaConf.merge(OmegaConf.structured(ConfigSchema), stored)
-    for override in overrides:
-        key = override.split("=", 1)[0].lstrip("+~")
-        if key != "resume":
-            OmegaConf.update(stored, key, OmegaConf.select(cfg, key), merge=False)
-    stored.resume = cfg.resume
-    return stored
+
+def placement_coverage(n_agents: int, separation: float, half_width: float) -> float:
+    """The share of the spawn square (grown by half the separation on each side) that ``n_agents``
+    disks of diameter ``separation`` cover: what decides whether a safe start can be placed."""
+    return n_agents * math.pi * (separation / 2) ** 2 / (2 * half_width + separation) ** 2
+
+
+def _check_placement(env, safety) -> None:
+    """A safe start (and the constraint model's data, which always starts safe) must be placeable:
+    otherwise VMAS's placement searches forever."""
+    if as_str(env.init) != "safe" and as_str(safety.strategy) == "none":
+        return
+    width = env.spawn_half_width if env.spawn_half_width is not None else (
+        1.0 if env.n_agents == 3 else (env.n_agents / 3) ** 0.5)
+    coverage = placement_coverage(env.n_agents, env.safe_separation, width)
+    ratio = (4 * MAX_PLACEMENT_COVERAGE / (env.n_agents * math.pi)) ** 0.5  # the largest s / (2 w + s)
+    fits = ratio * 2 * width / (1 - ratio) if ratio < 1 else math.inf
+    _check(coverage <= MAX_PLACEMENT_COVERAGE, "env.safe_separation", env.safe_separation,
+           f"{env.n_agents} agents at least {env.safe_separation} apart cover {coverage:.0%} of the spawn square "
+           f"of half width {width:.3g} (env.spawn_half_width), more than the {MAX_PLACEMENT_COVERAGE:.0%} random "
+           f"placement can fill without searching forever; use env.safe_separation <= {fits:.3g}, a larger "
+           "env.spawn_half_width, or fewer agents")
+
+
+def physical_memory_bytes() -> int:
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def per_pair_fit_bytes(n_agents: int, model) -> int:
+    """About how much memory fitting the per-pair model takes: its K = N (N - 1) networks on the
+    joint state (weights, gradients and Adam's two moments, float32) plus the data set (states,
+    actions and K signals, twice) and one batch's hidden activations. The navigation observation
+    is position, velocity, goal offset and the others' offsets: 6 + 2 (N - 1) values per agent."""
+    k, state, action = n_agents * (n_agents - 1), n_agents * (6 + 2 * (n_agents - 1)), 2 * n_agents
+    params = k * (state * model.hidden + model.hidden + (model.hidden + 1) * (action + 1))
+    transitions = model.episodes * model.steps_per_episode
+    data = transitions * (2 * state + action + 2 * k)
+    activations = model.batch_size * k * (model.hidden + action + 1) * 3
+    return 4 * (4 * params + data + activations)
 
 
 def _check(ok: bool, key: str, value: Any, rule: str) -> None:
@@ -310,6 +336,7 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
            "the barrier decay must be in (0, 1] (1 is the paper's one-step constraint)")
     _check(env.spawn_half_width is None or env.spawn_half_width > 0, "env.spawn_half_width", env.spawn_half_width,
            "use a half width > 0, or null for the paper's density")
+    _check_placement(env, safety)
     neighbours = safety.neighbours
     _check(neighbours.k is None or 1 <= neighbours.k <= env.n_agents - 1, "safety.neighbours.k", neighbours.k,
            f"with env.n_agents={env.n_agents} use 1..{env.n_agents - 1} nearest agents, or null for every pair")
@@ -327,6 +354,13 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
         _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
     _check(model.lr > 0, "safety.model.lr", model.lr, "a learning rate must be > 0 (the paper uses 5e-4)")
     _check(model.seed >= 0, "safety.model.seed", model.seed, "use a seed >= 0")
+    if as_str(safety.strategy) != "none" and kind == "per_pair":
+        need, have = per_pair_fit_bytes(env.n_agents, model), physical_memory_bytes()
+        _check(need <= 0.8 * have, "env.n_agents", env.n_agents,
+               f"the per-pair constraint model's fit needs about {need / 2**30:.1f} GiB here (its "
+               f"{env.n_agents * (env.n_agents - 1)} networks each read the joint state), this machine has "
+               f"{have / 2**30:.1f} GiB; set safety.model.kind=pairwise (one network for every pair, any "
+               "team size), or use fewer agents")
     _check(0 <= model.val_fraction < 1, "safety.model.val_fraction", model.val_fraction, "it must be in [0, 1)")
     _check(model.patience is None or model.patience >= 1, "safety.model.patience", model.patience,
            "use >= 1 epochs, or null for no early stopping")
@@ -362,46 +396,6 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(package is None or importlib.util.find_spec(package) is not None, "logger", logger,
            f"the package {package!r} is not installed; pip install {package}, or use logger=csv")
     _check_device(str(cfg.device))
-
-
-class ValidateOnStart(Callback):
-    """Hydra callback (``hydra.callbacks`` in conf/config.yaml): validate before anything runs.
-
-    A single run is checked before Hydra creates its run directory, so a refused
-    run leaves none. A sweep composes and checks *every* point before the first
-    job is launched (locally or on a cluster launcher), and names each bad point.
-    """
-
-    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
-        try:
-            validate(config)
-        except ValueError as error:
-            _refuse(str(error))
-
-    def on_multirun_start(self, config: DictConfig, config_name: str | None = None, **kwargs: Any) -> None:
-        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-        from hydra.core.global_hydra import GlobalHydra
-        from hydra.core.override_parser.overrides_parser import OverridesParser
-        from hydra.types import RunMode
-
-        hydra = GlobalHydra.instance().hydra
-        arguments = [f"{k}={v}" for k, v in (OmegaConf.select(config, "hydra.sweeper.params") or {}).items()]
-        arguments += list(config.hydra.overrides.task)
-        overrides = OverridesParser.create(config_loader=hydra.config_loader).parse_overrides(arguments)
-        errors = []
-        for batch in BasicSweeper.split_arguments(overrides, None):
-            for point in batch:
-                try:
-                    validate(hydra.compose_config(config_name, point, run_mode=RunMode.RUN))
-                except ValueError as error:
-                    errors.append(f"  point {' '.join(point)}: {error}")
-        if errors:
-            _refuse(f"{len(errors)} sweep point(s) refused, no job started:\n" + "\n".join(errors))
-
-
-def _refuse(message: str) -> None:
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
 
 
 def as_str(value) -> str:

@@ -28,6 +28,7 @@ from tensordict import TensorDictBase
 from safe_torchrl import keys
 from safe_torchrl.builders import build_safety_layer, constraint_model
 from safe_torchrl.config import ConfigSchema, Strategy, as_str, validate
+from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.constraints import colliding_pairs
 from safe_torchrl.maddpg import make_actor
 from safe_torchrl.safety.store import load_constraint_model
@@ -39,18 +40,40 @@ PRE_ISSUE9_SAFETY = {"robust": False, "error_margin": 0.0}
 INTERVENED = 1e-6  # an action moved by more than this counts as changed by the layer
 
 
-def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | None = None):
+class RunFileError(SafeTorchRLError, ValueError):
+    """A run directory whose files cannot be evaluated (missing, damaged, unfinished)."""
+
+
+def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | None = None,
+             allow_incomplete: bool = False):
     """(config, actor, safety layer or None) of a saved run, from its own files.
 
-    ``strategy`` replaces the run's ``safety.strategy``; ``device`` its ``device``."""
+    ``strategy`` replaces the run's ``safety.strategy``; ``device`` its ``device``. A run whose
+    status is not ``completed`` is refused unless ``allow_incomplete``."""
     run_dir = Path(run_dir)
     metrics_path = run_dir / "metrics.json"
     if not metrics_path.exists():
-        raise FileNotFoundError(f"{metrics_path} not found: {run_dir} is not a run directory")
-    stored = json.loads(metrics_path.read_text())["config"]
+        raise RunFileError(f"{metrics_path} not found: {run_dir} is not a run directory")
+    try:
+        metrics = json.loads(metrics_path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise RunFileError(f"{metrics_path} cannot be read ({type(error).__name__}): it is truncated or not a "
+                           "run's metrics file") from None
+    if not isinstance(metrics, dict) or not isinstance(metrics.get("config"), dict):
+        raise RunFileError(f"{metrics_path} holds no run config: it is not a run's metrics file")
+    status = metrics.get("status")
+    if status != "completed" and not allow_incomplete:
+        raise RunFileError(f"{run_dir} is a run with status {status!r}, not 'completed': its weights are not a "
+                           "finished run's (resume it first, or pass --allow-incomplete to evaluate them anyway)")
+    stored = metrics["config"]
+    stored.setdefault("safety", {})
     for key, before_it_existed in PRE_ISSUE9_SAFETY.items():
         stored["safety"].setdefault(key, before_it_existed)
-    cfg: DictConfig = OmegaConf.merge(OmegaConf.structured(ConfigSchema), stored)
+    try:
+        cfg: DictConfig = OmegaConf.merge(OmegaConf.structured(ConfigSchema), stored)
+    except Exception as error:  # noqa: BLE001 - omegaconf's errors for an unknown key or a bad value
+        raise RunFileError(f"{metrics_path} holds a config this code does not read ({type(error).__name__}: "
+                           f"{str(error).splitlines()[0]})") from None
     if device is not None:
         cfg.device = device
     if strategy is not None:
@@ -67,15 +90,27 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
         layer = build_safety_layer(cfg, model.to(cfg.device))
     obs_dim = 6 + 2 * (cfg.env.n_agents - 1)  # SafeNavigation's observation
     actor = make_actor(cfg.env.n_agents, obs_dim, 2, list(cfg.algo.actor_hidden), cfg.device)
-    actor.load_state_dict(torch.load(run_dir / "actor.pt", map_location=cfg.device, weights_only=True))
+    try:
+        actor.load_state_dict(torch.load(run_dir / "actor.pt", map_location=cfg.device, weights_only=True))
+    except Exception as error:  # noqa: BLE001 - missing, truncated or of another shape: named, not a traceback
+        raise RunFileError(f"{run_dir / 'actor.pt'} cannot be loaded ({type(error).__name__}): it is missing, "
+                           "truncated or of another run") from None
+    bad = [k for k, v in actor.state_dict().items() if not torch.isfinite(v).all()]
+    if bad:
+        raise RunFileError(f"{run_dir / 'actor.pt'} holds non-finite weights ({', '.join(bad[:3])})")
     return cfg, actor, layer
 
 
 def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | None = None,
-             device: str | None = None, video: bool = False, video_episodes: int = 3) -> dict:
+             device: str | None = None, video: bool = False, video_episodes: int = 3,
+             allow_incomplete: bool = False) -> dict:
     """Run the evaluation, write ``eval.json`` (and ``eval.gif``) into the run directory, return the results."""
+    if episodes is not None and episodes < 1:
+        raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
+    if video and video_episodes < 1:
+        raise ValueError(f"evaluate: video_episodes={video_episodes}; draw at least 1 episode, or drop --video")
     run_dir = Path(run_dir)
-    cfg, actor, layer = load_run(run_dir, device=device, strategy=safety)
+    cfg, actor, layer = load_run(run_dir, device=device, strategy=safety, allow_incomplete=allow_incomplete)
     episodes = cfg.test_episodes if episodes is None else episodes
     if episodes < 1:
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
@@ -169,11 +204,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: the run's)")
     parser.add_argument("--video", action="store_true", help="also write eval.gif")
     parser.add_argument("--video-episodes", type=int, default=3, help="episodes in the video (default 3)")
+    parser.add_argument("--allow-incomplete", action="store_true",
+                        help="evaluate a run whose status is not 'completed' (failed, or still running)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
-    results = evaluate(args.run, episodes=args.episodes, safety=args.safety, device=args.device,
-                       video=args.video, video_episodes=args.video_episodes)
+    try:
+        results = evaluate(args.run, episodes=args.episodes, safety=args.safety, device=args.device,
+                           video=args.video, video_episodes=args.video_episodes,
+                           allow_incomplete=args.allow_incomplete)
+    except (SafeTorchRLError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     print(json.dumps(results, indent=2))
     return 0
 

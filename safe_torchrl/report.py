@@ -125,8 +125,12 @@ def collect(roots: list[Path] | Path) -> Collection:
         for path in files:
             try:
                 metrics = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as error:
-                skipped.append(f"{path}: unreadable ({error})")
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+                skipped.append(f"{path}: unreadable ({type(error).__name__}: {error})")
+                continue
+            reason = unusable(metrics)
+            if reason is not None:
+                skipped.append(f"{path}: {reason}")
                 continue
             if metrics.get("status") != "completed":
                 skipped.append(f"{path}: status {metrics.get('status')!r} ({metrics.get('error', 'no error recorded')})")
@@ -138,6 +142,23 @@ def collect(roots: list[Path] | Path) -> Collection:
     groups = sorted(by_key.values(), key=lambda g: (g.case, STRATEGY_ORDER.get(g.strategy, 9)))
     _label(groups)
     return Collection(groups, skipped)
+
+
+def unusable(metrics) -> str | None:
+    """Why a parsed metrics.json cannot be reported (None: it can): not an object, no config
+    or strategy, or a reported metric that is not a finite number."""
+    if not isinstance(metrics, dict):
+        return f"not a run's metrics (a JSON {type(metrics).__name__})"
+    if metrics.get("status") != "completed":
+        return None  # reported with its status by the caller
+    config = metrics.get("config")
+    if not isinstance(config, dict) or not isinstance(config.get("safety"), dict) or "strategy" not in config["safety"]:
+        return "no config with safety.strategy: not a run's metrics"
+    for key in ["train/episodes", *(k for k, _ in COLUMNS)]:
+        value = metrics.get(key, 0)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return f"{key}={value!r} is not a finite number"
+    return None
 
 
 def _label(groups: list[Group]) -> None:

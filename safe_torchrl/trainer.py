@@ -34,14 +34,15 @@ from tqdm import tqdm
 from safe_torchrl import keys
 from safe_torchrl.builders import (build_constraint, build_env, build_safety_layer, constraint_model,
                                    constraint_model_config)
-from safe_torchrl.checkpoint import (EnvSnapshot, check_resumable, load_checkpoint, rng_from_tensors, rng_to_tensors,
-                                     save_checkpoint)
+from safe_torchrl.checkpoint import EnvSnapshot, rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, validate
 from safe_torchrl.envs import per_agent_flags
+from safe_torchrl.errors import RunOutputError
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.maddpg import clip_grad_norm_per_agent, make_actor, make_critic, make_loss
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
 from safe_torchrl.plots import plot_training
+from safe_torchrl.resume import check_resumable, load_resumable
 from safe_torchrl.safety.store import save_constraint_model
 from safe_torchrl.seeding import get_rng_state, rng_preserved, seed_everything, set_rng_state
 
@@ -350,7 +351,7 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     run_dir = Path(run_dir)
     checkpoint = None
     if resume:  # refused before anything in run_dir is touched
-        checkpoint = load_checkpoint(run_dir)
+        checkpoint = load_resumable(run_dir)
         check_resumable(checkpoint["config"], OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
                         checkpoint["iterations_done"], cfg.env.num_envs)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -358,13 +359,19 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
                      "code": code_version()}
     trainer = None
     timing: dict[str, float] = {}
+    # Whether run_dir's results are this command's to write: a resume that fails before the
+    # run's state is back leaves the (finished) run's files as they were.
+    owned = checkpoint is None
     if checkpoint is not None:
         metrics["resumed_from_iteration"] = checkpoint["iterations_done"]
-    write_metrics(metrics, run_dir)  # status "started" with the config, until the run ends one way or another
+    else:
+        write_metrics(metrics, run_dir)  # status "started" with the config, until the run ends one way or another
     try:
         trainer = Trainer(cfg, run_dir)
         if checkpoint is not None:
             trainer.restore(checkpoint)
+            owned = True
+            write_metrics(metrics, run_dir)
             log.info("resumed %s after iteration %d", run_dir, checkpoint["iterations_done"])
         timing["setup_s"] = time.time() - start  # includes fitting (or waiting for) the constraint model
         train_episodes = trainer.train()
@@ -388,24 +395,45 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
             trainer.count_projection_faults()  # the test phase's
             metrics["faults"] = dict(trainer.faults)
             metrics["iterations"] = trainer.history
-        write_metrics(metrics, run_dir)
-        if trainer is not None:
-            savers = {"weights": trainer.save_weights}
-            if trainer.history:
-                savers["plots"] = lambda: plot_training(trainer.history, run_dir, run_title(cfg))
-            save_errors = {}
-            for name, save in savers.items():
-                try:
-                    save()
-                except Exception as error:  # noqa: BLE001 - recorded in metrics.json, the run's numbers stay
-                    save_errors[name] = "".join(traceback.format_exception_only(type(error), error)).strip()
-                    log.error("saving %s failed: %s", name, save_errors[name])
-            if save_errors:
-                metrics["save_errors"] = save_errors
-                write_metrics(metrics, run_dir)
+        if owned:
+            write_outputs(metrics, run_dir, trainer, cfg)
     log.info("done in %.1fs: %s", metrics["wall_time_s"],
              {k: v for k, v in metrics.items() if k.startswith(("train/", "test/"))})
     return metrics
+
+
+def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: DictConfig) -> None:
+    """metrics.json, then the weights and plots. A failure to save the weights or plots is
+    recorded in metrics.json (``save_errors``); a failure to write metrics.json itself (a full
+    disk, a read-only directory) logs the metrics and raises :class:`RunOutputError`, after
+    the weights have been tried."""
+    failure = None
+    try:
+        write_metrics(metrics, run_dir)
+    except OSError as error:
+        failure = error
+        log.error("writing %s failed (%s); the run's metrics: %s", run_dir / "metrics.json", error,
+                  json.dumps({k: v for k, v in metrics.items() if k != "iterations"}, default=float))
+    if trainer is not None:
+        savers = {"weights": trainer.save_weights}
+        if trainer.history:
+            savers["plots"] = lambda: plot_training(trainer.history, run_dir, run_title(cfg))
+        save_errors = {}
+        for name, save in savers.items():
+            try:
+                save()
+            except Exception as error:  # noqa: BLE001 - recorded in metrics.json, the run's numbers stay
+                save_errors[name] = "".join(traceback.format_exception_only(type(error), error)).strip()
+                log.error("saving %s failed: %s", name, save_errors[name])
+        if save_errors and failure is None:
+            metrics["save_errors"] = save_errors
+            try:
+                write_metrics(metrics, run_dir)
+            except OSError as error:
+                failure = error
+    if failure is not None:
+        raise RunOutputError(f"{run_dir / 'metrics.json'} could not be written ({failure}); the run's metrics "
+                             f"are in the log above (and in {run_dir / 'train.log'} if it could be written)") from None
 
 
 def run_title(cfg: DictConfig) -> str:
@@ -431,8 +459,15 @@ def code_version() -> dict:
 
 
 def write_metrics(metrics: dict, run_dir: Path) -> None:
-    """metrics.json, atomically (a reader never sees half a file)."""
+    """metrics.json, atomically: a reader sees the old file or the new one, and a failed write
+    (a full disk) leaves no partial file behind."""
     tmp = run_dir / "metrics.json.tmp"
-    with open(tmp, "w") as f:
-        json.dump(metrics, f, indent=2, default=float)
-    os.replace(tmp, run_dir / "metrics.json")
+    try:
+        with open(tmp, "w") as f:
+            json.dump(metrics, f, indent=2, default=float)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, run_dir / "metrics.json")
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

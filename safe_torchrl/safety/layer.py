@@ -159,8 +159,9 @@ class SafetyLayer(TensorDictModuleBase):
         action = raw.reshape(-1, agent_shape.numel())
         if not self.differentiable:
             action = action.detach()
-        with torch.no_grad():
-            G, h = self.linearized_constraints(observation.reshape(-1, *observation.shape[-2:]))
+        with torch.no_grad():  # the model's dtype for the model, the action's for the projection
+            model_dtype = next(self.model.parameters()).dtype
+            G, h = self.linearized_constraints(observation.reshape(-1, *observation.shape[-2:]).to(model_dtype))
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=self.low, high=self.high, solver=self.solver, on_infeasible=self.on_infeasible)
         if result.status is not None:  # counted on the device: no host sync per step (bincount would sync)

@@ -101,7 +101,9 @@ def project(
 
     Returns:
         :class:`Projection` ``(action, slack, infeasible, status)``, differentiable with
-        respect to ``action``, ``G`` and ``h``.
+        respect to ``action``, ``G`` and ``h``. The answer is computed and checked in float64
+        and returned in the inputs' dtype: in float32, an action beyond ~1e6 in size can miss
+        the row tolerance by its rounding alone (pass float64 for such inputs).
 
     Example:
         >>> a = torch.tensor([[1.0, 0.0]])
@@ -116,10 +118,31 @@ def project(
                          "number > 0.")
     if on_infeasible not in ON_INFEASIBLE:
         raise ValueError(f"project: on_infeasible={on_infeasible!r}; choose one of {ON_INFEASIBLE}.")
+    for name, x in (("action", action), ("G", G), ("h", h)):
+        if torch.is_tensor(x) and x.device.type == "meta":
+            raise ValueError(f"project: `{name}` is a meta tensor (shape only, no values); give real tensors.")
     result = _project(action, G, h, soft=soft, rho=2.0 * float(rho), low=low, high=high, solver=solver)
-    if soft or on_infeasible == "raw":
+    if not soft and on_infeasible == "least_violation":
+        result = _least_violation(result, action, G, h, low=low, high=high, solver=solver)
+    return _finite_in_dtype(result, low, high)
+
+
+def _finite_in_dtype(result: Projection, low, high) -> Projection:
+    """A float64 answer that overflows the caller's narrower dtype (|a| or a slack near 3e38 in
+    float32) is flagged ``NOT_FINITE`` with the clipped action and no slack, not passed off as
+    solved (CPU only: elsewhere the check would be a sync)."""
+    action = result.action
+    if action.dtype == torch.float64 or action.device.type != "cpu" or action.numel() == 0:
         return result
-    return _least_violation(result, action, G, h, low=low, high=high, solver=solver)
+    finite = torch.isfinite(action).all(1) & torch.isfinite(result.slack).all(1)
+    if bool(finite.all()):
+        return result
+    batch, n = action.shape
+    box = clip_to_box(torch.nan_to_num(action, nan=0.0), _as_bound(low, "low", batch, n, action),
+                      _as_bound(high, "high", batch, n, action))
+    keep = finite.unsqueeze(-1)
+    return Projection(torch.where(keep, action, box), torch.where(keep, result.slack, 0.0), result.infeasible | ~finite,
+                      torch.where(finite, result.status, int(Status.NOT_FINITE)).to(result.status.dtype))
 
 
 def _project(action, G, h, *, soft, rho, low, high, solver) -> Projection:

@@ -27,6 +27,7 @@ from typing import Callable
 
 import torch
 
+from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.fit import FitReport
 from safe_torchrl.safety.model import ConstraintModel
 from safe_torchrl.safety.pairwise import PairwiseConstraintModel
@@ -34,12 +35,45 @@ from safe_torchrl.seeding import rng_preserved
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 3  # bump when the file layout or the fit's meaning changes
+FORMAT_VERSION = 4  # bump when the file layout or the fit's meaning changes (4: the behaviour probe)
+PROBE_RTOL = 1e-4  # a loaded model's probe outputs may differ from the stored ones by this, relative
+PROBE_LIMIT = 1e6  # no sane sensitivity or drift of a distance per unit action reaches this
 FIT_DEPENDENCIES = ("safe_torchrl", "torch", "torchrl", "tensordict", "vmas")
 
 
-class DamagedModelFile(ValueError):
-    """A saved constraint model that cannot be used: unreadable, incomplete or non-finite."""
+class DamagedModelFile(SafeTorchRLError, ValueError):
+    """A saved constraint model that cannot be used: unreadable, incomplete, non-finite, changed
+    since it was saved, or of another config."""
+
+
+class CacheDirError(SafeTorchRLError, ValueError):
+    """A constraint-model cache directory that cannot be used (not a directory, not creatable...)."""
+
+
+@torch.no_grad()
+def behaviour_probe(model) -> torch.Tensor:
+    """The model's sensitivities and drift on a fixed random input (seed 0), flattened: what a
+    file stores to recognise its own weights on load."""
+    gen = torch.Generator().manual_seed(0)
+    with rng_preserved():
+        if model.kind == "pairwise":
+            g, drift = model.sensitivities(torch.randn(8, 3, 4, generator=gen))
+        else:
+            g, drift = model(torch.randn(8, model.state_dim, generator=gen))
+    return torch.cat([g.flatten(), drift.flatten()]).double()
+
+
+def check_behaviour(model, stored_probe, source: str) -> None:
+    """Refuse a model whose probe outputs are absurd or differ from ``stored_probe``, naming ``source``."""
+    probe = behaviour_probe(model)
+    if not torch.isfinite(probe).all() or probe.abs().max() > PROBE_LIMIT:
+        raise DamagedModelFile(f"constraint model from {source} predicts absurd values (|output| up to "
+                               f"{probe.abs().max().item():.3g}) on known states: the file is damaged")
+    if stored_probe is not None and not (torch.is_tensor(stored_probe) and stored_probe.shape == probe.shape
+                                         and torch.allclose(probe, stored_probe.double(), rtol=PROBE_RTOL,
+                                                            atol=PROBE_RTOL * float(probe.abs().max()))):
+        raise DamagedModelFile(f"constraint model from {source} predicts other values than when it was saved: "
+                               "its weights were changed; the file is damaged")
 
 
 def dependency_versions() -> dict[str, str]:
@@ -104,10 +138,14 @@ def save_constraint_model(path: str | os.PathLike, model: ConstraintModel, confi
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"model": model.config(), "state_dict": model.state_dict(), "config": config,
-               "report": report.as_dict() if report is not None else None}
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)  # atomic: a reader never sees half a file
+               "report": report.as_dict() if report is not None else None, "probe": behaviour_probe(model)}
+    tmp = path.with_suffix(path.suffix + f".tmp-{os.getpid()}")
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)  # atomic: a reader never sees half a file
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load_constraint_model(path: str | os.PathLike, expected_config: dict | None = None
@@ -125,8 +163,8 @@ def load_constraint_model(path: str | os.PathLike, expected_config: dict | None 
                                ) from None
     if expected_config is not None and json.dumps(stored, sort_keys=True, default=str) != json.dumps(
             expected_config, sort_keys=True, default=str):
-        raise ValueError(f"constraint model {path} was fitted for another config:\n stored  {stored}\n "
-                         f"wanted  {expected_config}")
+        raise DamagedModelFile(f"constraint model {path} was fitted for another config:\n stored  {stored}\n "
+                               f"wanted  {expected_config}")
     try:
         with rng_preserved():  # the constructor's random init would shift the caller's torch stream
             model = model_from_config(shape)
@@ -137,6 +175,7 @@ def load_constraint_model(path: str | os.PathLike, expected_config: dict | None 
                                ) from error
     model.requires_grad_(False)
     check_finite(model, report, str(path))
+    check_behaviour(model, payload.get("probe"), str(path))
     return model, stored, report
 
 
@@ -149,10 +188,22 @@ def cached_constraint_model(config: dict, cache_dir: str | os.PathLike,
     (``<name>.damaged-<time>``) and refitted; a non-finite fit raises.
     """
     cache_dir = Path(cache_dir).expanduser()
-    cache_dir.mkdir(parents=True, exist_ok=True)
     entry = cache_entry(config)
     path = cache_dir / f"constraint_model-{config_key(entry)}.pt"
-    with open(path.with_suffix(".lock"), "w") as lock:
+    lock_path = path.with_suffix(".lock")
+    try:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        lock = open(lock_path, "a")
+    except OSError as error:
+        if path.is_file():  # a read-only model store (no lock can be taken there): read it, never refit
+            model, _, report = load_constraint_model(path, expected_config=entry)
+            log.info("constraint model reused from %s (the cache cannot be written: %s)", path, error.strerror)
+            return model, report, path, True
+        raise CacheDirError(
+            f"the constraint-model cache {cache_dir} cannot be used ({type(error).__name__}: {error.strerror or error}"
+            f"{'' if error.filename is None else ', ' + str(error.filename)}); set safety.model.cache_dir (or "
+            "SAFE_TORCHRL_CACHE) to a directory this user can write") from None
+    with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # a second job of a sweep waits here, then reuses
         if path.exists():
             try:
