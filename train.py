@@ -9,10 +9,12 @@
 Exit codes: 0 done; 2 refused (a setting, a checkpoint or a cache file; the message names it);
 3 the results could not be written (the message says where the metrics are).
 """
+import logging
 import sys
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from safe_torchrl.config import register_configs, validate
@@ -35,6 +37,7 @@ def main(cfg: DictConfig) -> float:
         sys.exit(2)
     from safe_torchrl.trainer import train
 
+    tag_sweep_job()
     try:
         metrics = train(cfg, cfg.resume or HydraConfig.get().runtime.output_dir, resume=bool(cfg.resume))
     except RunOutputError as error:
@@ -44,6 +47,26 @@ def main(cfg: DictConfig) -> float:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     return metrics.get("test/reward_mean", float("nan"))
+
+
+_record_factory = logging.getLogRecordFactory()
+
+
+def tag_sweep_job() -> None:
+    """In a sweep, start every log line of this job with its number and overrides (joblib's
+    workers run several jobs one after another, so the tag is set afresh for each)."""
+    config = HydraConfig.get()
+    if config.mode != RunMode.MULTIRUN:
+        logging.setLogRecordFactory(_record_factory)
+        return
+    tag = f"[job {config.job.num}: {config.job.override_dirname or 'defaults'}] "
+
+    def factory(*args, **kwargs):
+        record = _record_factory(*args, **kwargs)
+        record.msg = tag + str(record.msg)
+        return record
+
+    logging.setLogRecordFactory(factory)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from safe_torchrl.config import flatten
-from safe_torchrl.plots import moving_average
+from safe_torchrl.plots import count_axis, moving_average
 
 # t(0.975, dof) for dof 1..30; beyond that the normal quantile.
 _T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -228,8 +228,23 @@ def table(collection: Collection) -> str:
             num, den = _mean(group, key), _mean(base, key) if base else None
             cells.append(fmt.format(num / den) if num is not None and den else "-")
         method = METHOD.get(group.strategy, group.strategy)
-        lines.append(f"| {group.case} | {method} | {group.label or '-'} | {len(group.seeds)} | "
+        seeds = f"{len(group.seeds)}{'*' if len(group.seeds) < 3 else ''}"
+        lines.append(f"| {group.case} | {method} | {group.label or '-'} | {seeds} | "
                      f"{group.runs[0]['train/episodes']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def legend(collection: Collection) -> str:
+    """What the table's cells are, for the top of a table file."""
+    few = [g for g in collection.groups if len(g.seeds) < 3]
+    lines = ["Each cell: the mean over the group's seeds (column `seeds`), then its 95% t-interval "
+             "(mean +- t(0.975, n-1) * sd / sqrt(n)) in parentheses; one seed: the value alone. Collisions "
+             "are pair-steps (a colliding pair counted at every step it overlaps), summed over the phase's "
+             "episodes. The `vs MADDPG` columns are ratios of means against the unconstrained group with the "
+             "same settings."]
+    if few:
+        lines.append(f"**Fewer than 3 seeds** in {len(few)} group(s) (marked `*` in `seeds`): their intervals are "
+                     "too wide to read, or absent.")
     return "\n".join(lines)
 
 
@@ -262,6 +277,7 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
     written = []
     for case in sorted({g.case for g in collection.groups}):
         fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        top: dict = {}
         for group in [g for g in collection.groups if g.case == case]:
             histories = [r["iterations"] for r in group.runs]
             length = min(len(h) for h in histories)
@@ -274,18 +290,22 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
                 mean = [statistics.fmean(col) for col in zip(*series)]
                 seeds = len(group.seeds)
                 line, = ax.plot(episodes, mean, label=f"{name} ({seeds} seed{'s' if seeds > 1 else ''})")
-                if len(series) > 1:  # 95% t-interval of the mean over seeds
+                if len(series) > 1:  # 95% t-interval of the mean over seeds (counts: clipped at 0)
                     half = [_t975(len(series) - 1) * statistics.stdev(col) / math.sqrt(len(series))
                             for col in zip(*series)]
-                    ax.fill_between(episodes, [m - h for m, h in zip(mean, half)], [m + h for m, h in zip(mean, half)],
+                    low = [m - h if smooth else max(0.0, m - h) for m, h in zip(mean, half)]
+                    ax.fill_between(episodes, low, [m + h for m, h in zip(mean, half)],
                                     color=line.get_color(), alpha=0.2)
+                    top[ax] = max(top.get(ax, 0.0), max(m + h for m, h in zip(mean, half)))
+                else:
+                    top[ax] = max(top.get(ax, 0.0), max(mean, default=0.0))
         for ax, label in zip(axes, (f"mean episode reward (moving average, {window} iterations)",
-                                    "cumulative collisions")):
+                                    "collision pair-steps so far (cumulative)")):
             ax.set_xlabel("training episodes")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-        axes[1].set_yscale("symlog", linthresh=100)
+        count_axis(axes[1], top.get(axes[1], 0.0))
         several = any(len(g.seeds) > 1 for g in collection.groups if g.case == case)
         fig.suptitle(f"{case}: mean over seeds, band = 95% interval of the mean" if several else f"{case}: one seed")
         fig.tight_layout()
@@ -310,7 +330,7 @@ def main(argv: list[str] | None = None) -> None:
     text = table(collection)
     print(text)
     if args.out:
-        args.out.write_text(text + "\n")
+        args.out.write_text(legend(collection) + "\n\n" + text + "\n")
     if args.plots:
         for path in plot_cases(collection, args.plots):
             print(f"wrote {path}", file=sys.stderr)

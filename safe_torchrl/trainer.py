@@ -8,6 +8,7 @@ the error), the CSV/tensorboard/wandb log, weights and plots.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -30,6 +31,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from safe_torchrl import keys
 from safe_torchrl.builders import (build_constraint, build_env, build_safety_layer, constraint_model,
@@ -183,8 +185,19 @@ class Trainer:
             self.exploration.load_state_dict(self._resumed["exploration"])
             set_rng_state(rng_from_tensors(self._resumed["rng"]))
             self._resumed = None
-        bar = tqdm(total=self.iterations, initial=self.start_iteration, desc=f"{self.strategy} MADDPG",
-                   disable=not cfg.progress)
+        per = cfg.env.num_envs
+        bar = tqdm(total=self.iterations, initial=self.start_iteration, disable=not cfg.progress,
+                   desc=f"{self.strategy} MADDPG, iterations of {per} episodes", unit="it")
+        # With the bar on, the per-iteration lines go to train.log only, and other log lines
+        # (torchrl's, ours) are written above the bar instead of through it.
+        quiet = console_quiet(ITERATION_LOG) if cfg.progress else contextlib.nullcontext()
+        redirect = logging_redirect_tqdm(loggers=[logging.getLogger(), logging.getLogger("torchrl")]) \
+            if cfg.progress else contextlib.nullcontext()
+        with quiet, redirect:
+            return self._loop(collector, bar)
+
+    def _loop(self, collector: Collector, bar) -> Episodes:
+        cfg = self.cfg
         try:
             self.exploration.anneal(self.start_iteration)
             for iteration, batch in enumerate(collector, start=self.start_iteration):
@@ -209,9 +222,10 @@ class Trainer:
                 self._log(row, row["frames"])
                 if cfg.checkpoint_every and (iteration + 1) % cfg.checkpoint_every == 0:
                     self.save_checkpoint(iteration + 1)
+                iteration_log.info("%s", iteration_line(row, self.iterations, cfg.env.num_envs))
                 bar.update(1)
                 bar.set_postfix(reward=f"{row.get('train/reward_mean', float('nan')):.1f}",
-                                collisions=row["train/collisions_cumulative"])
+                                collisions_so_far=row["train/collisions_cumulative"])
         finally:
             bar.close()
             collector.shutdown()
@@ -294,6 +308,71 @@ class Trainer:
                                   constraint_model_config(self.cfg), self.fit_report)
 
 
+ITERATION_LOG = "safe_torchrl.iterations"
+iteration_log = logging.getLogger(ITERATION_LOG)
+
+
+def iteration_line(row: dict, iterations: int, episodes_per_iteration: int) -> str:
+    """One iteration, for train.log (and the console without a progress bar)."""
+    parts = [f"iteration {row['iteration'] + 1}/{iterations} ({episodes_per_iteration} episodes each, "
+             f"{row['train/episodes_cumulative']} so far)"]
+    if "train/reward_mean" in row:
+        parts.append(f"reward {row['train/reward_mean']:.1f} per episode")
+        parts.append(f"collision pair-steps {row['train/collisions_total']} ({row['train/collisions_new']} new), "
+                     f"{row['train/collisions_cumulative']} so far")
+    parts.append(f"layer active on {row['train/intervention_rate']:.1%} of steps")
+    if row.get("train/infeasible_step_rate"):
+        parts.append(f"infeasible QP on {row['train/infeasible_step_rate']:.2%} of steps")
+    parts.append(f"noise sigma {row['train/exploration_sigma']:.3f}")
+    if "test/reward_mean" in row:
+        parts.append(f"periodic test: reward {row['test/reward_mean']:.1f}, {row['test/collisions_total']} collision "
+                     "pair-steps")
+    return "; ".join(parts)
+
+
+@contextlib.contextmanager
+def console_quiet(logger_name: str):
+    """Keep ``logger_name``'s records off the console handlers (stream handlers that are not
+    files) for the duration; the log file still gets them."""
+    def keep(record: logging.LogRecord) -> bool:
+        return not record.name.startswith(logger_name)
+
+    handlers = [h for h in logging.getLogger().handlers
+                if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler)]
+    for handler in handlers:
+        handler.addFilter(keep)
+    try:
+        yield
+    finally:
+        for handler in handlers:
+            handler.removeFilter(keep)
+
+
+def summary_lines(metrics: dict, run_dir: Path) -> list[str]:
+    """The end of a run, for a person: what happened in training and test, and where the files are."""
+    def phase(name: str) -> str:
+        p = "train/" if name == "training" else f"{name}/"
+        if metrics.get(f"{p}episodes", 0) == 0:
+            return f"{name:9s}no episodes"
+        text = (f"{name:9s}{metrics[p + 'episodes']} episodes, reward {metrics[p + 'reward_mean']:.1f} per episode, "
+                f"{metrics[p + 'collisions_total']} collision pair-steps ({metrics[p + 'collisions_new']} new, "
+                f"{metrics[p + 'collisions_inherited']} inherited from overlapping starts)")
+        if f"{p}intervention_rate" in metrics:
+            text += (f", layer active on {metrics[p + 'intervention_rate']:.1%} of steps, infeasible QP in "
+                     f"{metrics[p + 'infeasible_episode_fraction']:.1%} of episodes")
+        return text
+
+    timing = metrics.get("timing", {})
+    split = ", ".join(f"{k.removesuffix('_s')} {v:.1f}s" for k, v in timing.items())
+    files = sorted(p.name + ("/" if p.is_dir() else "") for p in run_dir.iterdir() if not p.name.startswith("."))
+    faults = {k: v for k, v in metrics.get("faults", {}).items() if v}
+    lines = [f"done in {metrics['wall_time_s']:.1f}s ({split})", phase("training"), phase("test")]
+    if faults:
+        lines.append(f"{'faults':9s}" + ", ".join(f"{k} {v}" for k, v in faults.items()) + " (see train.log)")
+    lines.append(f"{'results':9s}{run_dir}/: {', '.join(files)}")
+    return lines
+
+
 def flat_config(cfg: DictConfig) -> dict[str, str | int | float | bool]:
     """The resolved config as one level of dotted keys of plain values (what every logger's
     log_hparams takes)."""
@@ -349,6 +428,7 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     """
     start = time.time()
     run_dir = Path(run_dir)
+    log.info("run directory: %s", run_dir.resolve())
     checkpoint = None
     if resume:  # refused before anything in run_dir is touched
         checkpoint = load_resumable(run_dir)
@@ -397,8 +477,8 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
             metrics["iterations"] = trainer.history
         if owned:
             write_outputs(metrics, run_dir, trainer, cfg)
-    log.info("done in %.1fs: %s", metrics["wall_time_s"],
-             {k: v for k, v in metrics.items() if k.startswith(("train/", "test/"))})
+    for line in summary_lines(metrics, run_dir):
+        log.info("%s", line)
     return metrics
 
 

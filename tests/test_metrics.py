@@ -53,3 +53,32 @@ def test_split_carries_across_batches_and_restarts_with_each_episode():
     second = tracker.update(_batch([OVERLAP_01, OVERLAP_01, OVERLAP_12, OVERLAP_12, FAR],
                                    [False, True, False, True]))
     assert second.collisions == [4, 1] and second.collisions_inherited == [3, 1]
+
+
+def test_a_count_axis_starts_at_zero_with_plain_ticks(tmp_path):
+    """One collision in a run: the axis is 0..1+, not an autoscaled 0.96-1.04; large counts read
+    as plain integers (no offset or scientific notation)."""
+    import matplotlib.pyplot as plt
+
+    from safe_torchrl.plots import count_axis
+
+    for top, values in ((1, [0, 0, 1, 1]), (59906, [59000, 59500, 59906, 59906])):
+        fig, ax = plt.subplots()
+        ax.plot(range(4), values)
+        count_axis(ax, top)
+        fig.canvas.draw()
+        low, high = ax.get_ylim()
+        assert low == 0 and high >= top
+        labels = [t.get_text() for t in ax.get_yticklabels()]
+        assert all("e" not in label and "x10" not in label for label in labels)
+        assert ax.yaxis.get_offset_text().get_text() == ""
+        plt.close(fig)
+
+
+def test_the_table_file_says_what_its_cells_are_and_marks_thin_groups():
+    from safe_torchrl.report import Collection, Group, legend
+
+    thin = Group({}, runs=[{"seed": 0, "config": {"seed": 0}}])
+    text = legend(Collection([thin], []))
+    assert "95% t-interval" in text and "mean over the group's seeds" in text
+    assert "Fewer than 3 seeds" in text

@@ -202,6 +202,40 @@ def test_joblib_sweep_runs_two_jobs(tmp_path):
     strategies = sorted(json.loads(p.read_text())["config"]["safety"]["strategy"] for p in results)
     assert strategies == ["none", "soft"]
     assert all(json.loads(p.read_text())["status"] == "completed" for p in results)
+    for log in sorted((tmp_path / "sweep").rglob("train.log")):  # each job's lines say which job they are
+        lines = [line for line in log.read_text().splitlines() if line.strip()]
+        job = log.parent.name.split("_", 1)[0]
+        assert all(f"[job {job}: " in line for line in lines if "][safe_torchrl." in line), log
+        assert sum("][safe_torchrl.iterations]" in line for line in lines) == 2
+
+
+def test_the_console_names_the_run_directory_and_ends_with_a_summary(tmp_path):
+    """progress=false: the run directory first, one line per iteration, then a summary a person reads."""
+    run = tmp_path / "run"
+    out = _cli("experiment=smoke", "safety=soft", "progress=false", f"hydra.run.dir={run}", cache=tmp_path / "cache")
+    assert out.returncode == 0, out.stderr[-2000:]
+    console = out.stdout + out.stderr
+    assert f"run directory: {run}" in console
+    iterations = [line for line in console.splitlines() if "][safe_torchrl.iterations]" in line]
+    assert len(iterations) == 2 and "iteration 1/2 (4 episodes each" in iterations[0]
+    assert "collision pair-steps" in iterations[0] and "so far" in iterations[0]
+    lines = console.splitlines()
+    end = next(i for i, line in enumerate(lines) if "][safe_torchrl.trainer][INFO] done in" in line)
+    tail = lines[end + 1:end + 4]
+    assert "training 8 episodes, reward" in tail[0] and "test     4 episodes" in tail[1]
+    assert f"results  {run}/: " in tail[2] and "metrics.json" in tail[2]
+    assert "{'train/episodes'" not in console  # no raw dict
+    log = (run / "train.log").read_text()
+    assert log.count("][safe_torchrl.iterations]") == 2 and f"run directory: {run}" in log
+
+
+def test_with_the_progress_bar_the_iteration_lines_go_to_the_log_only(tmp_path):
+    run = tmp_path / "run"
+    out = _cli("experiment=smoke", "safety=none", "progress=true", f"hydra.run.dir={run}", cache=tmp_path / "cache")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "][safe_torchrl.iterations]" not in out.stdout + out.stderr
+    assert "iterations of 4 episodes" in out.stderr and "collisions_so_far" in out.stderr
+    assert (run / "train.log").read_text().count("][safe_torchrl.iterations]") == 2
 
 
 def test_submitit_local_sweep_runs_two_jobs(tmp_path):
@@ -259,7 +293,7 @@ def test_report_builds_the_table_and_plots_from_runs(tmp_path):
     assert [(g.case, g.strategy, g.seeds) for g in collection.groups] == [("UI", "none", [0, 1]),
                                                                           ("UI", "soft", [0, 1])]
     text = table(collection)
-    assert "| UI | MADDPG | - | 2 |" in text and "| UI | soft MADDPG | - | 2 |" in text
+    assert "| UI | MADDPG | - | 2* |" in text and "| UI | soft MADDPG | - | 2* |" in text  # * : fewer than 3 seeds
     collisions = [json.loads((tmp_path / "runs" / f"none{s}" / "metrics.json").read_text())["train/collisions_total"]
                   for s in (0, 1)]
     assert f"{sum(collisions) / 2:.4g} (" in text  # mean with a confidence interval over the two seeds
@@ -283,7 +317,7 @@ def test_report_never_pools_runs_that_differ_and_names_what_it_skipped(tmp_path)
     labels = " ".join(label for _, label in sizes)
     assert "safety.model.drift=False" in labels and "safety.margin=0.4" in labels
     text, summary = table(collection), describe(collection)
-    assert "| 2 |" in text and summary.count("distinct seed") == 3
+    assert "| 2* |" in text and summary.count("distinct seed") == 3
     assert f"{runs / 'e' / 'metrics.json'}: status 'failed' (boom)" in summary
     assert f"{tmp_path / 'missing'}: no metrics.json found" in summary
 

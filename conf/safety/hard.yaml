@@ -1,7 +1,9 @@
-# Hard MADDPG: project onto the linearized safe set (Eq. 3); infeasible -> clipped raw action.
+# Hard MADDPG: project onto the linearized safe set (Eq. 3); an infeasible QP executes the action of
+# least total row violation (docs/RESULTS.md, issue 18: far fewer new collisions than the raw action).
 # Our rows (docs/RESULTS.md, issue 9): drift term, barrier decay 0.3, robust to env.disturbance,
 # 0.02 reserve for model error. The paper's rows: safety=paper_hard.
 strategy: hard
+infeasible: least_violation
 margin: 0.33
 decay: 0.3
 robust: true
