@@ -2,16 +2,21 @@
 # torch==2.13.0 is installed before the package: it is the CPU build on this
 # machine's disk, and the package's own range (torch>=2.11) accepts it, so pip
 # never pulls a multi-GB CUDA build.
+# A CUDA build instead (then `device=cuda`): make install TORCH_INDEX=https://download.pytorch.org/whl/cu128
+# (in a fresh .venv, or after `make clean`). EXTRAS adds optional groups, e.g. EXTRAS=dev,wandb.
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+TORCH  ?= torch==2.13.0
+TORCH_INDEX ?=
+EXTRAS ?= dev
 
 .PHONY: install test train eval bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q '$(TORCH)' $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
 	touch $(STAMP)
 
 install: $(STAMP)

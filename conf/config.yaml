@@ -19,16 +19,18 @@ hydra:
       Groups (key=option):
         safety=soft|hard|none             soft (default) or hard MADDPG with our rows, or unconstrained
         safety=paper_soft|paper_hard      the same with the paper's rows (no drift, decay, robust rows or reserve)
-        experiment=default|smoke|paper_ui|paper_ed
+        experiment=default|smoke|paper_ui|paper_ed|scale
                                           default: 2000 episodes (<= 10 min on 2 cores); smoke: seconds;
-                                          paper_*: the paper's case studies at 8000 episodes
+                                          paper_*: the paper's case studies at 8000 episodes;
+                                          scale: many agents (env.n_agents=10|20), a pairwise model
         hydra/launcher=joblib|submitit_local|submitit_slurm
                                           parallel local jobs, or a cluster (the cluster extra)
 
       Most used keys:
         seed=3 episodes=2000 test_episodes=100 device=cpu|cuda threads=1 progress=false logger=csv|tensorboard|wandb
         env.init=safe|unsafe (UI)  env.disturbance=1.0 (ED)  env.n_agents=3  env.num_envs=100
-        safety.margin=0.33 safety.rho=1000 safety.decay=0.5 safety.robust=true safety.error_margin=0.02
+        safety.margin=0.33 safety.rho=500 safety.decay=0.5 safety.robust=true safety.error_margin=0.02
+        safety.infeasible=raw|least_violation (hard) algo.noise=before_layer|after_layer
         safety.model.drift=true safety.differentiable=false safety.solver=batched|cvxpylayers
         test_every=null (4 periodic tests) checkpoint_every=1 resume=<run dir> (continue a run)
 
@@ -37,7 +39,8 @@ hydra:
         python train.py -m hydra/launcher=joblib hydra.launcher.n_jobs=2 safety=none,hard,soft seed=0,1,2
         python train.py resume=outputs/2026-12-16/10-00-00_default_soft_seed0 episodes=4000
 
-      Every key is typed in safe_torchrl/config.py and checked before anything runs. The composed
+      Every key with its default, rule and meaning: docs/CONFIG.md. Every key is typed in
+      safe_torchrl/config.py and checked before anything runs. The composed
       config of this command (add overrides to see their effect; --cfg job prints it alone):
 
       $CONFIG

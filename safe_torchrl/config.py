@@ -63,16 +63,19 @@ class LoggerName(str, Enum):
 class EnvConfig:
     """VMAS navigation with the paper's settings (see safe_torchrl.envs.navigation)."""
 
-    n_agents: int = 3
+    n_agents: int = 3  # agents in the team
+    # safe: agents start env.safe_separation apart; unsafe: anywhere, overlaps included (the paper's UI case)
     init: Init = Init.safe
+    # bound of the uniform action disturbance, a share of the control authority (the paper's ED case: 1.0)
     disturbance: float = 0.0
-    max_steps: int = 300
+    max_steps: int = 300  # steps per episode (a time-out after them)
     num_envs: int = 100  # parallel episodes per collection (the paper's block of 100)
-    agent_radius: float = 0.15
-    u_multiplier: float = 5.0
-    max_speed: float = 0.2
-    collision_penalty: float = 0.2
-    goal_tolerance: float = 0.02
+    agent_radius: float = 0.15  # agent radius; two agents collide below twice this distance
+    u_multiplier: float = 5.0  # control authority: the env applies u_multiplier * action as force
+    max_speed: float = 0.2  # speed cap of every agent
+    collision_penalty: float = 0.2  # reward penalty per colliding pair and step
+    goal_tolerance: float = 0.02  # distance to the goal at which an agent has arrived (all arrived: terminated)
+    # with init=safe (and in the constraint model's data), the least distance between agents at reset
     safe_separation: float = 0.51
     # Half width of the square agents and goals are placed in; null: 1.0 * sqrt(n_agents / 3), the
     # paper's density at any team size (3 agents: the paper's [-1, 1]).
@@ -88,19 +91,20 @@ class ConstraintModelConfig:
     kind: ModelKind = ModelKind.per_pair
     fit_agents: Optional[int] = None  # team size of the fit's data (null: env.n_agents); pairwise only
     pairwise_hidden: int = 64  # width of the pairwise network's two hidden layers
-    episodes: int = 5000
-    steps_per_episode: int = 199
-    num_envs: int = 500
-    hidden: int = 10
+    episodes: int = 5000  # random-policy episodes of the fit's data set
+    steps_per_episode: int = 199  # transitions kept per data-set episode
+    num_envs: int = 500  # parallel envs collecting the data set
+    hidden: int = 10  # hidden width of each per-pair network
     drift: bool = True  # the action-independent term h(x); the paper's model has none (safety=paper_*)
-    lr: float = 5e-4
-    batch_size: int = 256
-    epochs: int = 100
+    lr: float = 5e-4  # Adam learning rate of the fit
+    batch_size: int = 256  # minibatch size of the fit
+    epochs: int = 100  # most epochs of the fit
     # Early stopping: stop once the validation loss has not improved for this many epochs and keep
     # the best epoch's weights (null: every epoch, the last weights: the paper's fit).
     patience: Optional[int] = None
-    val_fraction: float = 0.1
-    seed: int = 0
+    val_fraction: float = 0.1  # share of the data held out to validate the fit
+    seed: int = 0  # seed of the data collection and fit (independent of the run's seed: one model serves every seed)
+    # where fitted models are cached and shared between runs (SAFE_TORCHRL_CACHE)
     cache_dir: str = "${oc.env:SAFE_TORCHRL_CACHE,'~/.cache/safe_torchrl'}"
 
 
@@ -118,9 +122,10 @@ class NeighboursConfig:
 class SafetyConfig:
     """The safety layer: ``strategy`` none (unconstrained), hard or soft."""
 
-    strategy: Strategy = Strategy.soft
-    margin: float = 0.33
+    strategy: Strategy = Strategy.soft  # none (unconstrained), hard (Eq. 3) or soft (Eq. 4, slack + L1 penalty)
+    margin: float = 0.33  # the distance the layer keeps between agent centres (the constraint bound C)
     rho: float = 500.0  # against 1/2 ||safe - raw||^2: the authors' code's 1000 is safety=paper_soft's
+    # projection backend: batched (exact, certified, pure torch) or cvxpylayers (the reference)
     solver: Solver = Solver.batched
     infeasible: OnInfeasible = OnInfeasible.raw  # hard: what an infeasible QP executes
     # The rows (defaults: soft's, conf/safety/soft.yaml; the paper's: conf/safety/paper_*.yaml).
@@ -136,19 +141,20 @@ class SafetyConfig:
 class AlgoConfig:
     """MADDPG with the values of the authors' code (docs/PAPER.md)."""
 
-    name: AlgoName = AlgoName.maddpg
-    actor_hidden: list[int] = field(default_factory=lambda: [100, 100])
+    name: AlgoName = AlgoName.maddpg  # the learner
+    actor_hidden: list[int] = field(default_factory=lambda: [100, 100])  # hidden widths of each agent's actor
+    # hidden widths of each agent's centralized critic
     critic_hidden: list[int] = field(default_factory=lambda: [500, 500])
-    actor_lr: float = 1e-4
-    critic_lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.01
-    batch_size: int = 128
-    buffer_size: int = 30000
-    updates_per_iteration: int = 50
-    ou_theta: float = 0.15
-    ou_sigma_init: float = 0.7
-    ou_sigma_end: float = 0.05
+    actor_lr: float = 1e-4  # Adam learning rate of the actors
+    critic_lr: float = 1e-3  # Adam learning rate of the critics
+    gamma: float = 0.99  # discount factor
+    tau: float = 0.01  # soft target-update rate
+    batch_size: int = 128  # replay minibatch size
+    buffer_size: int = 30000  # replay buffer capacity (transitions)
+    updates_per_iteration: int = 50  # gradient steps after each iteration's collection
+    ou_theta: float = 0.15  # Ornstein-Uhlenbeck mean reversion of the exploration noise
+    ou_sigma_init: float = 0.7  # noise scale at the first iteration (annealed linearly)
+    ou_sigma_end: float = 0.05  # noise scale at the last iteration
     max_grad_norm: Optional[float] = None  # per agent and per critic
     noise: NoisePlacement = NoisePlacement.before_layer  # the exploration noise before or after the safety layer
 
@@ -161,20 +167,20 @@ class ConfigSchema:
     env: EnvConfig = field(default_factory=EnvConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     algo: AlgoConfig = field(default_factory=AlgoConfig)
-    experiment: str = "default"
-    episodes: int = 8000
-    test_episodes: int = 100
+    experiment: str = "default"  # the preset's name (conf/experiment/*.yaml), part of the run directory's name
+    episodes: int = 8000  # training episodes (rounded up to whole iterations of env.num_envs)
+    test_episodes: int = 100  # episodes of the final test (no noise, layer on), each env one episode
     # A short deterministic test during training, every test_every iterations (None: 4 points
     # over the run; 0: none), with test_episodes_periodic episodes.
     test_every: Optional[int] = None
     checkpoint_every: int = 1  # iterations between checkpoints (checkpoint.pt in the run dir); 0: none
     resume: Optional[str] = None  # a run directory to continue from its checkpoint (train.py resume=<dir>)
-    test_episodes_periodic: int = 20
-    seed: int = 0
-    device: str = "cpu"
+    test_episodes_periodic: int = 20  # episodes of each periodic test
+    seed: int = 0  # seeds every stream (torch, numpy, random, VMAS); the test phase uses seed + 10000
+    device: str = "cpu"  # where the env, networks and layer run: cpu or cuda[:i]
     threads: int = 1  # torch threads (0 = torch's default); 1 measured fastest here, see docs/BENCHMARKS.md
-    logger: LoggerName = LoggerName.csv
-    progress: bool = True
+    logger: LoggerName = LoggerName.csv  # where per-iteration scalars go (run dir/log), besides metrics.json
+    progress: bool = True  # a progress bar (false: one log line per iteration on the console instead)
 
 
 def flatten(node: Any, prefix: str = "") -> dict[str, Any]:
@@ -325,7 +331,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
     _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
-    _check(safety.rho > 0, "safety.rho", safety.rho, "the soft penalty weight must be > 0 (against 1/2 ||a - a0||^2; the authors' code uses 1000)")
+    _check(safety.rho > 0, "safety.rho", safety.rho,
+           "the soft penalty weight must be > 0 (against 1/2 ||a - a0||^2; the authors' code uses 1000)")
     _check(as_str(safety.strategy) == "none" or safety.margin >= 2 * env.agent_radius, "safety.margin",
            safety.margin,
            f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "

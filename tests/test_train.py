@@ -1,4 +1,5 @@
 """The training pipeline end to end on the smoke preset, and its command line."""
+import importlib.util
 import json
 import math
 import os
@@ -251,7 +252,7 @@ def test_submitit_local_sweep_runs_two_jobs(tmp_path):
 def test_help_describes_the_groups_presets_and_keys(tmp_path):
     out = _cli("--help", cache=tmp_path / "cache", timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
-    for text in ("safety=paper_soft|paper_hard", "experiment=default|smoke|paper_ui|paper_ed", "resume=<run dir>",
+    for text in ("safety=paper_soft|paper_hard", "experiment=default|smoke|paper_ui|paper_ed|scale", "docs/CONFIG.md", "resume=<run dir>",
                  "env.disturbance=1.0 (ED)", "submitit_slurm", "error_margin: 0.02"):
         assert text in out.stdout, text
 
@@ -420,3 +421,39 @@ def test_the_smoke_preset_shows_the_layer_working(tmp_path):
         assert runs[s]["train/intervention_rate"] > 0 and runs[s]["test/intervention_rate"] > 0, s
     rewards = {s: runs[s]["train/reward_mean"] for s in runs}
     assert len(set(rewards.values())) == 3, rewards
+
+
+def test_a_tensorboard_run_writes_scalars_that_tensorboards_own_reader_reads_back(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    metrics = train(_cfg("safety=soft", "logger=tensorboard", cache=tmp_path / "cache"), tmp_path / "run")
+    assert list((tmp_path / "run" / "log").glob("events.out.tfevents.*"))  # (log_hparams adds a sub-run beside it)
+    reader = EventAccumulator(str(tmp_path / "run" / "log"))
+    reader.Reload()
+    rewards = reader.Scalars("train/reward_mean")
+    history = metrics["iterations"]
+    assert [e.step for e in rewards] == [row["frames"] for row in history]
+    assert [e.value for e in rewards] == pytest.approx([row["train/reward_mean"] for row in history], rel=1e-6)
+    assert "train/collisions_cumulative" in reader.Tags()["scalars"]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("wandb") is None, reason="wandb is not installed (the wandb extra)")
+def test_a_wandb_run_in_offline_mode_writes_its_files(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb"))
+    train(_cfg("safety=none", "logger=wandb", cache=tmp_path / "cache"), tmp_path / "run")
+    assert list((tmp_path / "wandb").rglob("*.wandb")) or list((tmp_path / "run").rglob("*.wandb"))
+
+
+def test_the_config_reference_is_in_sync_with_the_schema():
+    """docs/CONFIG.md is what `python -m safe_torchrl.config_reference` writes now, and names every key."""
+    from safe_torchrl.config import ConfigSchema, flatten
+    from safe_torchrl.config_reference import reference
+    from omegaconf import OmegaConf
+
+    text = reference()
+    assert (ROOT / "docs" / "CONFIG.md").read_text() == text, (
+        "docs/CONFIG.md is stale: run `python -m safe_torchrl.config_reference > docs/CONFIG.md`")
+    for key in flatten(OmegaConf.to_container(OmegaConf.structured(ConfigSchema))):
+        if not key.split(".")[-1].isdigit():
+            assert f"| `{key}` |" in text, key
