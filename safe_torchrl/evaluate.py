@@ -18,18 +18,22 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
+from tqdm import tqdm
 
 from safe_torchrl import keys
 from safe_torchrl.builders import build_safety_layer, constraint_model
 from safe_torchrl.config import ConfigSchema, Strategy, as_str, validate
-from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.constraints import colliding_pairs
+from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.maddpg import make_actor
 from safe_torchrl.safety.store import load_constraint_model
 from safe_torchrl.trainer import evaluation_metrics, evaluation_rollout
@@ -41,7 +45,11 @@ INTERVENED = 1e-6  # an action moved by more than this counts as changed by the 
 
 
 class RunFileError(SafeTorchRLError, ValueError):
-    """A run directory whose files cannot be evaluated (missing, damaged, unfinished)."""
+    """A run directory whose files cannot be evaluated (damaged, unfinished)."""
+
+
+class NotARun(SafeTorchRLError, FileNotFoundError):
+    """A directory without a run's metrics.json."""
 
 
 def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | None = None,
@@ -53,7 +61,7 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
     run_dir = Path(run_dir)
     metrics_path = run_dir / "metrics.json"
     if not metrics_path.exists():
-        raise RunFileError(f"{metrics_path} not found: {run_dir} is not a run directory")
+        raise NotARun(f"{metrics_path} not found: {run_dir} is not a run directory")
     try:
         metrics = json.loads(metrics_path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as error:
@@ -103,12 +111,18 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
 
 def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | None = None,
              device: str | None = None, video: bool = False, video_episodes: int = 3,
-             allow_incomplete: bool = False) -> dict:
+             video_stride: int | None = None, video_format: str = "gif", allow_incomplete: bool = False) -> dict:
     """Run the evaluation, write ``eval.json`` (and ``eval.gif``) into the run directory, return the results."""
     if episodes is not None and episodes < 1:
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
     if video and video_episodes < 1:
         raise ValueError(f"evaluate: video_episodes={video_episodes}; draw at least 1 episode, or drop --video")
+    if video and video_stride is not None and video_stride < 1:
+        raise ValueError(f"evaluate: video_stride={video_stride}; draw every 1st step or more")
+    if video and video_format not in ("gif", "mp4"):
+        raise ValueError(f"evaluate: video_format={video_format!r}; use gif or mp4")
+    if video and video_format == "mp4" and shutil.which("ffmpeg") is None:
+        raise ValueError("evaluate: --video-format mp4 needs ffmpeg on the PATH; install it, or use gif")
     run_dir = Path(run_dir)
     cfg, actor, layer = load_run(run_dir, device=device, strategy=safety, allow_incomplete=allow_incomplete)
     episodes = cfg.test_episodes if episodes is None else episodes
@@ -118,13 +132,22 @@ def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | 
     results = {"run": str(run_dir), "episodes": episodes, "safety": as_str(cfg.safety.strategy),
                "device": cfg.device, "seed": cfg.seed + 10_000, **evaluation_metrics(cfg, rollout)}
     if video:
-        results["video"] = str(write_video(rollout.to("cpu"), cfg, run_dir / "eval.gif", video_episodes))
+        results["video"] = str(write_video(rollout.to("cpu"), cfg, run_dir / f"eval.{video_format}", video_episodes,
+                                           stride=video_stride))
     (run_dir / "eval.json").write_text(json.dumps(results, indent=2))
     return results
 
 
-def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episodes: int = 3) -> Path:
-    """An animated GIF of the first ``num_episodes`` episodes of a test rollout [E, T]."""
+MAX_FRAMES = 120  # a video of this many frames at most (~1 MB as a GIF): every stride-th step is drawn
+
+
+def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episodes: int = 3,
+                stride: int | None = None, progress: bool = True) -> Path:
+    """An animated GIF (or, for a ``.mp4`` path, an MP4 through ffmpeg) of the first ``num_episodes``
+    episodes of a test rollout [E, T], drawing every ``stride``-th step (default: as many as keep
+    the video within ``MAX_FRAMES`` frames), with a progress bar."""
+    if path.suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        raise ValueError("write_video: an .mp4 needs ffmpeg on the PATH; install it, or write a .gif")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -144,9 +167,16 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
     fig, ax = plt.subplots(figsize=(5.6, 6.0), dpi=90)
     legend = ("x goal   coloured arrow: executed action   grey arrow: the policy's, before the layer\n"
               "black ring: the layer changed it   red ring: collision   dashed: half the safety margin")
-    for episode in range(min(num_episodes, rollout.shape[0])):
+    episodes = range(min(num_episodes, rollout.shape[0]))
+    lengths = []
+    for episode in episodes:
         ends = done[episode].nonzero()
-        length = int(ends[0]) + 1 if len(ends) else rollout.shape[1]
+        lengths.append(int(ends[0]) + 1 if len(ends) else rollout.shape[1])
+    stride = stride or max(1, math.ceil(sum(lengths) / MAX_FRAMES))
+    bar = tqdm(total=sum(math.ceil(n / stride) + ((n - 1) % stride > 0) for n in lengths), desc=f"drawing {path.name}",
+               unit="frame",
+               disable=not progress)
+    for episode, length in zip(episodes, lengths):
         collisions = interventions = 0
         for t in range(length):
             pos = obs[episode, t, :, :2]
@@ -157,6 +187,9 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
             in_contact[pairs[0][hit]] = in_contact[pairs[1][hit]] = True
             collisions += int(hit.sum())
             interventions += int(changed.any())
+            if t % stride and t != length - 1:
+                continue
+            bar.update(1)
             ax.clear()
             ax.set_xlim(-1.3, 1.3)
             ax.set_ylim(-1.3, 1.3)
@@ -190,9 +223,17 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
             fig.canvas.draw()
             frames.append(Image.frombuffer("RGBA", fig.canvas.get_width_height(), fig.canvas.buffer_rgba()).convert("RGB"))
     plt.close(fig)
+    bar.close()
     if not frames:
         raise ValueError("write_video: the rollout has no steps to draw")
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=80, loop=0)
+    if path.suffix == ".mp4":
+        width, height = frames[0].size
+        command = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s",
+                   f"{width}x{height}", "-r", "10", "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+                   "-pix_fmt", "yuv420p", str(path)]
+        subprocess.run(command, input=b"".join(f.tobytes() for f in frames), check=True)
+    else:
+        frames[0].save(path, save_all=True, append_images=frames[1:], duration=100, loop=0)
     return path
 
 
@@ -202,8 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, help="test episodes (default: the run's test_episodes)")
     parser.add_argument("--safety", choices=[s.value for s in Strategy], help="evaluate under another layer")
     parser.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: the run's)")
-    parser.add_argument("--video", action="store_true", help="also write eval.gif")
+    parser.add_argument("--video", action="store_true", help="also write eval.gif (or eval.mp4)")
     parser.add_argument("--video-episodes", type=int, default=3, help="episodes in the video (default 3)")
+    parser.add_argument("--video-stride", type=int, help=f"draw every n-th step (default: at most {MAX_FRAMES} frames)")
+    parser.add_argument("--video-format", choices=["gif", "mp4"], default="gif", help="mp4 needs ffmpeg")
     parser.add_argument("--allow-incomplete", action="store_true",
                         help="evaluate a run whose status is not 'completed' (failed, or still running)")
     args = parser.parse_args(argv)
@@ -211,8 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     try:
         results = evaluate(args.run, episodes=args.episodes, safety=args.safety, device=args.device,
-                           video=args.video, video_episodes=args.video_episodes,
-                           allow_incomplete=args.allow_incomplete)
+                           video=args.video, video_episodes=args.video_episodes, video_stride=args.video_stride,
+                           video_format=args.video_format, allow_incomplete=args.allow_incomplete)
     except (SafeTorchRLError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
