@@ -34,9 +34,9 @@ def test_evaluate_under_another_layer_and_with_a_video(soft_run):
     assert main([str(run), "--safety", "hard", "--episodes", "2", "--video", "--video-episodes", "1"]) == 0
     gif = Image.open(run / "eval.gif")
     assert gif.n_frames == 20 and gif.size[0] > 100  # one smoke episode, 20 steps (under MAX_FRAMES: each drawn)
+    assert json.loads((run / "eval.json").read_text())["safety"] == "hard"
     assert main([str(run), "--episodes", "2", "--video", "--video-episodes", "2", "--video-stride", "3"]) == 0
     assert Image.open(run / "eval.gif").n_frames == 2 * 8  # steps 0, 3, ..., 18 and the last (19), per episode
-    assert json.loads((run / "eval.json").read_text())["safety"] == "hard"
 
 
 def test_evaluate_refuses_what_is_not_a_run_or_a_missing_device(soft_run, tmp_path):
