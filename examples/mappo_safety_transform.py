@@ -11,6 +11,7 @@ changes. What the env executed, and what the layer did, are in each step's
 import argparse
 
 import torch
+from torchrl.envs import InitTracker
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
@@ -63,7 +64,7 @@ def main(argv=None):
     model, _ = fit_constraint_model(data, constraint, drift=True, epochs=10 if args.quick else 20, lr=5e-3,
                                     progress=not args.quick)
     layer = SafetyLayer(model, constraint, soft=True, decay=0.5, error_margin=0.02)
-    env = make_env(envs, n_agents=N, max_steps=steps, seed=1)
+    env = make_env(envs, n_agents=N, max_steps=steps, seed=1).append_transform(InitTracker())  # the policy reads is_init
     if not args.no_layer:
         env = env.append_transform(SafetyTransform(layer))
 

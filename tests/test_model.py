@@ -242,8 +242,9 @@ def test_collect_random_transitions_reads_any_vmas_env_by_key():
     data = collect_random_transitions(env, num_episodes=4, steps_per_episode=5, action_key=("agents", "action"))
     assert len(data) == 20 and data.n_agents == 3 and data.action.shape == (20, 6)
     assert data.action.abs().max() > 0
-    with pytest.raises(ValueError, match="action_key=\\('agents', 'executed_action'\\)"):
+    with pytest.raises(ValueError, match="action_key=\\('agents', 'executed_action'\\)") as error:
         collect_random_transitions(env, 4, 5, action_key=("agents", "executed_action"))
+    assert "pass its action key, action_key=('agents', 'action')" in str(error.value)  # the fix, named
 
 
 def test_early_stopping_keeps_the_best_epoch_and_stops_after_patience(monkeypatch):

@@ -72,9 +72,12 @@ def collect_random_transitions(env: EnvBase, num_episodes: int, steps_per_episod
             elif act_key in rollout.keys(True):
                 action = rollout.get(act_key)
             else:
+                actions = [k for k in env.full_action_spec.keys(True, True)]
+                hint = (f"; for an env that reports no executed action (e.g. a plain VmasEnv) pass its action key, "
+                        f"action_key={actions[0]!r}" if actions else "")
                 raise ValueError(f"collect_random_transitions: action_key={act_key} is neither an entry the env "
-                               f"reports each step nor one of its action keys; the rollout has "
-                               f"{sorted(map(str, rollout.keys(True, True)))}")
+                                 f"reports each step nor one of its action keys{hint}; the rollout has "
+                                 f"{sorted(map(str, rollout.keys(True, True)))}")
             parts.append(TensorDict({"x": rollout.get(obs_key), "a": action, "x_next": rollout.get(("next", *obs_key))},
                                     batch_size=rollout.batch_size))
     data = torch.cat(parts, 0).reshape(-1)
