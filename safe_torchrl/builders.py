@@ -1,43 +1,42 @@
-"""From a validated config to the project's parts: env, constraint model, safety layer.
+"""From a validated config to the project's parts: one builder for everything a run is made of.
 
-The one place that knows both the config layout and the library's constructors,
-so the trainer, the benchmarks and users' scripts build things the same way.
+The one place that knows both the config layout and the library's constructors, so the
+trainer, ``evaluate``, ``diagnose``, the benchmarks and users' scripts build things the same
+way. :func:`build_parts` returns a run's :class:`Parts`; the smaller builders are its pieces.
 """
 from __future__ import annotations
 
 import logging
+import math
+from dataclasses import dataclass
 
-from omegaconf import DictConfig, OmegaConf
+import torch
+from omegaconf import DictConfig
+from tensordict.nn import TensorDictSequential
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs import EnvBase, InitTracker
+from torchrl.objectives import SoftUpdate
 
+from safe_torchrl import keys
+from safe_torchrl.algorithms import Learner, build_learner
+from safe_torchrl.checkpoint import EnvSnapshot
 from safe_torchrl.config import as_str
 from safe_torchrl.constraints import CollisionAvoidance
 from safe_torchrl.envs import make_env
-from safe_torchrl.safety.data import collect_random_transitions
-from safe_torchrl.safety.fit import fit_constraint_model
+from safe_torchrl.envs.navigation import make_env_kwargs
+from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
+from safe_torchrl.fitting import FittedModel, constraint_model, constraint_model_config, fit_agents
 from safe_torchrl.safety.layer import SafetyLayer
-from safe_torchrl.safety.store import cached_constraint_model
-from safe_torchrl.seeding import rng_preserved, seed_everything
+
+__all__ = ["Parts", "Safety", "build_constraint", "build_env", "build_parts", "build_safety", "build_safety_layer",
+           "constraint_model", "constraint_model_config", "fit_agents"]
 
 log = logging.getLogger(__name__)
 
-# Env settings that shape the dynamics the constraint model learns.
-_DYNAMICS_KEYS = ("n_agents", "agent_radius", "u_multiplier", "max_speed", "goal_tolerance", "safe_separation",
-                  "spawn_half_width")
-
-
-def env_kwargs(env_cfg: DictConfig) -> dict:
-    """make_env keyword arguments from the ``env`` group (without num_envs/device/seed/max_steps)."""
-    return {
-        "n_agents": env_cfg.n_agents, "init": as_str(env_cfg.init),
-        "disturbance": float(env_cfg.disturbance), "agent_radius": env_cfg.agent_radius,
-        "u_multiplier": env_cfg.u_multiplier, "max_speed": env_cfg.max_speed,
-        "collision_penalty": env_cfg.collision_penalty, "goal_tolerance": env_cfg.goal_tolerance,
-        "safe_separation": env_cfg.safe_separation, "spawn_half_width": env_cfg.spawn_half_width,
-    }
-
 
 def build_env(cfg: DictConfig, *, num_envs: int, seed: int, device: str = "cpu"):
-    return make_env(num_envs, max_steps=cfg.env.max_steps, device=device, seed=seed, **env_kwargs(cfg.env))
+    return make_env(num_envs, max_steps=cfg.env.max_steps, device=device, seed=seed, **make_env_kwargs(cfg.env))
 
 
 def build_constraint(cfg: DictConfig) -> CollisionAvoidance:
@@ -48,47 +47,75 @@ def build_constraint(cfg: DictConfig) -> CollisionAvoidance:
                               unordered=bool(n.unordered) if n else False)
 
 
-def fit_agents(cfg: DictConfig) -> int:
-    """The team size the constraint model is fitted on (``safety.model.fit_agents``, else the run's)."""
-    return cfg.safety.model.get("fit_agents") or cfg.env.n_agents
-
-
-def constraint_model_config(cfg: DictConfig) -> dict:
-    """Everything the fitted model depends on: the cache key."""
-    model = OmegaConf.to_container(cfg.safety.model, resolve=True, enum_to_str=True)
-    model.pop("cache_dir")
-    env = {k: cfg.env.get(k) for k in _DYNAMICS_KEYS}
-    env["n_agents"] = fit_agents(cfg)
-    return {"constraint": "pairwise_distance", "env": env, "model": model}
-
-
-def constraint_model(cfg: DictConfig):
-    """The fitted constraint model for ``cfg``, from the cache or fitted now (safe init,
-    no disturbance, uniform-random actions). Returns (model, report, path, reused)."""
-    m = cfg.safety.model
-
-    def fit():
-        with rng_preserved():  # the fit's own streams (m.seed); the run's are left as they were
-            seed_everything(m.seed)
-            env = make_env(m.num_envs, max_steps=m.steps_per_episode, seed=m.seed,
-                           **{**env_kwargs(cfg.env), "init": "safe", "disturbance": 0.0, "n_agents": fit_agents(cfg)})
-            data = collect_random_transitions(env, m.episodes, m.steps_per_episode)
-            env.close()
-        log.info("constraint model: %d random-policy transitions collected", len(data))
-        pairwise = as_str(m.get("kind", "per_pair")) == "pairwise"
-        fit_constraint = CollisionAvoidance(fit_agents(cfg), cfg.safety.margin, agent_radius=cfg.env.agent_radius)
-        return fit_constraint_model(data, fit_constraint, kind="pairwise" if pairwise else "per_pair",
-                                    hidden=m.pairwise_hidden if pairwise else m.hidden, drift=m.drift, lr=m.lr,
-                                    batch_size=m.batch_size, epochs=m.epochs, val_fraction=m.val_fraction,
-                                    seed=m.seed, threads=None, patience=m.get("patience"),
-                                    progress=bool(cfg.progress))  # the run's own thread setting
-
-    return cached_constraint_model(constraint_model_config(cfg), m.cache_dir, fit)
-
-
 def build_safety_layer(cfg: DictConfig, model, *, differentiable: bool = False) -> SafetyLayer:
     s = cfg.safety
     return SafetyLayer(model, build_constraint(cfg), soft=as_str(s.strategy) == "soft",
                        rho=s.rho, solver=as_str(s.solver), decay=s.decay,
                        disturbance=float(cfg.env.disturbance) if s.robust else 0.0, error_margin=s.error_margin,
                        differentiable=differentiable, on_infeasible=as_str(s.infeasible))
+
+
+@dataclass
+class Safety:
+    """The safety part of a run: the fitted model, the collector's layer and (with
+    ``safety.differentiable``) the actor loss's differentiable twin; all None without a layer."""
+
+    fitted: FittedModel | None = None
+    layer: SafetyLayer | None = None
+    projection: SafetyLayer | None = None
+
+
+def build_safety(cfg: DictConfig, device) -> Safety:
+    """The fitted constraint model (cache or fit) and the layers built on it (nothing for ``safety=none``)."""
+    if as_str(cfg.safety.strategy) == "none":
+        return Safety()
+    fitted = constraint_model(cfg)
+    model = fitted.model.to(device)
+    log.info("constraint model %s (%s)", fitted.path, "reused" if fitted.reused else "fitted")
+    projection = build_safety_layer(cfg, model, differentiable=True) if cfg.safety.differentiable else None
+    return Safety(fitted, build_safety_layer(cfg, model), projection)
+
+
+@dataclass
+class Parts:
+    """Everything a training run is made of, wired: the trainer only runs them."""
+
+    env: EnvBase  # the training env: the navigation env, InitTracker, then the snapshot a checkpoint reads
+    snapshot: EnvSnapshot
+    safety: Safety
+    learner: Learner
+    exploration: OrnsteinUhlenbeckNoise
+    policy: TensorDictSequential  # what the collector runs: actor, noise and layer in algo.noise's order
+    actor_optim: torch.optim.Optimizer
+    critic_optim: torch.optim.Optimizer
+    target_update: SoftUpdate
+    buffer: TensorDictReplayBuffer  # executed transitions (trainer.executed_transitions)
+
+
+def build_parts(cfg: DictConfig) -> Parts:
+    """A run's parts from its config, drawing from the streams ``seed_everything(cfg.seed)`` set
+    (the constraint model's fit or load runs on its own streams and leaves them as they were)."""
+    algo, device = cfg.algo, torch.device(cfg.device)
+    snapshot = EnvSnapshot()
+    env = build_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed, device=cfg.device).append_transform(
+        InitTracker()).append_transform(snapshot)
+    obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+    act_dim = env.full_action_spec[keys.ACTION].shape[-1]
+    safety = build_safety(cfg, device)
+    learner = build_learner(algo, cfg.env.n_agents, obs_dim, act_dim, device, action_projection=safety.projection)
+    exploration = OrnsteinUhlenbeckNoise(theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
+                                         sigma_end=algo.ou_sigma_end,
+                                         annealing_steps=math.ceil(cfg.episodes / cfg.env.num_envs), device=device)
+    # algo.noise: ours filters the noise through the layer; the paper's Algorithm 1 adds it to the safe action.
+    layer = [safety.layer] if safety.layer is not None else []
+    steps = ([learner.actor, *layer, exploration] if as_str(algo.noise) == "after_layer"
+             else [learner.actor, exploration, *layer])
+    loss = learner.loss
+    return Parts(
+        env=env, snapshot=snapshot, safety=safety, learner=learner, exploration=exploration,
+        policy=TensorDictSequential(*steps),
+        actor_optim=torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr),
+        critic_optim=torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=algo.critic_lr),
+        target_update=SoftUpdate(loss, tau=algo.tau),
+        buffer=TensorDictReplayBuffer(storage=LazyTensorStorage(algo.buffer_size, device=device),
+                                      sampler=RandomSampler(), batch_size=algo.batch_size))

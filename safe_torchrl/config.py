@@ -49,10 +49,6 @@ class ModelKind(str, Enum):
     pairwise = "pairwise"
 
 
-class AlgoName(str, Enum):
-    maddpg = "maddpg"
-
-
 class LoggerName(str, Enum):
     csv = "csv"
     tensorboard = "tensorboard"
@@ -141,7 +137,7 @@ class SafetyConfig:
 class AlgoConfig:
     """MADDPG with the values of the authors' code (docs/PAPER.md)."""
 
-    name: AlgoName = AlgoName.maddpg  # the learner
+    name: str = "maddpg"  # the learner: maddpg or iddpg (safe_torchrl/algorithms.py)
     actor_hidden: list[int] = field(default_factory=lambda: [100, 100])  # hidden widths of each agent's actor
     # hidden widths of each agent's centralized critic
     critic_hidden: list[int] = field(default_factory=lambda: [500, 500])
@@ -379,6 +375,10 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
         _check(algo[key] >= 1, f"algo.{key}", algo[key], "it must be >= 1")
     _check(algo.updates_per_iteration >= 0, "algo.updates_per_iteration", algo.updates_per_iteration,
            "it must be >= 0")
+    from safe_torchrl.algorithms import ALGORITHMS
+
+    _check(algo.name in ALGORITHMS, "algo.name", algo.name,
+           f"choose one of {sorted(ALGORITHMS)} (algo=<name> picks conf/algo/<name>.yaml)")
     for key in ("actor_lr", "critic_lr"):
         _check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
     for key in ("actor_hidden", "critic_hidden"):

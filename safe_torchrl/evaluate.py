@@ -30,11 +30,11 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from safe_torchrl import keys
+from safe_torchrl.algorithms import build_learner
 from safe_torchrl.builders import build_safety_layer, constraint_model
 from safe_torchrl.config import ConfigSchema, Strategy, as_str, validate
 from safe_torchrl.constraints import colliding_pairs
 from safe_torchrl.errors import SafeTorchRLError
-from safe_torchrl.maddpg import make_actor
 from safe_torchrl.safety.store import load_constraint_model
 from safe_torchrl.trainer import evaluation_metrics, evaluation_rollout
 
@@ -97,7 +97,7 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
             model = constraint_model(cfg)[0]
         layer = build_safety_layer(cfg, model.to(cfg.device))
     obs_dim = 6 + 2 * (cfg.env.n_agents - 1)  # SafeNavigation's observation
-    actor = make_actor(cfg.env.n_agents, obs_dim, 2, list(cfg.algo.actor_hidden), cfg.device)
+    actor = build_learner(cfg.algo, cfg.env.n_agents, obs_dim, 2, cfg.device).actor
     try:
         actor.load_state_dict(torch.load(run_dir / "actor.pt", map_location=cfg.device, weights_only=True))
     except Exception as error:  # noqa: BLE001 - missing, truncated or of another shape: named, not a traceback

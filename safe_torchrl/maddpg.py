@@ -16,6 +16,7 @@ from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl import keys
+from safe_torchrl.algorithms import Learner
 
 STATE_ACTION_VALUE = (keys.AGENTS, "state_action_value")
 
@@ -159,3 +160,10 @@ def make_loss(actor: TensorDictModule, critic: TensorDictModule, *, gamma: float
                   terminated=keys.TERMINATED)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     return loss
+
+
+def build_learner(algo, n_agents: int, obs_dim: int, action_dim: int, device, action_projection=None):
+    """MADDPG's :class:`~safe_torchrl.algorithms.Learner` from the ``algo`` config group."""
+    actor = make_actor(n_agents, obs_dim, action_dim, algo.actor_hidden, device)
+    critic = make_critic(n_agents, obs_dim, action_dim, algo.critic_hidden, device)
+    return Learner(actor, critic, make_loss(actor, critic, gamma=algo.gamma, action_projection=action_projection))

@@ -36,7 +36,16 @@ COLUMNS = [("train/reward_mean", "reward (training)"), ("train/collisions_total"
            ("test/reward_mean", "reward (test)"), ("wall_time_s", "wall time (s)"),
            ("timing.train_s", "training time (s)")]
 STRATEGY_ORDER = {"none": 0, "hard": 1, "soft": 2}
-METHOD = {"none": "MADDPG", "hard": "hard MADDPG", "soft": "soft MADDPG"}
+
+
+def method_name(config: dict) -> str:
+    """e.g. "soft MADDPG", "IDDPG" (unconstrained), from a run's config."""
+    from safe_torchrl.algorithms import DISPLAY_NAMES
+
+    algo = (config.get("algo") or {}).get("name", "maddpg")
+    strategy = config["safety"]["strategy"]
+    learner = DISPLAY_NAMES.get(algo, algo)
+    return learner if strategy == "none" else f"{strategy} {learner}"
 # Ratios of a group's mean to its unconstrained baseline's mean of the same metric.
 RATIOS = [("train/collisions_total", "collisions, training, vs MADDPG"),
           ("train/collisions_new", "new collisions, training, vs MADDPG"),
@@ -227,7 +236,7 @@ def table(collection: Collection) -> str:
         for key, _, fmt in ratios:
             num, den = _mean(group, key), _mean(base, key) if base else None
             cells.append(fmt.format(num / den) if num is not None and den else "-")
-        method = METHOD.get(group.strategy, group.strategy)
+        method = method_name(group.config)
         seeds = f"{len(group.seeds)}{'*' if len(group.seeds) < 3 else ''}"
         lines.append(f"| {group.case} | {method} | {group.label or '-'} | {seeds} | "
                      f"{group.runs[0]['train/episodes']} | " + " | ".join(cells) + " |")
@@ -254,7 +263,7 @@ def describe(collection: Collection) -> str:
     for group in collection.groups:
         seeds = group.seeds
         dup = f", {len(group.runs) - len(seeds)} duplicate seed run(s)" if len(group.runs) > len(seeds) else ""
-        lines.append(f"- {group.case} / {METHOD.get(group.strategy, group.strategy)}"
+        lines.append(f"- {group.case} / {method_name(group.config)}"
                      f"{' [' + group.label + ']' if group.label else ''}: {len(group.runs)} run(s), "
                      f"{len(seeds)} distinct seed(s) {seeds}{dup}; "
                      f"commit {json.loads(group.settings['code.commit'])}")
@@ -282,7 +291,7 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
             histories = [r["iterations"] for r in group.runs]
             length = min(len(h) for h in histories)
             episodes = [row["train/episodes_cumulative"] for row in histories[0][:length]]
-            name = METHOD.get(group.strategy, group.strategy) + (f" [{group.label}]" if group.label else "")
+            name = method_name(group.config) + (f" [{group.label}]" if group.label else "")
             for ax, key, smooth in zip(axes, ("train/reward_mean", "train/collisions_cumulative"), (True, False)):
                 series = [[h[i].get(key, float("nan")) for i in range(length)] for h in histories]
                 if smooth:

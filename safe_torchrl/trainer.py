@@ -1,8 +1,8 @@
-"""Safe MADDPG training: the loop, readable top to bottom.
+"""Safe multi-agent training: the loop, readable top to bottom, shared by every algorithm.
 
 collect ``env.num_envs`` episodes in parallel (one block of the paper's schedule)
 -> metrics -> store the executed actions -> ``algo.updates_per_iteration``
-MADDPG updates -> log. Then a test phase without exploration noise, safety layer
+updates of the algorithm's loss (MADDPG, IDDPG: :mod:`safe_torchrl.algorithms`) -> log. Then a test phase without exploration noise, safety layer
 on. Everything lands in the run directory: metrics.json (also on failure, with
 the error), the CSV/tensorboard/wandb log, weights and plots.
 """
@@ -24,24 +24,19 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers import RandomSampler
-from torchrl.envs import InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from safe_torchrl import keys
-from safe_torchrl.builders import (build_constraint, build_env, build_safety_layer, constraint_model,
-                                   constraint_model_config)
-from safe_torchrl.checkpoint import EnvSnapshot, rng_from_tensors, rng_to_tensors, save_checkpoint
+from safe_torchrl.algorithms import DISPLAY_NAMES
+from safe_torchrl.builders import build_constraint, build_env, build_parts, constraint_model_config
+from safe_torchrl.checkpoint import rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, validate
 from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.errors import RunOutputError
-from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
-from safe_torchrl.maddpg import clip_grad_norm_per_agent, make_actor, make_critic, make_loss
+from safe_torchrl.maddpg import clip_grad_norm_per_agent
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
 from safe_torchrl.plots import plot_training
 from safe_torchrl.resume import check_resumable, load_resumable
@@ -77,44 +72,20 @@ class Trainer:
         seed_everything(cfg.seed)
         self.device = torch.device(cfg.device)
         self.strategy = as_str(cfg.safety.strategy)
-        env_cfg, algo = cfg.env, cfg.algo
+        env_cfg = cfg.env
         self.iterations = math.ceil(cfg.episodes / env_cfg.num_envs)
         self.frames_per_batch = env_cfg.num_envs * env_cfg.max_steps
 
-        self.snapshot = EnvSnapshot()  # what a checkpoint needs of the env
-        self.env = build_env(cfg, num_envs=env_cfg.num_envs, seed=cfg.seed, device=cfg.device).append_transform(
-            InitTracker()).append_transform(self.snapshot)
-        obs_dim = self.env.observation_spec[keys.OBSERVATION].shape[-1]
-        act_dim = self.env.full_action_spec[keys.ACTION].shape[-1]
-        n = env_cfg.n_agents
-        self.actor = make_actor(n, obs_dim, act_dim, algo.actor_hidden, self.device)
-        self.critic = make_critic(n, obs_dim, act_dim, algo.critic_hidden, self.device)
-
-        self.safety_layer = self.fit_report = self.model_path = None
-        projection = None
-        if self.strategy != "none":
-            model, self.fit_report, self.model_path, reused = constraint_model(cfg)
-            model = model.to(self.device)
-            self.safety_layer = build_safety_layer(cfg, model)
-            if cfg.safety.differentiable:
-                projection = build_safety_layer(cfg, model, differentiable=True)
-            log.info("constraint model %s (%s)", self.model_path, "reused" if reused else "fitted")
-
-        self.exploration = OrnsteinUhlenbeckNoise(theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
-                                                  sigma_end=algo.ou_sigma_end, annealing_steps=self.iterations,
-                                                  device=self.device)
-        # algo.noise: ours filters the noise through the layer; the paper's Algorithm 1 adds it to the safe action.
-        layer = [self.safety_layer] if self.safety_layer else []
-        explore = ([self.actor, *layer, self.exploration] if as_str(algo.noise) == "after_layer"
-                   else [self.actor, self.exploration, *layer])
-        self.policy = TensorDictSequential(*explore)
-        self.loss = make_loss(self.actor, self.critic, gamma=algo.gamma, action_projection=projection)
-        self.target_update = SoftUpdate(self.loss, tau=algo.tau)
-        self.actor_optim = torch.optim.Adam(self.loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
-        self.critic_optim = torch.optim.Adam(self.loss.value_network_params.flatten_keys().values(),
-                                             lr=algo.critic_lr)
-        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(algo.buffer_size, device=self.device),
-                                             sampler=RandomSampler(), batch_size=algo.batch_size)
+        parts = build_parts(cfg)  # every part, wired (safe_torchrl/builders.py)
+        self.parts = parts
+        self.env, self.snapshot, self.policy = parts.env, parts.snapshot, parts.policy
+        self.safety_layer = parts.safety.layer
+        fitted = parts.safety.fitted
+        self.fit_report, self.model_path = (fitted.report, fitted.path) if fitted else (None, None)
+        self.actor, self.critic, self.loss = parts.learner.actor, parts.learner.critic, parts.learner.loss
+        self.exploration = parts.exploration
+        self.actor_optim, self.critic_optim = parts.actor_optim, parts.critic_optim
+        self.target_update, self.buffer = parts.target_update, parts.buffer
         self.logger = get_logger(as_str(cfg.logger), logger_name=str(self.run_dir), experiment_name="log")
         self.logger.log_hparams(flat_config(cfg))
         self.history: list[dict] = []
@@ -141,7 +112,8 @@ class Trainer:
 
     # -- training -------------------------------------------------------------
     def update(self) -> dict[str, float]:
-        """``algo.updates_per_iteration`` MADDPG steps; a non-finite loss skips its step."""
+        """``algo.updates_per_iteration`` steps of the learner's critic and actor losses (each agent's
+        gradients clipped alone, ``algo.max_grad_norm``); a non-finite loss skips its step."""
         algo = self.cfg.algo
         sums = {"loss_actor": 0.0, "loss_value": 0.0}
         done = 0
@@ -187,7 +159,7 @@ class Trainer:
             self._resumed = None
         per = cfg.env.num_envs
         bar = tqdm(total=self.iterations, initial=self.start_iteration, disable=not cfg.progress,
-                   desc=f"{self.strategy} MADDPG, iterations of {per} episodes", unit="it")
+                   desc=f"{self.strategy} {DISPLAY_NAMES[cfg.algo.name]}, iterations of {per} episodes", unit="it")
         # With the bar on, the per-iteration lines go to train.log only, and other log lines
         # (torchrl's, ours) are written above the bar instead of through it.
         quiet = console_quiet(ITERATION_LOG) if cfg.progress else contextlib.nullcontext()
@@ -518,10 +490,10 @@ def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: Di
 
 def run_title(cfg: DictConfig) -> str:
     """Who a run is, for its figures: case study, strategy, seed, experiment."""
-    from safe_torchrl.report import METHOD, case_study
+    from safe_torchrl.report import case_study, method_name
 
     config = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
-    method = METHOD.get(config["safety"]["strategy"], config["safety"]["strategy"])
+    method = method_name(config)
     return f"{case_study(config)}, {method}, seed {config['seed']} (experiment={config['experiment']})"
 
 

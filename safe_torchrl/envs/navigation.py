@@ -181,6 +181,19 @@ def make_env(
     return TransformedEnv(env, StepCounter(max_steps))
 
 
+def make_env_kwargs(env_cfg) -> dict:
+    """:func:`make_env` keyword arguments from a config's ``env`` group (without num_envs, device,
+    seed and max_steps)."""
+    init = env_cfg.init
+    return {
+        "n_agents": env_cfg.n_agents, "init": str(getattr(init, "value", init)),
+        "disturbance": float(env_cfg.disturbance), "agent_radius": env_cfg.agent_radius,
+        "u_multiplier": env_cfg.u_multiplier, "max_speed": env_cfg.max_speed,
+        "collision_penalty": env_cfg.collision_penalty, "goal_tolerance": env_cfg.goal_tolerance,
+        "safe_separation": env_cfg.safe_separation, "spawn_half_width": env_cfg.spawn_half_width,
+    }
+
+
 def arena_half_width(n_agents: int) -> float:
     """The half width of the square that keeps the paper's density (3 agents in [-1, 1]^2) for
     ``n_agents``: 1.0 * sqrt(n_agents / 3). (At the paper's size, 20 agents with its 0.51 safe

@@ -89,7 +89,8 @@ def dependency_versions() -> dict[str, str]:
 
 # The modules whose code decides what a fit returns (data collection, signals, model, fit).
 FIT_MODULES = ("safe_torchrl.envs.navigation", "safe_torchrl.constraints", "safe_torchrl.safety.data",
-               "safe_torchrl.safety.model", "safe_torchrl.safety.pairwise", "safe_torchrl.safety.fit", "safe_torchrl.seeding", "safe_torchrl.builders")
+               "safe_torchrl.safety.model", "safe_torchrl.safety.pairwise", "safe_torchrl.safety.fit",
+               "safe_torchrl.seeding", "safe_torchrl.fitting")
 
 
 def code_digest() -> str:

@@ -1,0 +1,75 @@
+"""Independent DDPG (IDDPG): each agent's actor and a *local* critic Q_i(o_i, a_i).
+
+No centralized training: agent i's critic sees its own observation and action only, so each
+agent learns as if the others were part of the env. The actors are MADDPG's
+(:func:`safe_torchrl.maddpg.make_actor`); the loss is TorchRL's ``DDPGLoss`` (each critic's
+gradient reaches its own actor only, since Q_i reads a_i alone), with the same optional
+differentiable safety projection as :class:`safe_torchrl.maddpg.MADDPGLoss`.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+from torchrl.modules import MultiAgentMLP
+from torchrl.objectives import DDPGLoss, ValueEstimators
+
+from safe_torchrl import keys
+from safe_torchrl.algorithms import Learner
+from safe_torchrl.maddpg import STATE_ACTION_VALUE, make_actor
+
+
+class LocalCritics(nn.Module):
+    """Q_i(o_i, a_i) for every agent i, one network each: [*B, N, d] x [*B, N, m] -> [*B, N, 1]."""
+
+    def __init__(self, n_agents: int, obs_dim: int, action_dim: int, hidden: list[int], device="cpu"):
+        super().__init__()
+        self.net = MultiAgentMLP(n_agent_inputs=obs_dim + action_dim, n_agent_outputs=1, n_agents=n_agents,
+                                 centralized=False, share_params=False, device=device, num_cells=list(hidden),
+                                 activation_class=nn.ReLU)
+
+    def forward(self, observation: Tensor, action: Tensor) -> Tensor:
+        return self.net(torch.cat([observation, action], -1))
+
+
+def make_critic(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int], device="cpu") -> TensorDictModule:
+    return TensorDictModule(LocalCritics(n_agents, obs_dim, action_dim, hidden, device),
+                            in_keys=[keys.OBSERVATION, keys.ACTION], out_keys=[STATE_ACTION_VALUE])
+
+
+class IDDPGLoss(DDPGLoss):
+    """``DDPGLoss`` with an optional ``action_projection`` in the actor update: the actors'
+    joint action is projected (with the observations) before the critics score it, so the
+    actors learn through a differentiable safety layer."""
+
+    def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
+                 action_projection: Callable[[TensorDictBase], TensorDictBase] | None = None, **kwargs):
+        super().__init__(actor_network, value_network, **kwargs)
+        self.action_projection = action_projection
+
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[Tensor, dict]:
+        if self.action_projection is None:
+            return super().loss_actor(tensordict)
+        td_copy = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
+        with self.actor_network_params.to_module(self.actor_network):
+            td_copy = self.actor_network(td_copy)
+        td_copy = self.action_projection(td_copy)
+        with self.value_network_params.detach().to_module(self.value_network):  # the critic is not trained here
+            td_copy = self.value_network(td_copy)
+        loss_actor = -td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)
+        if self.reduction == "none":
+            return loss_actor, {}
+        return (loss_actor.sum() if self.reduction == "sum" else loss_actor.mean()), {}
+
+
+def build_learner(algo, n_agents: int, obs_dim: int, action_dim: int, device, action_projection=None) -> Learner:
+    actor = make_actor(n_agents, obs_dim, action_dim, algo.actor_hidden, device)
+    critic = make_critic(n_agents, obs_dim, action_dim, algo.critic_hidden, device)
+    loss = IDDPGLoss(actor, critic, delay_actor=True, delay_value=True, action_projection=action_projection)
+    loss.set_keys(state_action_value=STATE_ACTION_VALUE, reward=keys.REWARD, done=keys.DONE,
+                  terminated=keys.TERMINATED)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)
+    return Learner(actor, critic, loss)
