@@ -91,7 +91,7 @@ class ConstraintModelConfig:
     steps_per_episode: int = 199  # transitions kept per data-set episode
     num_envs: int = 500  # parallel envs collecting the data set
     hidden: int = 10  # hidden width of each per-pair network
-    drift: bool = True  # the action-independent term h(x); the paper's model has none (safety=paper_*)
+    drift: bool = True  # the action-independent term drift(x); the paper's model has none (safety=paper_*)
     lr: float = 5e-4  # Adam learning rate of the fit
     batch_size: int = 256  # minibatch size of the fit
     epochs: int = 100  # most epochs of the fit

@@ -63,8 +63,13 @@ class OrnsteinUhlenbeckNoise(TensorDictModuleBase):
 
     def __init__(self, *, theta: float = 0.15, mu: float = 0.0, sigma_init: float = 0.7, sigma_end: float = 0.05,
                  annealing_steps: int = 1, low: float = -1.0, high: float = 1.0, action_key=keys.ACTION,
-                 is_init_key="is_init", noise_key=keys.EXPLORATION_NOISE, device=None):
+                 is_init_key="is_init", noise_key=keys.EXPLORATION_NOISE, device=None, spec=None):
         super().__init__()
+        if spec is not None:  # TorchRL's convention: the bounds from a (bounded) action spec
+            space_low, space_high = spec.space.low, spec.space.high
+            if not (torch.all(space_low == space_low.flatten()[0]) and torch.all(space_high == space_high.flatten()[0])):
+                raise ValueError("OrnsteinUhlenbeckNoise: the spec's bounds differ per dimension; give low= and high=")
+            low, high = float(space_low.flatten()[0]), float(space_high.flatten()[0])
         if not 0 < theta <= 1:
             raise ValueError(f"OrnsteinUhlenbeckNoise: theta={theta}; it must be in (0, 1] (dt = 1 per step).")
         if not (math.isfinite(sigma_init) and math.isfinite(sigma_end)) or min(sigma_init, sigma_end) < 0:
@@ -82,6 +87,7 @@ class OrnsteinUhlenbeckNoise(TensorDictModuleBase):
         self.in_keys = [action_key, is_init_key]
         self.out_keys = [action_key, noise_key]
         self.sigma = self.sigma_init
+        self.steps_done = 0  # the annealing index of the current sigma
         # On the policy's device: a TorchRL collector deep-copies a policy with a buffer on another
         # device, and the copy would never see anneal().
         self.register_buffer("state", torch.zeros(0, device=device), persistent=True)
@@ -94,8 +100,16 @@ class OrnsteinUhlenbeckNoise(TensorDictModuleBase):
 
     def anneal(self, index: int) -> float:
         """Set sigma for annealing step ``index`` (0-based) and return it."""
+        self.steps_done = int(index)
         self.sigma = linear_schedule(self.sigma_init, self.sigma_end, index, self.annealing_steps)
         return self.sigma
+
+    def step(self, frames: int = 1) -> None:
+        """TorchRL's exploration-module convention: advance the schedule by ``frames`` annealing
+        steps (``annealing_steps`` is then counted in whatever unit the caller steps by: the
+        trainer calls :meth:`anneal` once per iteration; a frame-counting loop sets
+        ``annealing_steps`` in frames and calls ``step(batch.numel())``)."""
+        self.anneal(self.steps_done + int(frames))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if exploration_type() not in (ExplorationType.RANDOM, None):

@@ -89,3 +89,19 @@ def test_no_noise_when_deterministic_and_restart_at_init():
     assert (out[[1, 3]] - 85.0).abs().max() < 5 * 0.5  # x + theta (0 - x) + noise, from 100
     with pytest.raises(ValueError, match="theta=0"):
         OrnsteinUhlenbeckNoise(theta=0)
+
+
+def test_the_noise_takes_an_action_spec_and_steps_by_frames():
+    """TorchRL's exploration conventions: bounds from an action spec, step(frames) annealing."""
+    from torchrl.data import Bounded
+
+    spec = Bounded(low=-0.5, high=0.5, shape=(3, 2))
+    noise = OrnsteinUhlenbeckNoise(spec=spec, sigma_init=1.0, sigma_end=0.0, annealing_steps=11)
+    assert (noise.low, noise.high) == (-0.5, 0.5)
+    noise.step(5)
+    assert noise.sigma == pytest.approx(0.5)
+    noise.step(100)
+    assert noise.sigma == 0.0
+    noise.anneal(0)
+    noise.step()
+    assert noise.sigma == pytest.approx(0.9)

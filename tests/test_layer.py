@@ -420,3 +420,18 @@ def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft):
         torch.cuda.set_sync_debug_mode("default")
     assert out[keys.ACTION].device.type == "cuda"
     assert sum(layer.pop_status_counts().values()) == 2 * 256
+
+
+def test_set_keys_renames_what_the_layer_reads_and_writes(constraint):
+    """TorchRL's convention: set_keys moves the layer onto another group's keys."""
+    from tensordict import TensorDict
+
+    torch.manual_seed(0)
+    layer = SafetyLayer(ConstraintModel(30, 6, 6), constraint).set_keys(
+        observation=("team", "obs"), action=("team", "act"), raw_action=("team", "raw"))
+    assert layer.in_keys == [("team", "obs"), ("team", "act")] and ("team", "raw") in layer.out_keys
+    td = TensorDict({("team", "obs"): torch.randn(4, 3, 10), ("team", "act"): torch.rand(4, 3, 2) * 2 - 1}, [4])
+    out = layer(td)
+    assert out.get(("team", "act")).shape == (4, 3, 2) and ("team", "raw") in out.keys(True)
+    with pytest.raises(ValueError, match="unknown key name"):
+        layer.set_keys(actions=("x",))

@@ -3,7 +3,7 @@
 Collects the data set D from a uniform-random policy (the paper's sizes by
 default: 5000 episodes x 199 transitions, safe initialization, no disturbance),
 fits the constraint model once with ``drift=False`` (the paper's
-c(x') ~ c(x) + g(x)^T a) and once with ``drift=True`` (+ h(x)), and reports for
+c(x') ~ c(x) + g(x)^T a) and once with ``drift=True`` (+ drift(x)), and reports for
 each: the validation MSE of Eq. (2) (mean and per constraint), the share of
 validation (transition, constraint) pairs whose next distance is predicted within
 ``tol`` (and, for scale, the same share for the naive c(x') = c(x)) and the fit's
@@ -114,7 +114,7 @@ def _report(args, argv, num_transitions: int, collect_s: float, results: dict) -
         "|---|---|---|---|---|---|",
     ]
     for drift, (r, wall) in results.items():
-        name = "drift=True: c(x) + h(x) + g(x)^T a" if drift else "drift=False (paper): c(x) + g(x)^T a"
+        name = "drift=True: c(x) + drift(x) + g(x)^T a" if drift else "drift=False (paper): c(x) + g(x)^T a"
         lines.append(f"| {name} | {r.val_mse:.3e} | {r.val_within_tol:.4f} | {r.hold_within_tol:.4f} | "
                      f"{r.train_mse:.3e} | {wall:.0f} s |")
     lines += ["", "Validation MSE per constraint (ordered pairs (i, j), row-major):", "",

@@ -119,6 +119,22 @@ class SafetyLayer(TensorDictModuleBase):
         self.out_keys = [action_key, raw_action_key, slack_key, infeasible_key, intervention_key]
         self._status_counts = None  # projected instances per Status since the last pop_status_counts()
 
+    _KEY_NAMES = ("observation", "action", "raw_action", "slack", "infeasible", "intervention")
+
+    def set_keys(self, **kwargs) -> "SafetyLayer":
+        """TorchRL's convention for a module's keys: ``set_keys(action=("agent", "action"), ...)``
+        for any of ``observation``, ``action``, ``raw_action``, ``slack``, ``infeasible``,
+        ``intervention`` (the constructor's ``*_key`` arguments set the same). Returns the layer."""
+        unknown = sorted(set(kwargs) - set(self._KEY_NAMES))
+        if unknown:
+            raise ValueError(f"SafetyLayer.set_keys: unknown key name(s) {unknown}; use {list(self._KEY_NAMES)}")
+        for name, key in kwargs.items():
+            setattr(self, f"{name}_key", key)
+        self.in_keys = [self.observation_key, self.action_key]
+        self.out_keys = [self.action_key, self.raw_action_key, self.slack_key, self.infeasible_key,
+                         self.intervention_key]
+        return self
+
     def pop_status_counts(self) -> dict[str, int]:
         """How many instances the layer projected with each outcome (:class:`Status` names,
         lower case) since the last call, and reset. ``approximate``: the rows are met, optimality

@@ -8,7 +8,7 @@ velocity moves agents more per step than the action does, which a pure
 g^T a model cannot explain. (The shared pair network, ``kind=pairwise``, is in
 :mod:`safe_torchrl.safety.pairwise`.)
 
-:func:`linearize` turns any model's (g, h(x)) into the projection's rows ``G a <= h``.
+:func:`linearize` turns any model's (g, drift(x)) (sensitivities, drift) into the projection's rows ``G a <= h``.
 """
 from __future__ import annotations
 
@@ -87,7 +87,7 @@ class ConstraintModel(nn.Module):
         return g, drift
 
     def predict(self, state: Tensor, signal: Tensor, action: Tensor, rows=None) -> Tensor:
-        """The predicted next signal c(x') ~ c(x) + h(x) + g(x)^T a, [B, K] (``state``: the joint
+        """The predicted next signal c(x') ~ c(x) + drift(x) + g(x)^T a, [B, K] (``state``: the joint
         state [B, S] or per-agent observations [B, N, d]; ``action`` joint [B, A])."""
         g, drift = self.sensitivities(state, rows)
         return signal + drift + torch.einsum("bkn,bn->bk", g, action)
@@ -98,8 +98,8 @@ class ConstraintModel(nn.Module):
         share ``decay`` of the current gap to the bound, whatever a disturbance of size
         ``disturbance`` does, with up to ``error_margin`` to spare for the model's own error,
 
-            c(x) + h(x) + g(x)^T (a + w) + r(x) <= C + (1 - decay) (c(x) - C)  for every |w|_inf <= disturbance,
-            i.e.  G = g,  h = decay (C - c) - h(x) - disturbance * ||g||_1 - r(x),
+            c(x) + drift(x) + g(x)^T (a + w) + r(x) <= C + (1 - decay) (c(x) - C)  for every |w|_inf <= disturbance,
+            i.e.  G = g,  h = decay (C - c) - drift(x) - disturbance * ||g||_1 - r(x),
             with the reserve r(x) = clamp(C - c, 0, error_margin).
 
         ``decay = 1`` is the paper's one-step condition c(x') <= C. ``decay`` in (0, 1) is a

@@ -38,7 +38,7 @@ class PairwiseConstraintModel(nn.Module):
 
     Args:
         hidden: width of the two hidden layers.
-        drift: predict the action-independent term h(x) too.
+        drift: predict the action-independent term drift(x) too.
         distance_cap: distances above this read as this (signal units).
         position_slice, velocity_slice: where position and velocity sit in an agent's observation.
     """

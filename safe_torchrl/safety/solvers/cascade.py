@@ -97,8 +97,8 @@ def _checkpoint(prob, ipm: InteriorPoint, *, soft: bool, rho: float, rounds: int
             a_ipm = clip_to_box(a, prob.lo, prob.hi)
             a_pol = clip_to_box(p.a.detach(), prob.lo, prob.hi)
             slack = (lambda x: (mv(prob.G, x) - prob.h).clamp(min=0)) if soft else (lambda x: None)
-            use = (~p.ok & ~certified & ~rows_satisfied(prob.G, prob.h, a_pol, slack(a_pol))
-                   & rows_satisfied(prob.G, prob.h, a_ipm, slack(a_ipm)))
+            use = (~p.ok & ~certified & ~rows_satisfied(prob.G, prob.h, a_pol, slack(a_pol), opt.row_tol)
+                   & rows_satisfied(prob.G, prob.h, a_ipm, slack(a_ipm), opt.row_tol))
         p.a = torch.where(use.unsqueeze(-1), a, p.a)
     return p, certified
 
@@ -196,10 +196,10 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
     safe = clip_to_box(a, lo, hi)
     if soft:
         slack = torch.where(board.st.penalized, (mv(prob.G, safe) - prob.h).clamp(min=0), 0.0)
-        rows_ok = rows_satisfied(prob.G, prob.h, safe, slack)
+        rows_ok = rows_satisfied(prob.G, prob.h, safe, slack, opt.row_tol)
     else:
         slack = torch.zeros_like(prob.h)
-        rows_ok = rows_satisfied(prob.G, prob.h, safe)
+        rows_ok = rows_satisfied(prob.G, prob.h, safe, tol=opt.row_tol)
     status = board.status
     if select and bool((rows_ok & (status == int(Status.SOLVED))).all()):  # the usual case (a free read on the CPU)
         return safe, slack, status

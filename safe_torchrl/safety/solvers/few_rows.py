@@ -31,11 +31,10 @@ from safe_torchrl.safety.solvers.active_set import Polished, State, classify, co
 from safe_torchrl.safety.solvers.options import SolverOptions
 from safe_torchrl.safety.solvers.problem import Problem, cholesky_solve, mtv, mv
 
-RIDGE = 1e-10  # relative ridge of the row-space factor (see row_space_solve)
 
 
 def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Tensor | None, st: State,
-                    rho: float) -> tuple[Tensor, Tensor, Tensor]:
+                    rho: float, ridge: float) -> tuple[Tensor, Tensor, Tensor]:
     """``(a, nu, beta)``: the projection with ``st`` held as equalities, in the caller's units: ``nu``
     [B, K] the row multipliers of ``1/2 ||a - a0||^2 (+ rho/2 sum eps)`` (``rho/2`` on penalized
     rows), ``beta`` [B, n] the signed box multipliers (0 on free coordinates).
@@ -66,7 +65,7 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
     # Duplicate or parallel active rows make S singular: factor it with a ridge relative to each
     # row's own scale, then one refinement step on the unregularized system (the ridge's bias is
     # then ~ridge^2; a consistent singular system still has its exact solution G^T nu).
-    ridge = torch.where(held, diag * (RIDGE * active), 1.0)
+    ridge = torch.where(held, diag * (ridge * active), 1.0)
     L = torch.linalg.cholesky_ex(S + torch.diag_embed(ridge))[0]
     nu = cholesky_solve(rhs, L)
     S = S + torch.diag_embed((~held).to(dtype))
@@ -79,10 +78,10 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
     return a, nu, beta
 
 
-def _round(prob: Problem, st: State, rho: float):
+def _round(prob: Problem, st: State, rho: float, opt: SolverOptions):
     """One equality solve of ``st`` on the detached problem: ``(a, lam, beta)`` in the units of
     :func:`.active_set.classify` (``lam`` for unit-norm rows)."""
-    a, nu, beta = row_space_solve(*prob.detached(), st, rho)
+    a, nu, beta = row_space_solve(*prob.detached(), st, rho, opt.few_rows_ridge)
     return a, nu * prob.norms, beta
 
 
@@ -126,12 +125,12 @@ def _rounds(prob: Problem, st: State, solved, rounds: int, rho: float, opt: Solv
                 keep = moved.nonzero().squeeze(1)
                 part = prob.pick(keep)
                 part_st = new.pick(keep)
-                part_st, part_solved, part_fixed = _rounds(part, part_st, _round(part, part_st, rho), left - 1, rho,
+                part_st, part_solved, part_fixed = _rounds(part, part_st, _round(part, part_st, rho, opt), left - 1, rho,
                                                            opt, sync)
                 solved = tuple(x.index_put((keep,), y) for x, y in zip(solved, part_solved))
                 return st.put(keep, part_st), solved, (~moved).index_put((keep,), part_fixed)
         st = new
-        solved = _round(prob, st, rho)
+        solved = _round(prob, st, rho, opt)
 
 
 def _accurate(prob: Problem, a: Tensor, st: State, tol: float) -> Tensor:
@@ -149,13 +148,14 @@ def few_rows_stage(prob: Problem, *, rho: float, opt: SolverOptions, sync: bool,
     else every round solves every instance."""
     with torch.no_grad():
         st, _ = cold_start(prob, rho)
-        st, (a, lam, beta), fixed = _rounds(prob, st, _round(prob, st, rho), opt.few_rows_rounds, rho, opt, sync)
+        st, (a, lam, beta), fixed = _rounds(prob, st, _round(prob, st, rho, opt), opt.few_rows_rounds, rho, opt, sync)
         ok = fixed & _accurate(prob, a, st, opt.kkt_tol)
     if grad:
         # The same solve through autograd, for the instances that passed; the others (theirs is
         # replaced later) solve a harmless stand-in, so that no singular factor reaches the backward.
         nothing = torch.zeros_like(st.active)
         stand_in = State(nothing, nothing, prob.tight, torch.zeros_like(st.at_lo))
-        a_grad, _, _ = row_space_solve(prob.a0, prob.G, prob.h, prob.lo, prob.hi, st.where(ok, stand_in), rho)
+        a_grad, _, _ = row_space_solve(prob.a0, prob.G, prob.h, prob.lo, prob.hi, st.where(ok, stand_in), rho,
+                                       opt.few_rows_ridge)
         a = torch.where(ok.unsqueeze(-1), a_grad, a)
     return Polished(a, lam, beta, st, ok)

@@ -71,13 +71,13 @@ class InteriorPoint:
     def _start(self):
         a0, G, h, lo, hi = self.a0, self.G, self.h, self.lo, self.hi
         o2, o3, o4, m = self.o2, self.o3, self.o4, self.m
-        s0_min = self.opt.ipm_s0_min
+        s0_min, inset = self.opt.ipm_s0_min, self.opt.ipm_start_inset
         if lo is not None and hi is not None:
-            a = lo + (hi - lo) * ((a0 - lo) / (hi - lo)).clamp(0.1, 0.9)
+            a = lo + (hi - lo) * ((a0 - lo) / (hi - lo)).clamp(inset, 1 - inset)
         elif lo is not None:
-            a = torch.maximum(a0, lo + 0.1)
+            a = torch.maximum(a0, lo + inset)
         elif hi is not None:
-            a = torch.minimum(a0, hi - 0.1)
+            a = torch.minimum(a0, hi - inset)
         else:
             a = a0.clone()
         sz = torch.ones(a0.shape[0], 2 * m, dtype=a0.dtype, device=a0.device)  # [s | z]
@@ -101,10 +101,10 @@ class InteriorPoint:
             s[:, :o2] = gap.clamp(min=s0_min)
             rp[:, :o2] = s[:, :o2] - gap
         if lo is not None:
-            s[:, o3:o4] = 1.0 if self.soft else (a - lo).clamp(min=s0_min)
+            s[:, o3:o4] = self.opt.ipm_soft_box_s0 if self.soft else (a - lo).clamp(min=s0_min)
             rp[:, o3:o4] = s[:, o3:o4] - (a - lo)
         if hi is not None:
-            s[:, o4:m] = 1.0 if self.soft else (hi - a).clamp(min=s0_min)
+            s[:, o4:m] = self.opt.ipm_soft_box_s0 if self.soft else (hi - a).clamp(min=s0_min)
             rp[:, o4:m] = s[:, o4:m] - (hi - a)
         self.a, self.sz, self.rp = a, sz, rp
         self.certified = torch.zeros(a0.shape[0], dtype=torch.bool, device=a0.device)

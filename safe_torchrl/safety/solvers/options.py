@@ -82,6 +82,13 @@ class SolverOptions:
     ipm_mu_min: float = 1e-15
     """An instance whose mean complementarity is below this stops moving (no NaN from a vanishing slack)."""
 
+    ipm_start_inset: float = 0.1
+    """The interior point starts inside the box: the action clipped to this share of the box's
+    width from each bound (with one bound: this distance from it)."""
+
+    ipm_soft_box_s0: float = 1.0
+    """Soft problems: the box slacks' start (the rows' start is primal-feasible, see the code)."""
+
     ipm_s0_min: float = 1.0
     """Hard start: a slack below this starts here, the difference carried as primal residual."""
 
@@ -100,6 +107,14 @@ class SolverOptions:
 
     tight_tol: float = 1e-12
     """A coordinate with ``high - low <= tight_tol`` is fixed at ``low``."""
+
+    few_rows_ridge: float = 1e-10
+    """Relative ridge of the few-row stage's K x K row-space factor (one refinement step follows),
+    so exactly duplicated active rows still factor."""
+
+    row_tol: float = FEASIBILITY_TOL
+    """The row check of every answer (:func:`~.result.rows_satisfied`): row k, divided by its norm,
+    may be violated by ``row_tol * (1 + |h_k| / ||G_k||)``."""
 
     certificate_tol: float = FEASIBILITY_TOL
     """An instance is proved infeasible when, for some y >= 0, min over the box of

@@ -38,10 +38,12 @@ class Projection(NamedTuple):
     status: Tensor | None = None
 
 
-def rows_satisfied(G: Tensor, h: Tensor, action: Tensor, slack: Tensor | None = None) -> Tensor:
+def rows_satisfied(G: Tensor, h: Tensor, action: Tensor, slack: Tensor | None = None,
+                   tol: float = FEASIBILITY_TOL) -> Tensor:
     """Per instance: ``action`` (finite) meets every row of ``G a <= h (+ slack)`` to the tolerance
     the backends share. Scale-invariant: row k, divided by its norm, may be violated by
-    ``FEASIBILITY_TOL * (1 + |h_k| / ||G_k||)`` (a zero row by ``FEASIBILITY_TOL * (1 + |h_k|)``).
+    ``tol * (1 + |h_k| / ||G_k||)`` (a zero row by ``tol * (1 + |h_k|)``; the batched backend passes
+    ``SolverOptions.row_tol``, default ``FEASIBILITY_TOL``).
     [B] bool."""
     with torch.no_grad():
         G, h, action = G.detach().double(), h.detach().double(), action.detach().double()
@@ -50,7 +52,7 @@ def rows_satisfied(G: Tensor, h: Tensor, action: Tensor, slack: Tensor | None = 
             violation = violation - slack.detach().double()
         norms = torch.linalg.vector_norm(G, dim=-1)
         norms = torch.where(norms > 0, norms, torch.ones_like(norms))
-        ok = (violation / norms <= FEASIBILITY_TOL * (1 + h.abs() / norms)).all(-1)
+        ok = (violation / norms <= tol * (1 + h.abs() / norms)).all(-1)
         return ok & torch.isfinite(action).all(-1)
 
 
