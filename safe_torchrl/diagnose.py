@@ -30,6 +30,7 @@ import torch
 from safe_torchrl import keys
 from safe_torchrl.builders import build_constraint
 from safe_torchrl.constraints import ordered_pairs, pairwise_distances
+from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.evaluate import load_run
 from safe_torchrl.metrics import first_episode_mask
 from safe_torchrl.trainer import evaluation_rollout
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     try:
         results = [diagnose(run) for run in args.runs]
-    except ValueError as error:
+    except (SafeTorchRLError, ValueError) as error:  # a damaged, unfinished or missing run: one line
         print(f"error: {error}", file=sys.stderr)
         return 2
     for r in results:
