@@ -69,12 +69,20 @@ def _t975(dof: int) -> float:
     return _T975[dof - 1] if dof <= len(_T975) else 1.96
 
 
-def mean_ci(values: list[float]) -> str:
+def mean_ci(values: list[float], floor: float | None = None) -> str:
+    """``mean (low, high)``: the mean and its 95% t-interval; ``floor`` clips the interval
+    (0 for counts and shares, which cannot be negative)."""
     m = statistics.fmean(values)
     if len(values) < 2:
         return f"{m:.4g}"
     half = _t975(len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
-    return f"{m:.4g} ({m - half:.4g}, {m + half:.4g})"
+    low = m - half if floor is None else max(floor, m - half)
+    return f"{m:.4g} ({low:.4g}, {m + half:.4g})"
+
+
+def is_count(key: str) -> bool:
+    """Metrics that cannot be negative (counts, shares, rates, times)."""
+    return not key.endswith("reward_mean")
 
 
 def settings(metrics: dict) -> dict[str, str]:
@@ -231,7 +239,8 @@ def table(collection: Collection) -> str:
     header = "| case | method | settings | seeds | episodes | " + " | ".join(names) + " |"
     lines = [header, "|" + "---|" * (5 + len(names))]
     for group in collection.groups:
-        cells = [mean_ci(_values(group, key)) if _values(group, key) else "-" for key, _ in columns]
+        cells = [mean_ci(_values(group, key), 0.0 if is_count(key) else None) if _values(group, key) else "-"
+                 for key, _ in columns]
         base = baseline(collection, group)
         for key, _, fmt in ratios:
             num, den = _mean(group, key), _mean(base, key) if base else None
@@ -247,7 +256,8 @@ def legend(collection: Collection) -> str:
     """What the table's cells are, for the top of a table file."""
     few = [g for g in collection.groups if len(g.seeds) < 3]
     lines = ["Each cell: the mean over the group's seeds (column `seeds`), then its 95% t-interval "
-             "(mean +- t(0.975, n-1) * sd / sqrt(n)) in parentheses; one seed: the value alone. Collisions "
+             "(mean +- t(0.975, n-1) * sd / sqrt(n), clipped at 0 for counts, shares and times) in "
+             "parentheses; one seed: the value alone. Collisions "
              "are pair-steps (a colliding pair counted at every step it overlaps), summed over the phase's "
              "episodes. The `vs MADDPG` columns are ratios of means against the unconstrained group with the "
              "same settings."]

@@ -82,3 +82,11 @@ def test_the_table_file_says_what_its_cells_are_and_marks_thin_groups():
     text = legend(Collection([thin], []))
     assert "95% t-interval" in text and "mean over the group's seeds" in text
     assert "Fewer than 3 seeds" in text
+
+
+def test_count_intervals_in_the_table_stop_at_zero():
+    from safe_torchrl.report import is_count, mean_ci
+
+    assert mean_ci([0.0, 0.0, 3.0], floor=0.0).startswith("1 (0, ")
+    assert mean_ci([0.0, 0.0, 3.0]).startswith("1 (-")  # a reward may be negative: no floor
+    assert is_count("test/collisions_total") and not is_count("train/reward_mean")

@@ -1,0 +1,8 @@
+- env.init=unsafe
+- safety.margin=0.35
+- safety=hard
+- safety.infeasible=raw
+- algo.noise=before_layer
+- seed=401
+- threads=1
+- progress=False

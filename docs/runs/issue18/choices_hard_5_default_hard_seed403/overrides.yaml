@@ -1,0 +1,8 @@
+- env.init=unsafe
+- safety.margin=0.35
+- safety=hard
+- safety.infeasible=raw
+- algo.noise=after_layer
+- seed=403
+- threads=1
+- progress=False

@@ -1,0 +1,8 @@
+- env.init=unsafe
+- safety.margin=0.35
+- safety=hard
+- safety.infeasible=least_violation
+- algo.noise=after_layer
+- seed=401
+- threads=1
+- progress=False

@@ -1,0 +1,7 @@
+- env.init=unsafe
+- safety.margin=0.35
+- safety=soft
+- algo.noise=before_layer
+- seed=403
+- threads=1
+- progress=False

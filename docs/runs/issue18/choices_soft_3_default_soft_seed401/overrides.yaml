@@ -1,0 +1,7 @@
+- env.init=unsafe
+- safety.margin=0.35
+- safety=soft
+- algo.noise=after_layer
+- seed=401
+- threads=1
+- progress=False

@@ -1,0 +1,82 @@
+"""The paper's Table 1 shape from paper-scale runs, beside the paper's values.
+
+    python docs/table1.py <run dirs or sweep dirs>... > table.md
+
+One row per case and method: training reward (mean over seeds, 95% t-interval), training
+collision pair-steps (and as a share of the unconstrained row), test collision pair-steps per
+100 episodes, infeasible training episodes, new collisions (training, test), wall time per
+run. Which rows are the paper's algorithm (``safety=paper_*``: the paper's rows, the noise
+after the layer, an infeasible QP executes the raw action) and which are ours is in the
+method column.
+"""
+import statistics
+import sys
+from pathlib import Path
+
+from safe_torchrl.report import collect, mean_ci
+
+# The paper's Table 1 (10 seeds, 8000 episodes), docs/PAPER.md.
+PAPER = {("UI", "none"): (-94.47, 174267, 1386.5, None), ("UI", "hard"): (-84.13, 27210, 137.4, 0.209),
+         ("UI", "soft"): (-136.39, 3977, 52.8, None), ("ED(d=1)", "none"): (-91.97, 194844, 1499.8, None),
+         ("ED(d=1)", "hard"): (-89.74, 112190, 678.1, 0.567), ("ED(d=1)", "soft"): (-86.54, 3899, 40.8, None)}
+ORDER = ["MADDPG", "hard, paper's algorithm", "soft, paper's algorithm", "hard, ours", "soft, ours"]
+
+
+def method(config: dict) -> str:
+    strategy = config["safety"]["strategy"]
+    if strategy == "none":
+        return "MADDPG"
+    paper = config["algo"].get("noise") == "after_layer" and not config["safety"]["model"]["drift"]
+    return f"{strategy}, {'paper' + chr(39) + 's algorithm' if paper else 'ours'}"
+
+
+def values(group, key):
+    out = []
+    for run in group.runs:
+        v = run
+        for part in key.split("."):
+            v = v[part] if part in v else v.get(key)
+            if v is None:
+                break
+        if v is None:
+            v = run.get(key)
+        out.append(float(v))
+    return out
+
+
+def main(roots):
+    collection = collect([Path(r) for r in roots])
+    rows = {}
+    for group in collection.groups:
+        rows[(group.case, method(group.config))] = group
+    lines = ["| case | method | seeds | reward (training) | collisions, training (vs MADDPG) | collisions, test, "
+             "per 100 episodes | infeasible episodes, training | new collisions, training | new collisions, test | "
+             "wall time per run (s) | the paper: reward, collisions training, test, infeasible |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for case in sorted({c for c, _ in rows}):
+        base = rows.get((case, "MADDPG"))
+        base_mean = statistics.fmean(values(base, "train/collisions_total")) if base else None
+        for name in ORDER:
+            group = rows.get((case, name))
+            if group is None:
+                continue
+            collisions = values(group, "train/collisions_total")
+            share = f" ({statistics.fmean(collisions) / base_mean:.1%})" if base_mean else ""
+            per100 = [t * 100 / e for t, e in zip(values(group, "test/collisions_total"), values(group, "test/episodes"))]
+            strategy = group.config["safety"]["strategy"]
+            paper = PAPER.get((case, strategy)) if name == "MADDPG" or "paper" in name else None
+            paper_cell = "-" if paper is None else (f"{paper[0]}, {paper[1]}, {paper[2]}"
+                                                     + (f", {paper[3]:.1%}" if paper[3] is not None else ""))
+            lines.append(" | ".join([
+                f"| {case}", name, str(len(group.seeds)), mean_ci(values(group, "train/reward_mean")),
+                mean_ci(collisions, 0) + share, mean_ci(per100, 0),
+                mean_ci([100 * v for v in values(group, "train/infeasible_episode_fraction")], 0) + "%",
+                mean_ci(values(group, "train/collisions_new"), 0), mean_ci(values(group, "test/collisions_new"), 0),
+                mean_ci(values(group, "wall_time_s"), 0), paper_cell]) + " |")
+    print("\n".join(lines))
+    if collection.skipped:
+        print(f"\n(skipped: {collection.skipped})", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
