@@ -323,11 +323,14 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
             ax.set_xlabel("training episodes")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
         count_axis(axes[1], top.get(axes[1], 0.0))
         several = any(len(g.seeds) > 1 for g in collection.groups if g.case == case)
         fig.suptitle(f"{case}: mean over seeds, band = 95% interval of the mean" if several else f"{case}: one seed")
-        fig.tight_layout()
+        handles, labels = axes[0].get_legend_handles_labels()  # one legend for both, below them
+        rows = math.ceil(len(labels) / 2)
+        fig.set_size_inches(11, 4 + 0.22 * rows)
+        fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
+        fig.tight_layout(rect=(0, 0.22 * rows / (4 + 0.22 * rows) + 0.01, 1, 1))
         slug = case.replace("(", "_").replace(")", "").replace("=", "").replace("+", "_").replace(" ", "_")
         path = out_dir / f"training_{slug}.png"
         fig.savefig(path, dpi=100)

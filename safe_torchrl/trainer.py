@@ -107,8 +107,8 @@ class Trainer:
         for status in ("approximate", "unsolved"):
             self.faults[f"projection_{status}"] = self.faults.get(f"projection_{status}", 0) + counts[status]
         if counts["unsolved"]:
-            log.warning("%d projections neither solved nor proved infeasible: their clipped actions were executed",
-                        counts["unsolved"])
+            log.warning("%d hard projections neither solved nor proved infeasible: the safety.infeasible fallback "
+                        "(%s) was executed", counts["unsolved"], as_str(self.cfg.safety.infeasible))
 
     # -- training -------------------------------------------------------------
     def update(self) -> dict[str, float]:
