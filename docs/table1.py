@@ -4,7 +4,7 @@
 
 One row per case and method: training reward (mean over seeds, 95% t-interval), training
 collision pair-steps (and as a share of the unconstrained row), test collision pair-steps per
-100 episodes, infeasible training episodes, new collisions (training, test), wall time per
+100 episodes, infeasible training episodes, new collisions (training, test), training time per
 run. Which rows are the paper's algorithm (``safety=paper_*``: the paper's rows, the noise
 after the layer, an infeasible QP executes the raw action) and which are ours is in the
 method column.
@@ -51,7 +51,7 @@ def main(roots):
         rows[(group.case, method(group.config))] = group
     lines = ["| case | method | seeds | reward (training) | collisions, training (vs MADDPG) | collisions, test, "
              "per 100 episodes | infeasible episodes, training | new collisions, training | new collisions, test | "
-             "wall time per run (s) | the paper: reward, collisions training, test, infeasible |",
+             "training time per run (s) | the paper: reward, collisions training, test, infeasible |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for case in sorted({c for c, _ in rows}):
         base = rows.get((case, "MADDPG"))
@@ -72,7 +72,7 @@ def main(roots):
                 mean_ci(collisions, 0) + share, mean_ci(per100, 0),
                 mean_ci([100 * v for v in values(group, "train/infeasible_episode_fraction")], 0) + "%",
                 mean_ci(values(group, "train/collisions_new"), 0), mean_ci(values(group, "test/collisions_new"), 0),
-                mean_ci(values(group, "wall_time_s"), 0), paper_cell]) + " |")
+                mean_ci(values(group, "timing.train_s"), 0), paper_cell]) + " |")
     print("\n".join(lines))
     if collection.skipped:
         print(f"\n(skipped: {collection.skipped})", file=sys.stderr)

@@ -1,0 +1,5 @@
+- experiment=paper_ed
+- safety=paper_hard
+- seed=12
+- threads=1
+- progress=False

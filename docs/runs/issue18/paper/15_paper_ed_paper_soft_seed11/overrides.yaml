@@ -1,0 +1,5 @@
+- experiment=paper_ed
+- safety=paper_soft
+- seed=11
+- threads=1
+- progress=False

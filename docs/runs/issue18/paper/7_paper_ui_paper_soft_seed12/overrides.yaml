@@ -1,0 +1,5 @@
+- experiment=paper_ui
+- safety=paper_soft
+- seed=12
+- threads=1
+- progress=False
