@@ -1,0 +1,7 @@
+- experiment=paper_ed
+- safety=soft
+- safety.infeasible=least_violation
+- algo.noise=before_layer
+- seed=12
+- threads=1
+- progress=False

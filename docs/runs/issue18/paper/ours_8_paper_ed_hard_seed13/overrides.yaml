@@ -1,0 +1,7 @@
+- experiment=paper_ed
+- safety=hard
+- safety.infeasible=least_violation
+- algo.noise=before_layer
+- seed=13
+- threads=1
+- progress=False
