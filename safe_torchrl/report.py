@@ -17,6 +17,7 @@ import json
 import math
 import statistics
 import sys
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -327,9 +328,12 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
         several = any(len(g.seeds) > 1 for g in collection.groups if g.case == case)
         fig.suptitle(f"{case}: mean over seeds, band = 95% interval of the mean" if several else f"{case}: one seed")
         handles, labels = axes[0].get_legend_handles_labels()  # one legend for both, below them
-        rows = math.ceil(len(labels) / 2)
+        columns = 2 if max(map(len, labels), default=0) <= 60 else 1
+        labels = [textwrap.fill(label, 150 // columns) for label in labels]
+        rows = sum(label.count("\n") + 1 for label in labels[::columns]) if columns == 1 else math.ceil(
+            len(labels) / 2)
         fig.set_size_inches(11, 4 + 0.22 * rows)
-        fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
+        fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8, frameon=False)
         fig.tight_layout(rect=(0, 0.22 * rows / (4 + 0.22 * rows) + 0.01, 1, 1))
         slug = case.replace("(", "_").replace(")", "").replace("=", "").replace("+", "_").replace(" ", "_")
         path = out_dir / f"training_{slug}.png"
