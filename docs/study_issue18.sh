@@ -6,7 +6,8 @@
 # 2. The paper-scale table (8000 episodes), UI and ED, seeds 11-13: unconstrained, the paper's
 #    algorithm (safety=paper_hard|paper_soft: the paper's rows, noise after the layer) and ours
 #    (safety=hard|soft). Ours run last, once docs/runs/issue18/hard_infeasible names hard's
-#    default and docs/runs/issue18/our_noise the noise order (chosen from part 1; the script waits for both).
+#    default and docs/runs/issue18/our_noise the noise order (chosen from part 1; the script waits for both;
+#    the committed files hold the choices the data made: least_violation, before_layer).
 set -e
 cd "$(dirname "$0")/.."
 export SAFE_TORCHRL_CACHE=${SAFE_TORCHRL_CACHE:-$PWD/.cache/models}

@@ -8,7 +8,7 @@ collision count equals the run's ``test/collisions_total``), and sorts every new
 contact (an unordered pair at >= 2 * radius that is closer after the step) by its
 cause at the step before:
 
-- ``infeasible``: the hard QP had no solution and the clipped raw action went through;
+- ``infeasible``: the hard QP had no solution and its fallback (``safety.infeasible``) went through;
 - ``slack``: the soft QP chose to break one of the pair's rows (slack > 1e-6);
 - ``disturbance``: the layer's action kept the predicted distance at contact or above,
   but with the executed (disturbed) action the model itself predicts contact;
