@@ -19,7 +19,7 @@ from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner
-from safe_torchrl.maddpg import STATE_ACTION_VALUE, make_actor
+from safe_torchrl.maddpg import STATE_ACTION_VALUE, actor_loss_from_critic, make_actor
 
 
 class LocalCritics(nn.Module):
@@ -56,13 +56,7 @@ class IDDPGLoss(DDPGLoss):
         td_copy = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
         with self.actor_network_params.to_module(self.actor_network):
             td_copy = self.actor_network(td_copy)
-        td_copy = self.action_projection(td_copy)
-        with self.value_network_params.detach().to_module(self.value_network):  # the critic is not trained here
-            td_copy = self.value_network(td_copy)
-        loss_actor = -td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)
-        if self.reduction == "none":
-            return loss_actor, {}
-        return (loss_actor.sum() if self.reduction == "sum" else loss_actor.mean()), {}
+        return actor_loss_from_critic(self, self.action_projection(td_copy))
 
 
 def build_learner(algo, n_agents: int, obs_dim: int, action_dim: int, device, action_projection=None) -> Learner:

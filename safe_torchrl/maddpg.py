@@ -94,6 +94,17 @@ def own_action_only(own: Tensor, others: Tensor) -> Tensor:
     return torch.where(eye, own.unsqueeze(-3), others.detach().unsqueeze(-3))
 
 
+def actor_loss_from_critic(loss: DDPGLoss, td: TensorDictBase) -> tuple[Tensor, dict]:
+    """-Q of ``td`` (observations and the actors' actions set) under ``loss``'s critic, detached
+    (the critic is not trained by the actor loss), reduced as ``loss.reduction`` says."""
+    with loss.value_network_params.detach().to_module(loss.value_network):
+        td = loss.value_network(td)
+    loss_actor = -td.get(loss.tensor_keys.state_action_value).squeeze(-1)
+    if loss.reduction == "none":
+        return loss_actor, {}
+    return (loss_actor.sum() if loss.reduction == "sum" else loss_actor.mean()), {}
+
+
 class MADDPGLoss(DDPGLoss):
     """TorchRL's ``DDPGLoss`` with MADDPG's actor update.
 
@@ -135,12 +146,7 @@ class MADDPGLoss(DDPGLoss):
         if self.action_projection is not None:
             joint = self._project_rows(td_copy, joint)
         td_copy.set(action_key, joint)
-        with self.value_network_params.detach().to_module(self.value_network):  # the critic is not trained here
-            td_copy = self.value_network(td_copy)
-        loss_actor = -td_copy.get(self.tensor_keys.state_action_value).squeeze(-1)
-        if self.reduction == "none":
-            return loss_actor, {}
-        return (loss_actor.sum() if self.reduction == "sum" else loss_actor.mean()), {}
+        return actor_loss_from_critic(self, td_copy)
 
     def _project_rows(self, td: TensorDictBase, joint: Tensor) -> Tensor:
         """Pass each critic's joint action [*B, N, N, m] through ``action_projection``."""

@@ -7,10 +7,10 @@ import torch
 from tensordict import TensorDict
 
 from safe_torchrl import keys
-from safe_torchrl import trainer as trainer_module
 from safe_torchrl.algorithms import ALGORITHMS, build_learner
 from safe_torchrl.config import validate
 from safe_torchrl.trainer import train
+from test_checkpoint import _interrupted
 from test_train import _cfg, _run_metrics
 
 CASES = {"nominal": [], "UI": ["env.init=unsafe"], "ED": ["env.disturbance=1.0"]}
@@ -48,18 +48,7 @@ def test_the_iddpg_critic_of_agent_i_reads_agent_i_only():
 def test_iddpg_resumed_equals_uninterrupted(tmp_path, monkeypatch):
     overrides = ["algo=iddpg", "safety=soft", "env.init=unsafe", "episodes=16"]
     full = train(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "full")
-    real_update, calls = trainer_module.Trainer.update, {"n": 0}
-
-    def update(self):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("killed")
-        return real_update(self)
-
-    monkeypatch.setattr(trainer_module.Trainer, "update", update)
-    with pytest.raises(KeyboardInterrupt):
-        train(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "cut")
-    monkeypatch.setattr(trainer_module.Trainer, "update", real_update)
+    _interrupted(tmp_path, monkeypatch, stop_at_update=3, overrides=overrides)
     resumed = train(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "cut", resume=True)
     assert resumed["resumed_from_iteration"] == 2
     assert _run_metrics(resumed) == _run_metrics(full)

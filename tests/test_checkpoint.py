@@ -20,8 +20,8 @@ from test_train import ROOT, _cfg, _run_metrics
 OVERRIDES = ["safety=hard", "env.init=unsafe", "episodes=24", "safety.margin=0.5", "env.goal_tolerance=0.7"]
 
 
-def _interrupted(tmp_path, monkeypatch, stop_at_update: int):
-    """Run OVERRIDES until the ``stop_at_update``-th iteration's updates, as if killed there."""
+def _interrupted(tmp_path, monkeypatch, stop_at_update: int, overrides=OVERRIDES):
+    """Run ``overrides`` until the ``stop_at_update``-th iteration's updates, as if killed there."""
     real_update, calls = trainer_module.Trainer.update, {"n": 0}
 
     def update(self):
@@ -32,7 +32,7 @@ def _interrupted(tmp_path, monkeypatch, stop_at_update: int):
 
     monkeypatch.setattr(trainer_module.Trainer, "update", update)
     with pytest.raises(KeyboardInterrupt):
-        train(_cfg(*OVERRIDES, cache=tmp_path / "cache"), tmp_path / "cut")
+        train(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "cut")
     monkeypatch.setattr(trainer_module.Trainer, "update", real_update)
 
 

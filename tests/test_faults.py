@@ -11,22 +11,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
 from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError
-from safe_torchrl.config import register_configs, validate
+from safe_torchrl.config import validate
 from safe_torchrl.errors import RunOutputError
-
-ROOT = Path(__file__).resolve().parents[1]
-register_configs()
-
-
-def _cfg(*overrides, cache=None):
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["experiment=smoke", *overrides])
-    if cache is not None:
-        cfg.safety.model.cache_dir = str(cache)
-    return cfg
+from test_train import ROOT, _cfg
 
 
 def _files(run: Path) -> dict[str, bytes]:

@@ -3,33 +3,18 @@
 The noise order of Algorithm 1, the penalty's scale, exactly ``test_episodes`` test episodes,
 per-agent gradient clipping, and what an infeasible hard QP executes.
 """
-from pathlib import Path
-
 import cvxpy as cp
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 from safe_torchrl import keys
-from safe_torchrl.config import register_configs, validate
 from safe_torchrl.maddpg import clip_grad_norm_per_agent, make_actor
 from safe_torchrl.metrics import first_episode_mask
 from safe_torchrl.safety.projection import LEAST_VIOLATION_RHO, Status, project
 from safe_torchrl.trainer import Trainer, evaluation_metrics
-
-ROOT = Path(__file__).resolve().parents[1]
-register_configs()
-
-
-def _cfg(*overrides, cache=None):
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["experiment=smoke", *overrides])
-    if cache is not None:
-        cfg.safety.model.cache_dir = str(cache)
-    validate(cfg)
-    return cfg
+from test_train import _cfg
 
 
 # -- noise order ---------------------------------------------------------------------------------
