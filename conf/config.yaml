@@ -1,9 +1,9 @@
-# Safe MADDPG on VMAS navigation. Every key is typed by safe_torchrl/config.py.
+# Safe multi-agent RL on VMAS navigation (MADDPG by default). Every key is typed by safe_torchrl/config.py.
 defaults:
   - config_schema
   - env: navigation
+  - algo: maddpg  # before safety: the paper presets set algo.noise on the chosen learner's config
   - safety: soft
-  - algo: maddpg
   - experiment: default
   - _self_
 
@@ -11,14 +11,16 @@ hydra:
   help:  # python train.py --help
     app_name: safe_torchrl
     template: |-
-      safe_torchrl: Safe MADDPG on VMAS navigation, with a learned safety layer (README.md).
+      safe_torchrl: safe multi-agent RL on VMAS navigation, with a learned safety layer (README.md).
 
       Usage: python train.py [key=value ...]     one run, into outputs/<date>/<time>_<experiment>_<safety>_seed<seed>/
              python train.py -m [key=a,b ...]    a sweep, into multirun/<date>/<time>/
 
       Groups (key=option):
-        safety=soft|hard|none             soft (default) or hard MADDPG with our rows, or unconstrained
+        safety=soft|hard|none             soft (default) or hard layer with our rows, or unconstrained
         safety=paper_soft|paper_hard      the same with the paper's rows (no drift, decay, robust rows or reserve)
+        safety=lagrangian                 no layer: the Lagrangian baseline (a cost and a multiplier; algo=mappo|ippo)
+        algo=maddpg|iddpg|mappo|ippo      the learner: MADDPG (default), independent DDPG, MAPPO, IPPO
         experiment=default|smoke|paper_ui|paper_ed|scale
                                           default: 2000 episodes (<= 10 min on 2 cores); smoke: seconds;
                                           paper_*: the paper's case studies at 8000 episodes;
@@ -30,7 +32,8 @@ hydra:
         seed=3 episodes=2000 test_episodes=100 device=cpu|cuda threads=1 progress=false logger=csv|tensorboard|wandb
         env.init=safe|unsafe (UI)  env.disturbance=1.0 (ED)  env.n_agents=3  env.num_envs=100
         safety.margin=0.33 safety.rho=500 safety.decay=0.5 safety.robust=true safety.error_margin=0.02
-        safety.infeasible=raw|least_violation (hard) algo.noise=before_layer|after_layer
+        safety.infeasible=raw|least_violation (hard) algo.noise=before_layer|after_layer (maddpg, iddpg)
+        safety.cost_budget=0 safety.lambda_lr=0.05 (lagrangian) algo.epochs=20 algo.minibatch_size=3000 (mappo, ippo)
         safety.model.drift=true safety.differentiable=false safety.solver=batched|cvxpylayers
         test_every=null (4 periodic tests) checkpoint_every=1 resume=<run dir> (continue a run)
 

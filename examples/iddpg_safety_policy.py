@@ -23,7 +23,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from safe_torchrl.constraints import CollisionAvoidance, count_collisions
 from safe_torchrl.envs import make_env, per_agent_flags
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
-from safe_torchrl.maddpg import make_actor
+from safe_torchrl.algorithms.common import make_actor
 from safe_torchrl.safety.data import collect_random_transitions
 from safe_torchrl.safety.fit import fit_constraint_model
 from safe_torchrl.safety.layer import SafetyLayer

@@ -12,22 +12,18 @@ from dataclasses import dataclass
 
 import torch
 from omegaconf import DictConfig
-from tensordict.nn import TensorDictSequential
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers import RandomSampler
+from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase, InitTracker
-from torchrl.objectives import SoftUpdate
 
 from safe_torchrl import keys
-from safe_torchrl.algorithms import Learner, build_learner
+from safe_torchrl.algorithms import Learner, LearnerSpec, build_learner
 from safe_torchrl.checkpoint import EnvSnapshot
 from safe_torchrl.config import as_str
 from safe_torchrl.constraints import CollisionAvoidance
 from safe_torchrl.envs import make_env
 from safe_torchrl.envs.navigation import make_env_kwargs
-from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.fitting import FittedModel, constraint_model, constraint_model_config, fit_agents
-from safe_torchrl.safety.layer import SafetyLayer
+from safe_torchrl.safety.layer import SafetyLayer, SafetyTransform
 
 __all__ = ["Parts", "Safety", "build_constraint", "build_env", "build_parts", "build_safety", "build_safety_layer",
            "constraint_model", "constraint_model_config", "fit_agents"]
@@ -67,7 +63,7 @@ class Safety:
 
 def build_safety(cfg: DictConfig, device) -> Safety:
     """The fitted constraint model (cache or fit) and the layers built on it (nothing for ``safety=none``)."""
-    if as_str(cfg.safety.strategy) == "none":
+    if as_str(cfg.safety.strategy) in ("none", "lagrangian"):
         return Safety()
     fitted = constraint_model(cfg)
     model = fitted.model.to(device)
@@ -80,42 +76,60 @@ def build_safety(cfg: DictConfig, device) -> Safety:
 class Parts:
     """Everything a training run is made of, wired: the trainer only runs them."""
 
-    env: EnvBase  # the training env: the navigation env, InitTracker, then the snapshot a checkpoint reads
+    env: EnvBase  # the training env: navigation, InitTracker, [the layer, on-policy], then the snapshot a checkpoint reads
     snapshot: EnvSnapshot
     safety: Safety
-    learner: Learner
-    exploration: OrnsteinUhlenbeckNoise
-    policy: TensorDictSequential  # what the collector runs: actor, noise and layer in algo.noise's order
-    actor_optim: torch.optim.Optimizer
-    critic_optim: torch.optim.Optimizer
-    target_update: SoftUpdate
-    buffer: TensorDictReplayBuffer  # executed transitions (trainer.executed_transitions)
+    learner: Learner  # its networks, losses, optimizers, exploration and buffer
+    policy: TensorDictModule  # what the collector runs (learner.collection_policy)
+
+
+def build_lagrangian_cost(cfg: DictConfig):
+    """safety=lagrangian's per-agent step cost [E, T, N, 1] of a batch: 1 where, after the step,
+    the agent is within ``safety.margin`` of another agent (the set the layer keeps agents out of),
+    else 0. An indicator rather than the violation's depth: the budget then reads as margin-violating
+    steps per episode, the quantity the layer's rows drive to 0, on the same footing for every task."""
+    constraint, margin = build_constraint(cfg), float(cfg.safety.margin)
+
+    def cost(batch):
+        positions = constraint.positions(batch.get(("next", *keys.OBSERVATION)))  # [*B, N, 2]
+        distance = torch.cdist(positions, positions)
+        distance = distance + torch.eye(distance.shape[-1], device=distance.device) * 1e9
+        return (distance.min(-1).values < margin).to(positions.dtype).unsqueeze(-1)
+
+    return cost
+
+
+def learner_spec(cfg: DictConfig, env: EnvBase, safety: Safety) -> LearnerSpec:
+    """What the learner is told about the run: sizes from ``env``'s specs, the schedule's length,
+    the differentiable layer (if any) and, for safety=lagrangian, the cost and its budget."""
+    lagrangian = as_str(cfg.safety.strategy) == "lagrangian"
+    return LearnerSpec(n_agents=cfg.env.n_agents, observation_dim=env.observation_spec[keys.OBSERVATION].shape[-1],
+                       action_dim=env.full_action_spec[keys.ACTION].shape[-1], device=torch.device(cfg.device),
+                       iterations=math.ceil(cfg.episodes / cfg.env.num_envs),
+                       frames_per_batch=cfg.env.num_envs * cfg.env.max_steps, episode_steps=cfg.env.max_steps,
+                       action_projection=safety.projection,
+                       cost=build_lagrangian_cost(cfg) if lagrangian else None,
+                       cost_budget=float(cfg.safety.cost_budget), lambda_init=float(cfg.safety.lambda_init),
+                       lambda_lr=float(cfg.safety.lambda_lr))
+
+
+def build_actor(cfg: DictConfig) -> TensorDictModule:
+    """The deployed policy of a run of ``cfg`` (untrained: load its actor.pt), sized by the env's specs."""
+    env = build_env(cfg, num_envs=1, seed=cfg.seed, device=cfg.device)
+    actor = build_learner(cfg.algo, learner_spec(cfg, env, Safety())).actor
+    env.close()
+    return actor
 
 
 def build_parts(cfg: DictConfig) -> Parts:
     """A run's parts from its config, drawing from the streams ``seed_everything(cfg.seed)`` set
     (the constraint model's fit or load runs on its own streams and leaves them as they were)."""
-    algo, device = cfg.algo, torch.device(cfg.device)
     snapshot = EnvSnapshot()
-    env = build_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed, device=cfg.device).append_transform(
-        InitTracker()).append_transform(snapshot)
-    obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
-    act_dim = env.full_action_spec[keys.ACTION].shape[-1]
-    safety = build_safety(cfg, device)
-    learner = build_learner(algo, cfg.env.n_agents, obs_dim, act_dim, device, action_projection=safety.projection)
-    exploration = OrnsteinUhlenbeckNoise(theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
-                                         sigma_end=algo.ou_sigma_end,
-                                         annealing_steps=math.ceil(cfg.episodes / cfg.env.num_envs), device=device)
-    # algo.noise: ours filters the noise through the layer; the paper's Algorithm 1 adds it to the safe action.
-    layer = [safety.layer] if safety.layer is not None else []
-    steps = ([learner.actor, *layer, exploration] if as_str(algo.noise) == "after_layer"
-             else [learner.actor, exploration, *layer])
-    loss = learner.loss
-    return Parts(
-        env=env, snapshot=snapshot, safety=safety, learner=learner, exploration=exploration,
-        policy=TensorDictSequential(*steps),
-        actor_optim=torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr),
-        critic_optim=torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=algo.critic_lr),
-        target_update=SoftUpdate(loss, tau=algo.tau),
-        buffer=TensorDictReplayBuffer(storage=LazyTensorStorage(algo.buffer_size, device=device),
-                                      sampler=RandomSampler(), batch_size=algo.batch_size))
+    env = build_env(cfg, num_envs=cfg.env.num_envs, seed=cfg.seed, device=cfg.device).append_transform(InitTracker())
+    safety = build_safety(cfg, torch.device(cfg.device))
+    learner = build_learner(cfg.algo, learner_spec(cfg, env, safety))
+    if learner.on_policy and safety.layer is not None:  # the layer is part of the env: the batch keeps what was sampled
+        env = env.append_transform(SafetyTransform(safety.layer))
+    env = env.append_transform(snapshot)
+    policy = learner.collection_policy(None if learner.on_policy else safety.layer)
+    return Parts(env=env, snapshot=snapshot, safety=safety, learner=learner, policy=policy)

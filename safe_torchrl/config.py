@@ -27,6 +27,7 @@ class Strategy(str, Enum):
     none = "none"
     hard = "hard"
     soft = "soft"
+    lagrangian = "lagrangian"
 
 
 class Solver(str, Enum):
@@ -118,7 +119,9 @@ class NeighboursConfig:
 class SafetyConfig:
     """The safety layer: ``strategy`` none (unconstrained), hard or soft."""
 
-    strategy: Strategy = Strategy.soft  # none (unconstrained), hard (Eq. 3) or soft (Eq. 4, slack + L1 penalty)
+    # none (unconstrained), hard (Eq. 3), soft (Eq. 4, slack + L1 penalty), or lagrangian (no layer: a
+    # cost and a multiplier in the on-policy learner's objective)
+    strategy: Strategy = Strategy.soft
     margin: float = 0.33  # the distance the layer keeps between agent centres (the constraint bound C)
     rho: float = 500.0  # against 1/2 ||safe - raw||^2: the authors' code's 1000 is safety=paper_soft's
     # projection backend: batched (exact, certified, pure torch) or cvxpylayers (the reference)
@@ -129,30 +132,21 @@ class SafetyConfig:
     robust: bool = True  # tighten every row by the worst case of env.disturbance (robust rows)
     error_margin: float = 0.02  # distance kept in reserve for the constraint model's prediction error
     differentiable: bool = False  # also project inside the actor loss
+    # safety=lagrangian: the expected constraint cost per episode and agent the multiplier holds
+    # the policy to (a step costs 1 when the agent is within safety.margin of another agent)
+    cost_budget: float = 0.0
+    lambda_init: float = 0.0  # safety=lagrangian: the multiplier's start value
+    lambda_lr: float = 0.05  # safety=lagrangian: the dual-ascent step on (episode cost - budget)
     neighbours: NeighboursConfig = field(default_factory=NeighboursConfig)
     model: ConstraintModelConfig = field(default_factory=ConstraintModelConfig)
 
 
 @dataclass
 class AlgoConfig:
-    """MADDPG with the values of the authors' code (docs/PAPER.md)."""
+    """What every algorithm's config has: its name. Each algorithm's own keys are in its config
+    class, a subclass of this one (registered with it, :mod:`safe_torchrl.algorithms`)."""
 
-    name: str = "maddpg"  # the learner: maddpg or iddpg (safe_torchrl/algorithms.py)
-    actor_hidden: list[int] = field(default_factory=lambda: [100, 100])  # hidden widths of each agent's actor
-    # hidden widths of each agent's centralized critic
-    critic_hidden: list[int] = field(default_factory=lambda: [500, 500])
-    actor_lr: float = 1e-4  # Adam learning rate of the actors
-    critic_lr: float = 1e-3  # Adam learning rate of the critics
-    gamma: float = 0.99  # discount factor
-    tau: float = 0.01  # soft target-update rate
-    batch_size: int = 128  # replay minibatch size
-    buffer_size: int = 30000  # replay buffer capacity (transitions)
-    updates_per_iteration: int = 50  # gradient steps after each iteration's collection
-    ou_theta: float = 0.15  # Ornstein-Uhlenbeck mean reversion of the exploration noise
-    ou_sigma_init: float = 0.7  # noise scale at the first iteration (annealed linearly)
-    ou_sigma_end: float = 0.05  # noise scale at the last iteration
-    max_grad_norm: Optional[float] = None  # per agent and per critic
-    noise: NoisePlacement = NoisePlacement.before_layer  # the exploration noise before or after the safety layer
+    name: str = "maddpg"  # the learner (safe_torchrl/algorithms: maddpg, iddpg, mappo, ippo)
 
 
 @dataclass
@@ -195,8 +189,12 @@ def register_configs() -> None:
     its own directory)."""
     if not OmegaConf.has_resolver("if_set"):
         OmegaConf.register_new_resolver("if_set", lambda value, when_set, otherwise: when_set if value else otherwise)
+    from safe_torchrl.algorithms import ALGORITHMS, config_class
+
     cs = ConfigStore.instance()
     cs.store(name="config_schema", node=ConfigSchema)
+    for name in ALGORITHMS:  # conf/algo/<name>.yaml starts from <name>_schema
+        cs.store(group="algo", name=f"{name}_schema", node=config_class(name))
 
 
 # Random sequential placement of disks (what VMAS does for a safe start, retrying each agent
@@ -245,9 +243,13 @@ def per_pair_fit_bytes(n_agents: int, model) -> int:
     return 4 * (4 * params + data + activations)
 
 
-def _check(ok: bool, key: str, value: Any, rule: str) -> None:
+def check_value(ok: bool, key: str, value: Any, rule: str) -> None:
+    """Refuse ``key=value`` unless ``ok``, saying the rule (and so the fix): every config check's form."""
     if not ok:
         raise ValueError(f"config: {key}={value!r} is invalid: {rule}")
+
+
+_check = check_value
 
 
 # Python packages the optional loggers need.
@@ -266,9 +268,17 @@ def _leaves(node: Any, prefix: str = ""):
         yield prefix.rstrip("."), node
 
 
+def run_schema(algo_name: str) -> DictConfig:
+    """The schema of a run of algorithm ``algo_name``: :class:`ConfigSchema` with that algorithm's
+    config class in ``algo`` (what a stored run's config is merged into to read it back)."""
+    from safe_torchrl.algorithms import config_class
+
+    return OmegaConf.merge(OmegaConf.structured(ConfigSchema), {"algo": OmegaConf.structured(config_class(algo_name))})
+
+
 def unknown_keys(cfg: DictConfig) -> list[str]:
     """Keys of ``cfg`` (outside ``hydra``) that the schema does not define, e.g. added with ``+``."""
-    schema = OmegaConf.structured(ConfigSchema)
+    schema = run_schema(OmegaConf.select(cfg, "algo.name"))
 
     def walk(node, reference, prefix):
         for key in node:
@@ -302,8 +312,17 @@ def _check_device(device: str) -> None:
 
 def validate(cfg: DictConfig | ConfigSchema) -> None:
     """Range and cross-field checks; raises ValueError naming the key, the value and the fix."""
+    from safe_torchrl.algorithms import ALGORITHMS, check_config, config_class
+
     if not isinstance(cfg, DictConfig):
         cfg = OmegaConf.structured(cfg)
+    name = OmegaConf.select(cfg, "algo.name")
+    _check(name in ALGORITHMS, "algo.name", name,
+           f"choose one of {sorted(ALGORITHMS)} (algo=<name> picks conf/algo/<name>.yaml)")
+    node_type = OmegaConf.get_type(cfg.algo)
+    _check(node_type in (None, dict, AlgoConfig) or issubclass(config_class(name), node_type), "algo.name", name,
+           f"the algo group holds {getattr(node_type, '__name__', node_type)}'s keys; pick the learner with "
+           f"algo={name} (its conf/algo/{name}.yaml), not algo.name={name}")
     extra = unknown_keys(cfg)
     if extra:
         raise ValueError(f"config: {', '.join(extra)} is not a key of the schema (added with '+'?): check the "
@@ -369,27 +388,11 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
            "use >= 1 epochs, or null for no early stopping")
     _check(model.patience is None or model.val_fraction > 0, "safety.model.patience", model.patience,
            "early stopping needs a validation share: set safety.model.val_fraction > 0, or patience=null")
-    _check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
-    _check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
-    for key in ("batch_size", "buffer_size"):
-        _check(algo[key] >= 1, f"algo.{key}", algo[key], "it must be >= 1")
-    _check(algo.updates_per_iteration >= 0, "algo.updates_per_iteration", algo.updates_per_iteration,
-           "it must be >= 0")
-    from safe_torchrl.algorithms import ALGORITHMS
-
-    _check(algo.name in ALGORITHMS, "algo.name", algo.name,
-           f"choose one of {sorted(ALGORITHMS)} (algo=<name> picks conf/algo/<name>.yaml)")
-    for key in ("actor_lr", "critic_lr"):
-        _check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
-    for key in ("actor_hidden", "critic_hidden"):
-        _check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
-               "give at least one hidden layer width, each >= 1")
-    _check(algo.max_grad_norm is None or algo.max_grad_norm > 0, "algo.max_grad_norm", algo.max_grad_norm,
-           "use a norm > 0, or null for no clipping")
-    _check(0 < algo.ou_theta <= 1, "algo.ou_theta", algo.ou_theta, "the OU mean reversion must be in (0, 1]")
-    _check(algo.ou_sigma_init >= 0, "algo.ou_sigma_init", algo.ou_sigma_init, "it must be >= 0")
-    _check(0 <= algo.ou_sigma_end <= algo.ou_sigma_init, "algo.ou_sigma_end", algo.ou_sigma_end,
-           f"it must be in [0, algo.ou_sigma_init={algo.ou_sigma_init}]")
+    _check(safety.cost_budget >= 0, "safety.cost_budget", safety.cost_budget,
+           "the expected cost per episode cannot be negative; use a budget >= 0 (0: no margin violations)")
+    _check(safety.lambda_init >= 0, "safety.lambda_init", safety.lambda_init, "the multiplier starts at >= 0")
+    _check(safety.lambda_lr >= 0, "safety.lambda_lr", safety.lambda_lr, "use a dual step >= 0 (0: a fixed lambda)")
+    check_config(cfg)  # the algorithm's own keys (its module's check_config)
     _check(cfg.episodes >= 1, "episodes", cfg.episodes, "train for at least 1 episode")
     _check(cfg.test_episodes >= 0, "test_episodes", cfg.test_episodes, "it must be >= 0")
     _check(cfg.test_every is None or cfg.test_every >= 0, "test_every", cfg.test_every,

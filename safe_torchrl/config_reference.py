@@ -20,12 +20,33 @@ from safe_torchrl import config
 GROUPS = [("", config.ConfigSchema, "the run"), ("env.", config.EnvConfig, "the environment (VMAS navigation)"),
           ("safety.", config.SafetyConfig, "the safety layer"),
           ("safety.model.", config.ConstraintModelConfig, "the constraint model: its data set and fit"),
-          ("safety.neighbours.", config.NeighboursConfig, "which pairs get rows"),
-          ("algo.", config.AlgoConfig, "the learner (MADDPG)")]
+          ("safety.neighbours.", config.NeighboursConfig, "which pairs get rows")]
+
+
+def algorithm_groups() -> list[tuple[str, type, str, object]]:
+    """One ``algo.`` section per registered algorithm: (prefix, config class, title, the module
+    whose ``check_config`` holds its rules)."""
+    from safe_torchrl.algorithms import ALGORITHMS, algorithm_module, config_class
+
+    groups = []
+    for name, entry in ALGORITHMS.items():
+        check = getattr(algorithm_module(name), "check_config", None)
+        groups.append(("algo.", config_class(name), f"`algo={name}`, the {entry.display_name} learner",
+                       inspect.getmodule(check) if check else None))
+    return groups
 
 
 def field_comments(cls) -> dict[str, str]:
-    """The comment on each field's line, or the comment lines right above it."""
+    """The comment on each field's line, or the comment lines right above it (a subclass's own
+    comment over its base's)."""
+    comments: dict[str, str] = {}
+    for base in reversed(cls.__mro__):
+        if dataclasses.is_dataclass(base) and base is not object:
+            comments.update({k: v for k, v in _own_field_comments(base).items() if v or k not in comments})
+    return comments
+
+
+def _own_field_comments(cls) -> dict[str, str]:
     lines, _ = inspect.getsourcelines(cls)
     comments, above = {}, []
     for line in lines:
@@ -41,23 +62,36 @@ def field_comments(cls) -> dict[str, str]:
     return comments
 
 
+def _field(expression: ast.AST) -> str:
+    """An f-string field of a rule: its value where it needs no run (the registry's names), else
+    ``<expression>`` (the value the message names when it is raised)."""
+    from safe_torchrl.algorithms import ALGORITHMS
+
+    text = ast.unparse(expression)
+    if text == "sorted(ALGORITHMS)":
+        return str(sorted(ALGORITHMS))
+    return f"<{text}>"
+
+
 def _literal(node: ast.AST) -> str:
-    """A rule message's text: string constants as they are, f-string fields as ``{expression}``."""
+    """A rule message's text: string constants as they are, f-string fields by :func:`_field`."""
     if isinstance(node, ast.Constant) and isinstance(node.value, str):
         return node.value
     if isinstance(node, ast.JoinedStr):
-        return "".join(v.value if isinstance(v, ast.Constant) else "{" + ast.unparse(v.value) + "}"
-                       for v in node.values)
+        return "".join(v.value if isinstance(v, ast.Constant) else _field(v.value) for v in node.values)
     if isinstance(node, ast.BinOp):
         return _literal(node.left) + _literal(node.right)
     return ast.unparse(node)
 
 
-def validation_rules() -> dict[str, list[str]]:
-    """Per key, the rules of the ``_check(ok, key, value, rule)`` calls in safe_torchrl.config."""
+CHECK_NAMES = ("_check", "check", "check_value")  # the names config checks call check_value by
+
+
+def validation_rules(module=config) -> dict[str, list[str]]:
+    """Per key, the rules of the ``check_value(ok, key, value, rule)`` calls in ``module``."""
     rules: dict[str, list[str]] = {}
-    for node in ast.walk(ast.parse(inspect.getsource(config))):
-        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "_check" and len(node.args) == 4:
+    for node in ast.walk(ast.parse(inspect.getsource(module))):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", None) in CHECK_NAMES and len(node.args) == 4:
             key = _literal(node.args[1])
             rule = _literal(node.args[3])
             if rule not in rules.setdefault(key, []):
@@ -99,7 +133,12 @@ def reference() -> str:
            "checked at start-up, before anything runs; the presets (`safety=`, `experiment=`, `algo=`) set some "
            "keys to other values than the defaults shown here: `python train.py [overrides] --cfg job` prints "
            "the composed config.", ""]
-    for prefix, cls, title in GROUPS:
+    sections = [(prefix, cls, title, rules) for prefix, cls, title in GROUPS]
+    for prefix, cls, title, module in algorithm_groups():
+        own = validation_rules(module) if module is not None else {}
+        sections.append((prefix, cls, title, {k: rules.get(k, []) + [r for r in own.get(k, []) if r not in
+                                                                     rules.get(k, [])] for k in set(rules) | set(own)}))
+    for prefix, cls, title, rules in sections:
         doc = " ".join((inspect.getdoc(cls) or "").split("\n\n")[0].split())
         out += [f"## `{prefix.rstrip('.') or 'top level'}`: {title}", "", doc,
                 "", "| key | type | default | rule | meaning |", "|---|---|---|---|---|"]

@@ -30,9 +30,8 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from safe_torchrl import keys
-from safe_torchrl.algorithms import build_learner
-from safe_torchrl.builders import build_safety_layer, constraint_model
-from safe_torchrl.config import ConfigSchema, Strategy, as_str, validate
+from safe_torchrl.builders import build_actor, build_safety_layer, constraint_model
+from safe_torchrl.config import Strategy, as_str, run_schema, validate
 from safe_torchrl.constraints import colliding_pairs
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.store import load_constraint_model
@@ -78,7 +77,7 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
     for key, before_it_existed in PRE_ISSUE9_SAFETY.items():
         stored["safety"].setdefault(key, before_it_existed)
     try:
-        cfg: DictConfig = OmegaConf.merge(OmegaConf.structured(ConfigSchema), stored)
+        cfg: DictConfig = OmegaConf.merge(run_schema(stored.get("algo", {}).get("name", "maddpg")), stored)
     except Exception as error:  # noqa: BLE001 - omegaconf's errors for an unknown key or a bad value
         raise RunFileError(f"{metrics_path} holds a config this code does not read ({type(error).__name__}: "
                            f"{str(error).splitlines()[0]})") from None
@@ -88,7 +87,7 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
         cfg.safety.strategy = Strategy(strategy)
     validate(cfg)  # e.g. a device this machine does not have, named before any work
     layer = None
-    if as_str(cfg.safety.strategy) != "none":
+    if as_str(cfg.safety.strategy) in ("hard", "soft"):
         saved = run_dir / "constraint_model.pt"
         if saved.exists():
             model, _, _ = load_constraint_model(saved)
@@ -96,8 +95,7 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
             log.info("%s has no constraint model (trained without a layer): using the one its config fits", run_dir)
             model = constraint_model(cfg)[0]
         layer = build_safety_layer(cfg, model.to(cfg.device))
-    obs_dim = 6 + 2 * (cfg.env.n_agents - 1)  # SafeNavigation's observation
-    actor = build_learner(cfg.algo, cfg.env.n_agents, obs_dim, 2, cfg.device).actor
+    actor = build_actor(cfg)
     try:
         actor.load_state_dict(torch.load(run_dir / "actor.pt", map_location=cfg.device, weights_only=True))
     except Exception as error:  # noqa: BLE001 - missing, truncated or of another shape: named, not a traceback

@@ -20,11 +20,15 @@ INTERVENTION_TOL = 1e-6  # an intervention smaller than this counts as none
 
 
 def safety_telemetry(batch: TensorDictBase) -> dict[str, torch.Tensor]:
-    """The safety layer's per-step outputs, zeros when there is no layer: [*B] each."""
+    """The safety layer's per-step outputs, zeros when there is no layer: [*B] each. A layer in
+    the policy writes them beside the action; one in the env (``SafetyTransform``) into ``next``."""
     shape = batch.shape
-    infeasible = batch.get(keys.INFEASIBLE, None)
-    intervention = batch.get(keys.INTERVENTION, None)
-    slack = batch.get(keys.SLACK, None)
+    root = keys.INTERVENTION in batch.keys(True)
+
+    def get(key):
+        return batch.get(key if root else ("next", *key), None)
+
+    infeasible, intervention, slack = get(keys.INFEASIBLE), get(keys.INTERVENTION), get(keys.SLACK)
     return {
         "infeasible": infeasible if infeasible is not None else torch.zeros(shape, dtype=torch.bool),
         "intervened": (intervention > INTERVENTION_TOL) if intervention is not None

@@ -36,16 +36,16 @@ COLUMNS = [("train/reward_mean", "reward (training)"), ("train/collisions_total"
            ("train/intervention_mean", "mean intervention, training"),
            ("test/reward_mean", "reward (test)"), ("wall_time_s", "wall time (s)"),
            ("timing.train_s", "training time (s)")]
-STRATEGY_ORDER = {"none": 0, "hard": 1, "soft": 2}
+STRATEGY_ORDER = {"none": 0, "hard": 1, "soft": 2, "lagrangian": 3}
 
 
 def method_name(config: dict) -> str:
     """e.g. "soft MADDPG", "IDDPG" (unconstrained), from a run's config."""
-    from safe_torchrl.algorithms import DISPLAY_NAMES
+    from safe_torchrl.algorithms import display_name
 
     algo = (config.get("algo") or {}).get("name", "maddpg")
     strategy = config["safety"]["strategy"]
-    learner = DISPLAY_NAMES.get(algo, algo)
+    learner = display_name(algo)
     return learner if strategy == "none" else f"{strategy} {learner}"
 # Ratios of a group's mean to its unconstrained baseline's mean of the same metric.
 RATIOS = [("train/collisions_total", "collisions, training, vs MADDPG"),

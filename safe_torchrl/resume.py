@@ -20,7 +20,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError, load_checkpoint
-from safe_torchrl.config import ConfigSchema, flatten
+from safe_torchrl.config import flatten, run_schema
 
 # Settings a resumed run may change: they do not change what the run computes (``episodes``
 # may be raised, to extend the run).
@@ -30,7 +30,7 @@ RESUMABLE_CHANGES = {"episodes", "progress", "threads", "logger", "resume", "dev
 # What a checkpoint must hold, and the type of each part.
 PARTS = {"iterations_done": int, "config": dict, "modules": dict, "optimizers": dict, "buffer": dict, "rng": dict,
          "env": dict, "tracker": dict, "episodes": dict, "train_rates": dict, "history": list, "faults": dict}
-MODULES = ("actor", "critic", "loss", "exploration")
+MODULES = ("actor", "critic")  # every learner saves these; the rest of its state is its own
 
 
 def check_checkpoint(payload: dict, path: str | Path) -> None:
@@ -57,7 +57,7 @@ def check_checkpoint(payload: dict, path: str | Path) -> None:
     if len(payload["history"]) != done:
         raise CheckpointError(f"{path} has {len(payload['history'])} history rows for iterations_done={done}; it is "
                               "damaged; it was not resumed from")
-    for name in MODULES[:2]:
+    for name in MODULES:
         bad = [k for k, v in payload["modules"][name].items() if torch.is_tensor(v) and v.is_floating_point()
                and not torch.isfinite(v).all()]
         if bad:
@@ -99,7 +99,7 @@ def resume_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:
     try:
         payload = load_resumable(run_dir)
         try:
-            stored = OmegaConf.merge(OmegaConf.structured(ConfigSchema), payload["config"])
+            stored = OmegaConf.merge(run_schema(payload["config"]["algo"]["name"]), payload["config"])
         except Exception as error:  # noqa: BLE001 - omegaconf's errors for an unknown key or a bad value
             raise CheckpointError(f"{run_dir / CHECKPOINT} holds a config this code does not read "
                                   f"({type(error).__name__}: {str(error).splitlines()[0]}); it was not resumed from"

@@ -1,9 +1,9 @@
 """Safe multi-agent training: the loop, readable top to bottom, shared by every algorithm.
 
 collect ``env.num_envs`` episodes in parallel (one block of the paper's schedule)
--> metrics -> store the executed actions -> ``algo.updates_per_iteration``
-updates of the algorithm's loss (MADDPG, IDDPG: :mod:`safe_torchrl.algorithms`) -> log. Then a test phase without exploration noise, safety layer
-on. Everything lands in the run directory: metrics.json (also on failure, with
+-> metrics -> the learner's own update (:mod:`safe_torchrl.algorithms`: MADDPG and IDDPG
+from a replay buffer of executed transitions, MAPPO and IPPO from the rollout itself) -> log.
+Then a test phase without exploration noise, safety layer on. Everything lands in the run directory: metrics.json (also on failure, with
 the error), the CSV/tensorboard/wandb log, weights and plots.
 """
 from __future__ import annotations
@@ -30,13 +30,11 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from safe_torchrl import keys
-from safe_torchrl.algorithms import DISPLAY_NAMES
+from safe_torchrl.algorithms import display_name
 from safe_torchrl.builders import build_constraint, build_env, build_parts, constraint_model_config
 from safe_torchrl.checkpoint import rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, validate
-from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.errors import RunOutputError
-from safe_torchrl.maddpg import clip_grad_norm_per_agent
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
 from safe_torchrl.plots import plot_training
 from safe_torchrl.resume import check_resumable, load_resumable
@@ -44,17 +42,6 @@ from safe_torchrl.safety.store import save_constraint_model
 from safe_torchrl.seeding import get_rng_state, rng_preserved, seed_everything, set_rng_state
 
 log = logging.getLogger(__name__)
-
-
-def executed_transitions(batch: TensorDictBase) -> TensorDictBase:
-    """The batch as the replay buffer stores it: the action the env executed (after
-    the safety layer and the disturbance), done flags per agent, flattened.
-
-    TD(0) bootstraps unless ``terminated`` (every agent at its goal); a time-out is
-    ``truncated`` only, so the last step of a timed-out episode still bootstraps."""
-    batch = batch.clone(False)
-    batch.set(keys.ACTION, batch.get(("next", *keys.EXECUTED_ACTION)))
-    return per_agent_flags(batch).reshape(-1)
 
 
 class Trainer:
@@ -82,10 +69,8 @@ class Trainer:
         self.safety_layer = parts.safety.layer
         fitted = parts.safety.fitted
         self.fit_report, self.model_path = (fitted.report, fitted.path) if fitted else (None, None)
-        self.actor, self.critic, self.loss = parts.learner.actor, parts.learner.critic, parts.learner.loss
-        self.exploration = parts.exploration
-        self.actor_optim, self.critic_optim = parts.actor_optim, parts.critic_optim
-        self.target_update, self.buffer = parts.target_update, parts.buffer
+        self.learner = parts.learner
+        self.actor = self.learner.actor
         self.logger = get_logger(as_str(cfg.logger), logger_name=str(self.run_dir), experiment_name="log")
         self.logger.log_hparams(flat_config(cfg))
         self.history: list[dict] = []
@@ -111,35 +96,6 @@ class Trainer:
                         "(%s) was executed", counts["unsolved"], as_str(self.cfg.safety.infeasible))
 
     # -- training -------------------------------------------------------------
-    def update(self) -> dict[str, float]:
-        """``algo.updates_per_iteration`` steps of the learner's critic and actor losses (each agent's
-        gradients clipped alone, ``algo.max_grad_norm``); a non-finite loss skips its step."""
-        algo = self.cfg.algo
-        sums = {"loss_actor": 0.0, "loss_value": 0.0}
-        done = 0
-        for _ in range(algo.updates_per_iteration):
-            sample = self.buffer.sample().to(self.device)
-            loss_value, _ = self.loss.loss_value(sample)
-            loss_actor, _ = self.loss.loss_actor(sample)
-            if not (torch.isfinite(loss_value) and torch.isfinite(loss_actor)):
-                self.faults["nonfinite_updates"] += 1
-                log.warning("non-finite loss (value %s, actor %s): update skipped", loss_value.item(),
-                            loss_actor.item())
-                continue
-            self.critic_optim.zero_grad(set_to_none=True)
-            self.actor_optim.zero_grad(set_to_none=True)
-            (loss_value + loss_actor).backward()  # disjoint parameters: the actor loss sees a detached critic
-            for optim, params in ((self.critic_optim, self.loss.value_network_params),
-                                  (self.actor_optim, self.loss.actor_network_params)):
-                if algo.max_grad_norm:  # each agent's actor and critic alone: one agent cannot shrink another's step
-                    clip_grad_norm_per_agent(params.flatten_keys().values(), algo.max_grad_norm)
-                optim.step()
-            self.target_update.step()
-            sums["loss_actor"] += loss_actor.item()
-            sums["loss_value"] += loss_value.item()
-            done += 1
-        return {k: v / max(done, 1) for k, v in sums.items()}
-
     def train(self) -> Episodes:
         cfg = self.cfg
         remaining = self.iterations - self.start_iteration
@@ -154,12 +110,12 @@ class Trainer:
         if self._resumed is not None:
             # Building the collector reset the env (which put the saved state back) and ran the
             # policy once on it, stepping the exploration process and the streams: restore both now.
-            self.exploration.load_state_dict(self._resumed["exploration"])
+            self.learner.load_state_dict(self._resumed["learner"])
             set_rng_state(rng_from_tensors(self._resumed["rng"]))
             self._resumed = None
         per = cfg.env.num_envs
         bar = tqdm(total=self.iterations, initial=self.start_iteration, disable=not cfg.progress,
-                   desc=f"{self.strategy} {DISPLAY_NAMES[cfg.algo.name]}, iterations of {per} episodes", unit="it")
+                   desc=f"{self.strategy} {display_name(cfg.algo.name)}, iterations of {per} episodes", unit="it")
         # With the bar on, the per-iteration lines go to train.log only, and other log lines
         # (torchrl's, ours) are written above the bar instead of through it.
         quiet = console_quiet(ITERATION_LOG) if cfg.progress else contextlib.nullcontext()
@@ -171,23 +127,20 @@ class Trainer:
     def _loop(self, collector: Collector, bar) -> Episodes:
         cfg = self.cfg
         try:
-            self.exploration.anneal(self.start_iteration)
+            self.learner.begin(self.start_iteration)
             for iteration, batch in enumerate(collector, start=self.start_iteration):
                 episodes = self.tracker.update(batch)
                 self.all_episodes.extend(episodes)
                 rates = StepRates().add(batch)  # this batch's step rates, once
                 self.train_rates.merge(rates)
-                self.buffer.extend(executed_transitions(batch))
                 self.count_projection_faults()
-                losses = self.update()
-                sigma = self.exploration.sigma
-                self.exploration.anneal(iteration + 1)  # sigma for the next batch
+                update = self.learner.update(batch, iteration)  # the algorithm's whole update
+                self.faults["nonfinite_updates"] += update.nonfinite
                 row = {"iteration": iteration, "frames": (iteration + 1) * self.frames_per_batch,
-                       "train/exploration_sigma": sigma,
                        **summarize(episodes, "train"), **{f"train/{k}": v for k, v in rates.rates().items()},
                        "train/collisions_cumulative": sum(self.all_episodes.collisions),
                        "train/episodes_cumulative": len(self.all_episodes),
-                       **{f"train/{k}": v for k, v in losses.items()}}
+                       **{f"train/{k}": v for k, v in update.logs.items()}}
                 if self.periodic_test_due(iteration):
                     row.update(self.periodic_test())
                 self.history.append(row)
@@ -210,9 +163,8 @@ class Trainer:
         payload = {
             "iterations_done": iterations_done,
             "config": OmegaConf.to_container(self.cfg, resolve=True, enum_to_str=True),
-            "modules": {name: module.state_dict() for name, module in self._checkpointed_modules().items()},
-            "optimizers": {"actor": self.actor_optim.state_dict(), "critic": self.critic_optim.state_dict()},
-            "buffer": self.buffer.state_dict(), "rng": rng_to_tensors(get_rng_state()),
+            **self.learner.state_dict(),  # modules, optimizers, buffer
+            "rng": rng_to_tensors(get_rng_state()),
             "env": self.snapshot.state(), "tracker": self.tracker.state_dict(),
             "episodes": asdict(self.all_episodes), "train_rates": asdict(self.train_rates),
             "history": self.history, "faults": dict(self.faults)}
@@ -227,21 +179,15 @@ class Trainer:
 
     def restore(self, payload: dict) -> None:
         """Continue from a checkpoint: the next :meth:`train` call runs the iterations left."""
-        for name, module in self._checkpointed_modules().items():
-            module.load_state_dict(payload["modules"][name])
-        self.actor_optim.load_state_dict(payload["optimizers"]["actor"])
-        self.critic_optim.load_state_dict(payload["optimizers"]["critic"])
-        self.buffer.load_state_dict(payload["buffer"])
+        learner_state = {k: payload[k] for k in ("modules", "optimizers", "buffer")}
+        self.learner.load_state_dict(learner_state)
         self.snapshot.restore(payload["env"])
         self.tracker.load_state_dict(payload["tracker"])
         self.all_episodes = Episodes(**payload["episodes"])
         self.train_rates = StepRates(**payload["train_rates"])
         self.history, self.faults = list(payload["history"]), dict(payload["faults"])
         self.start_iteration = payload["iterations_done"]
-        self._resumed = {"rng": payload["rng"], "exploration": payload["modules"]["exploration"]}
-
-    def _checkpointed_modules(self) -> dict[str, torch.nn.Module]:
-        return {"actor": self.actor, "critic": self.critic, "loss": self.loss, "exploration": self.exploration}
+        self._resumed = {"rng": payload["rng"], "learner": learner_state}
 
     def _log(self, row: dict, step: int) -> None:
         """Every scalar of ``row`` at ``step`` (collected frames, TorchRL's examples' convention)."""
@@ -273,8 +219,8 @@ class Trainer:
 
     # -- outputs ---------------------------------------------------------------
     def save_weights(self) -> None:
-        torch.save(self.actor.state_dict(), self.run_dir / "actor.pt")
-        torch.save(self.critic.state_dict(), self.run_dir / "critic.pt")
+        torch.save(self.learner.actor.state_dict(), self.run_dir / "actor.pt")
+        torch.save(self.learner.critic.state_dict(), self.run_dir / "critic.pt")
         if self.safety_layer is not None:
             save_constraint_model(self.run_dir / "constraint_model.pt", self.safety_layer.model,
                                   constraint_model_config(self.cfg), self.fit_report)
@@ -295,7 +241,10 @@ def iteration_line(row: dict, iterations: int, episodes_per_iteration: int) -> s
     parts.append(f"layer active on {row['train/intervention_rate']:.1%} of steps")
     if row.get("train/infeasible_step_rate"):
         parts.append(f"infeasible QP on {row['train/infeasible_step_rate']:.2%} of steps")
-    parts.append(f"noise sigma {row['train/exploration_sigma']:.3f}")
+    if "train/exploration_sigma" in row:
+        parts.append(f"noise sigma {row['train/exploration_sigma']:.3f}")
+    if "train/lagrangian/lambda" in row:
+        parts.append(f"lambda {row['train/lagrangian/lambda']:.3f} (episode cost {row['train/lagrangian/cost']:.2f})")
     if "test/reward_mean" in row:
         parts.append(f"periodic test: reward {row['test/reward_mean']:.1f}, {row['test/collisions_total']} collision "
                      "pair-steps")

@@ -21,19 +21,20 @@ OVERRIDES = ["safety=hard", "env.init=unsafe", "episodes=24", "safety.margin=0.5
 
 
 def _interrupted(tmp_path, monkeypatch, stop_at_update: int, overrides=OVERRIDES):
-    """Run ``overrides`` until the ``stop_at_update``-th iteration's updates, as if killed there."""
-    real_update, calls = trainer_module.Trainer.update, {"n": 0}
+    """Run ``overrides`` until just before the ``stop_at_update``-th iteration's update (the step
+    the trainer runs right before handing the batch to the learner), as if killed there."""
+    real, calls = trainer_module.Trainer.count_projection_faults, {"n": 0}
 
-    def update(self):
+    def before_update(self):
         calls["n"] += 1
         if calls["n"] == stop_at_update:
             raise KeyboardInterrupt("killed")
-        return real_update(self)
+        return real(self)
 
-    monkeypatch.setattr(trainer_module.Trainer, "update", update)
+    monkeypatch.setattr(trainer_module.Trainer, "count_projection_faults", before_update)
     with pytest.raises(KeyboardInterrupt):
         train(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "cut")
-    monkeypatch.setattr(trainer_module.Trainer, "update", real_update)
+    monkeypatch.setattr(trainer_module.Trainer, "count_projection_faults", real)
 
 
 def test_resumed_equals_uninterrupted_mid_episode(tmp_path, monkeypatch):

@@ -5,7 +5,8 @@ from tensordict import TensorDict
 from torchrl.objectives import DDPGLoss
 
 from safe_torchrl import keys
-from safe_torchrl.maddpg import STATE_ACTION_VALUE, make_actor, make_critic, make_loss, own_action_only
+from safe_torchrl.algorithms.common import STATE_ACTION_VALUE, make_actor
+from safe_torchrl.algorithms.maddpg import make_critic, make_loss, own_action_only
 
 N, OBS, ACT, B = 3, 10, 2, 16
 
@@ -154,7 +155,7 @@ def test_time_out_bootstraps_and_termination_does_not():
     """On the real env, through the trainer's replay layout: a step that ends an episode at
     the horizon (truncated) bootstraps from Q'(x'); a step that reaches every goal does not."""
     from safe_torchrl.envs import make_env
-    from safe_torchrl.trainer import executed_transitions
+    from safe_torchrl.algorithms.common import executed_transitions
 
     env = make_env(2, max_steps=1, seed=0)  # every first step is a time-out
     td = env.reset()

@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 
 from safe_torchrl import keys
-from safe_torchrl.maddpg import clip_grad_norm_per_agent, make_actor
+from safe_torchrl.algorithms.common import clip_grad_norm_per_agent, make_actor
 from safe_torchrl.metrics import first_episode_mask
 from safe_torchrl.safety.projection import LEAST_VIOLATION_RHO, Status, project
 from safe_torchrl.trainer import Trainer, evaluation_metrics

@@ -1,6 +1,9 @@
 # Independent DDPG: MADDPG's actors, exploration and schedule, with a local critic per agent
-# Q_i(o_i, a_i) (safe_torchrl/iddpg.py). The critics read 10 values each instead of 36, so they
-# are smaller than MADDPG's.
+# Q_i(o_i, a_i) (safe_torchrl/algorithms/iddpg.py, typed by IDDPGConfig). The critics read one
+# agent's observation and action each instead of the team's, so they are smaller than MADDPG's.
+defaults:
+  - iddpg_schema
+  - _self_
 name: iddpg
 actor_hidden: [100, 100]
 critic_hidden: [128, 128]

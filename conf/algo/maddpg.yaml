@@ -1,4 +1,8 @@
-# MADDPG, values of the authors' code (docs/PAPER.md).
+# MADDPG, values of the authors' code (docs/PAPER.md). Typed by MADDPGConfig
+# (safe_torchrl/algorithms/maddpg.py).
+defaults:
+  - maddpg_schema
+  - _self_
 name: maddpg
 actor_hidden: [100, 100]
 critic_hidden: [500, 500]

@@ -14,9 +14,6 @@ safety:
     steps_per_episode: 20
     num_envs: 10
     epochs: 2
-algo:
+algo:  # keys every learner has (the replay and PPO settings keep their defaults: still seconds)
   actor_hidden: [16]
   critic_hidden: [32]
-  batch_size: 16
-  buffer_size: 200
-  updates_per_iteration: 2

@@ -94,7 +94,7 @@ class StageTimer:
 def _policy_and_env(n_agents: int, num_envs: int, init: str, model, constraint):
     from safe_torchrl.envs import make_env
     from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
-    from safe_torchrl.maddpg import make_actor
+    from safe_torchrl.algorithms.common import make_actor
     from safe_torchrl.safety.layer import SafetyLayer
 
     env = make_env(num_envs, seed=0, init=init, n_agents=n_agents)
@@ -207,7 +207,7 @@ def actor_update_profile(args) -> tuple[str, str]:
     """The differentiable actor-update profile section."""
     from safe_torchrl import keys
     from safe_torchrl.bench.projection import _command, _time
-    from safe_torchrl.maddpg import make_loss
+    from safe_torchrl.algorithms.maddpg import make_loss
     from safe_torchrl.safety.layer import SafetyLayer
 
     model, constraint = _small_constraint_model()

@@ -206,7 +206,7 @@ def _collector_fps(num_envs: int, layer, steps: int, init: str = "safe", n_agent
 
     from safe_torchrl import keys
     from safe_torchrl.envs import make_env
-    from safe_torchrl.maddpg import make_actor
+    from safe_torchrl.algorithms.common import make_actor
 
     env = make_env(num_envs, seed=0, init=init, n_agents=n_agents)
     torch.manual_seed(0)  # the same actor for every backend
@@ -322,7 +322,8 @@ def actor_update_inputs(batch: int):
     networks (actors 100x100, critics 500x500), the same on every call."""
     from safe_torchrl import keys
     from safe_torchrl.envs import make_env
-    from safe_torchrl.maddpg import make_actor, make_critic
+    from safe_torchrl.algorithms.common import make_actor
+    from safe_torchrl.algorithms.maddpg import make_critic
 
     data = make_env(batch, seed=0, init="unsafe").reset()
     gen = torch.Generator().manual_seed(0)
@@ -335,7 +336,7 @@ def actor_update_inputs(batch: int):
 def differentiable_actor_loss(args) -> tuple[str, str]:
     """One MADDPG actor update with the differentiable soft layer inside the loss, against none."""
     from safe_torchrl import keys
-    from safe_torchrl.maddpg import make_loss
+    from safe_torchrl.algorithms.maddpg import make_loss
     from safe_torchrl.safety.layer import SafetyLayer
 
     model, constraint = _small_constraint_model()

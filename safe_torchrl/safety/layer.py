@@ -61,7 +61,7 @@ class SafetyLayer(TensorDictModuleBase):
         >>> from tensordict.nn import TensorDictSequential
         >>> from safe_torchrl.constraints import CollisionAvoidance
         >>> from safe_torchrl.envs import make_env
-        >>> from safe_torchrl.maddpg import make_actor
+        >>> from safe_torchrl.algorithms.common import make_actor
         >>> model = ConstraintModel(state_dim=30, action_dim=6, num_constraints=6, drift=True)
         >>> layer = SafetyLayer(model, CollisionAvoidance(3, 0.33), soft=True, decay=0.5)
         >>> policy = TensorDictSequential(make_actor(3, 10, 2, [16]), layer)

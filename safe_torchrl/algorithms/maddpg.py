@@ -1,6 +1,6 @@
 """MADDPG from TorchRL parts: per-agent tanh actors, per-agent centralized critics,
-and TorchRL's ``DDPGLoss`` extended to MADDPG's actor update (the exploration
-noise is :mod:`safe_torchrl.exploration`).
+and TorchRL's ``DDPGLoss`` extended to MADDPG's actor update (exploration, replay and the
+update loop are :class:`~safe_torchrl.algorithms.ddpg.DDPGLearner`'s).
 """
 from __future__ import annotations
 
@@ -16,18 +16,19 @@ from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl import keys
-from safe_torchrl.algorithms import Learner
+from safe_torchrl.algorithms import LearnerSpec
+from safe_torchrl.algorithms.common import STATE_ACTION_VALUE, actor_loss_from_critic, make_actor
+from safe_torchrl.algorithms.ddpg import DDPGConfig, DDPGLearner, check_config
 
-STATE_ACTION_VALUE = (keys.AGENTS, "state_action_value")
+__all__ = ["CentralizedCritics", "MADDPGConfig", "MADDPGLoss", "build_learner", "check_config", "make_critic",
+           "make_loss", "own_action_only"]
 
 
-def make_actor(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int], device="cpu") -> TensorDictModule:
-    """Decentralized deterministic actors pi_i(x_i): obs -> hidden (ReLU) -> tanh action, one net per agent."""
-    mlp = MultiAgentMLP(
-        n_agent_inputs=obs_dim, n_agent_outputs=action_dim, n_agents=n_agents, centralized=False,
-        share_params=False, device=device, num_cells=list(hidden), activation_class=nn.ReLU,
-    )
-    return TensorDictModule(nn.Sequential(mlp, nn.Tanh()), in_keys=[keys.OBSERVATION], out_keys=[keys.ACTION])
+@dataclass
+class MADDPGConfig(DDPGConfig):
+    """MADDPG with the values of the authors' code (docs/PAPER.md)."""
+
+    name: str = "maddpg"  # the learner (safe_torchrl/algorithms/__init__.py lists them)
 
 
 class CentralizedCritics(nn.Module):
@@ -65,44 +66,12 @@ def make_critic(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int],
     )
 
 
-def clip_grad_norm_per_agent(params, max_norm: float) -> Tensor:
-    """Clip the gradient of each agent's network to ``max_norm`` on its own; returns the norms [N].
-
-    ``MultiAgentMLP`` (``share_params=False``) stacks the agents' parameters along a leading
-    agent dimension, so one ``clip_grad_norm_`` over them would let one agent's large gradient
-    shrink every agent's step. Here agent i's norm is over slice i of every parameter, and
-    only that slice is scaled (torch's rule: ``max_norm / (norm + 1e-6)``, at most 1)."""
-    grads = [p.grad for p in params if p.grad is not None]
-    if not grads:
-        return torch.zeros(0)
-    n = grads[0].shape[0]
-    if any(g.ndim == 0 or g.shape[0] != n for g in grads):
-        raise ValueError(f"clip_grad_norm_per_agent: every parameter needs a leading agent dimension of {n}, got "
-                         f"shapes {[tuple(g.shape) for g in grads]}")
-    norms = torch.stack([g.detach().reshape(n, -1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
-    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for g in grads:
-        g.mul_(coef.reshape(n, *([1] * (g.ndim - 1))).to(g.dtype))
-    return norms
-
-
 def own_action_only(own: Tensor, others: Tensor) -> Tensor:
     """One joint action per agent: row i holds agent i's ``own`` action and the
     ``others`` (detached) everywhere else. [*B, N, m] x2 -> [*B, N, N, m]."""
     n = own.shape[-2]
     eye = torch.eye(n, dtype=torch.bool, device=own.device).unsqueeze(-1)  # [N(row), N, 1]
     return torch.where(eye, own.unsqueeze(-3), others.detach().unsqueeze(-3))
-
-
-def actor_loss_from_critic(loss: DDPGLoss, td: TensorDictBase) -> tuple[Tensor, dict]:
-    """-Q of ``td`` (observations and the actors' actions set) under ``loss``'s critic, detached
-    (the critic is not trained by the actor loss), reduced as ``loss.reduction`` says."""
-    with loss.value_network_params.detach().to_module(loss.value_network):
-        td = loss.value_network(td)
-    loss_actor = -td.get(loss.tensor_keys.state_action_value).squeeze(-1)
-    if loss.reduction == "none":
-        return loss_actor, {}
-    return (loss_actor.sum() if loss.reduction == "sum" else loss_actor.mean()), {}
 
 
 class MADDPGLoss(DDPGLoss):
@@ -168,8 +137,10 @@ def make_loss(actor: TensorDictModule, critic: TensorDictModule, *, gamma: float
     return loss
 
 
-def build_learner(algo, n_agents: int, obs_dim: int, action_dim: int, device, action_projection=None):
-    """MADDPG's :class:`~safe_torchrl.algorithms.Learner` from the ``algo`` config group."""
-    actor = make_actor(n_agents, obs_dim, action_dim, algo.actor_hidden, device)
-    critic = make_critic(n_agents, obs_dim, action_dim, algo.critic_hidden, device)
-    return Learner(actor, critic, make_loss(actor, critic, gamma=algo.gamma, action_projection=action_projection))
+def build_learner(algo, spec: LearnerSpec) -> DDPGLearner:
+    """MADDPG's learner from the ``algo`` config group."""
+    n, obs, act = spec.n_agents, spec.observation_dim, spec.action_dim
+    actor = make_actor(n, obs, act, algo.actor_hidden, spec.device)
+    critic = make_critic(n, obs, act, algo.critic_hidden, spec.device)
+    loss = make_loss(actor, critic, gamma=algo.gamma, action_projection=spec.action_projection)
+    return DDPGLearner(algo, spec, actor, critic, loss)

@@ -2,12 +2,13 @@
 
 No centralized training: agent i's critic sees its own observation and action only, so each
 agent learns as if the others were part of the env. The actors are MADDPG's
-(:func:`safe_torchrl.maddpg.make_actor`); the loss is TorchRL's ``DDPGLoss`` (each critic's
+(:func:`safe_torchrl.algorithms.common.make_actor`); the loss is TorchRL's ``DDPGLoss`` (each critic's
 gradient reaches its own actor only, since Q_i reads a_i alone), with the same optional
-differentiable safety projection as :class:`safe_torchrl.maddpg.MADDPGLoss`.
+differentiable safety projection as :class:`safe_torchrl.algorithms.maddpg.MADDPGLoss`.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
@@ -18,8 +19,20 @@ from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl import keys
-from safe_torchrl.algorithms import Learner
-from safe_torchrl.maddpg import STATE_ACTION_VALUE, actor_loss_from_critic, make_actor
+from safe_torchrl.algorithms import LearnerSpec
+from safe_torchrl.algorithms.common import STATE_ACTION_VALUE, actor_loss_from_critic, make_actor
+from safe_torchrl.algorithms.ddpg import DDPGConfig, DDPGLearner, check_config
+
+__all__ = ["IDDPGConfig", "IDDPGLoss", "LocalCritics", "build_learner", "check_config", "make_critic"]
+
+
+@dataclass
+class IDDPGConfig(DDPGConfig):
+    """Independent DDPG: MADDPG's actors, exploration and schedule, a local critic per agent."""
+
+    name: str = "iddpg"  # the learner (safe_torchrl/algorithms/__init__.py lists them)
+    # hidden widths of each agent's local critic (it reads one observation and action, not the team's)
+    critic_hidden: list[int] = field(default_factory=lambda: [128, 128])
 
 
 class LocalCritics(nn.Module):
@@ -59,11 +72,13 @@ class IDDPGLoss(DDPGLoss):
         return actor_loss_from_critic(self, self.action_projection(td_copy))
 
 
-def build_learner(algo, n_agents: int, obs_dim: int, action_dim: int, device, action_projection=None) -> Learner:
-    actor = make_actor(n_agents, obs_dim, action_dim, algo.actor_hidden, device)
-    critic = make_critic(n_agents, obs_dim, action_dim, algo.critic_hidden, device)
-    loss = IDDPGLoss(actor, critic, delay_actor=True, delay_value=True, action_projection=action_projection)
+def build_learner(algo, spec: LearnerSpec) -> DDPGLearner:
+    """IDDPG's learner from the ``algo`` config group."""
+    n, obs, act = spec.n_agents, spec.observation_dim, spec.action_dim
+    actor = make_actor(n, obs, act, algo.actor_hidden, spec.device)
+    critic = make_critic(n, obs, act, algo.critic_hidden, spec.device)
+    loss = IDDPGLoss(actor, critic, delay_actor=True, delay_value=True, action_projection=spec.action_projection)
     loss.set_keys(state_action_value=STATE_ACTION_VALUE, reward=keys.REWARD, done=keys.DONE,
                   terminated=keys.TERMINATED)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)
-    return Learner(actor, critic, loss)
+    return DDPGLearner(algo, spec, actor, critic, loss)

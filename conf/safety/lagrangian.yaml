@@ -1,0 +1,9 @@
+# The Lagrangian baseline (PPO-Lagrangian, as MAPPO-L), for algo=mappo|ippo: no layer. A step costs an
+# agent 1 when it ends within safety.margin of another agent; a cost value network and GAE give A_c;
+# the policy maximizes (A_r - lambda A_c) / (1 + lambda); lambda follows dual ascent on the
+# iteration's cost per episode and agent against cost_budget (safe_torchrl/algorithms/ppo.py).
+strategy: lagrangian
+margin: 0.33  # the same set the layers keep agents out of (conf/safety/soft.yaml)
+cost_budget: 0.0
+lambda_init: 0.0
+lambda_lr: 0.05

@@ -1,0 +1,92 @@
+"""Helpers every learner may use: per-agent deterministic and tanh-Gaussian policies, per-agent
+gradient clipping, the actor loss of a deterministic policy scored by a (detached) critic, and an
+off-policy learner's replay of executed transitions."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import Tensor, nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from torchrl.objectives import DDPGLoss
+
+from safe_torchrl import keys
+from safe_torchrl.envs import per_agent_flags
+
+STATE_ACTION_VALUE = (keys.AGENTS, "state_action_value")
+
+
+def make_actor(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int], device="cpu") -> TensorDictModule:
+    """Decentralized deterministic actors pi_i(x_i): obs -> hidden (ReLU) -> tanh action, one net per agent."""
+    mlp = MultiAgentMLP(
+        n_agent_inputs=obs_dim, n_agent_outputs=action_dim, n_agents=n_agents, centralized=False,
+        share_params=False, device=device, num_cells=list(hidden), activation_class=nn.ReLU,
+    )
+    return TensorDictModule(nn.Sequential(mlp, nn.Tanh()), in_keys=[keys.OBSERVATION], out_keys=[keys.ACTION])
+
+
+def clip_grad_norm_per_agent(params, max_norm: float) -> Tensor:
+    """Clip the gradient of each agent's network to ``max_norm`` on its own; returns the norms [N].
+
+    ``MultiAgentMLP`` (``share_params=False``) stacks the agents' parameters along a leading
+    agent dimension, so one ``clip_grad_norm_`` over them would let one agent's large gradient
+    shrink every agent's step. Here agent i's norm is over slice i of every parameter, and
+    only that slice is scaled (torch's rule: ``max_norm / (norm + 1e-6)``, at most 1)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(0)
+    n = grads[0].shape[0]
+    if any(g.ndim == 0 or g.shape[0] != n for g in grads):
+        raise ValueError(f"clip_grad_norm_per_agent: every parameter needs a leading agent dimension of {n}, got "
+                         f"shapes {[tuple(g.shape) for g in grads]}")
+    norms = torch.stack([g.detach().reshape(n, -1).pow(2).sum(1) for g in grads]).sum(0).sqrt()
+    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.reshape(n, *([1] * (g.ndim - 1))).to(g.dtype))
+    return norms
+
+
+def actor_loss_from_critic(loss: DDPGLoss, td: TensorDictBase) -> tuple[Tensor, dict]:
+    """-Q of ``td`` (observations and the actors' actions set) under ``loss``'s critic, detached
+    (the critic is not trained by the actor loss), reduced as ``loss.reduction`` says."""
+    with loss.value_network_params.detach().to_module(loss.value_network):
+        td = loss.value_network(td)
+    loss_actor = -td.get(loss.tensor_keys.state_action_value).squeeze(-1)
+    if loss.reduction == "none":
+        return loss_actor, {}
+    return (loss_actor.sum() if loss.reduction == "sum" else loss_actor.mean()), {}
+
+
+def make_policy(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int], share_params: bool,
+                device="cpu", activation=nn.Tanh) -> ProbabilisticActor:
+    """Each agent's tanh-bounded Gaussian policy on its own observation: actions in [-1, 1],
+    log-probabilities under ``("agents", "action_log_prob")``; its mode under
+    ``ExplorationType.DETERMINISTIC`` (the test phase)."""
+    net = nn.Sequential(
+        MultiAgentMLP(n_agent_inputs=obs_dim, n_agent_outputs=2 * action_dim, n_agents=n_agents, centralized=False,
+                      share_params=share_params, device=device, num_cells=list(hidden), activation_class=activation),
+        NormalParamExtractor())
+    module = TensorDictModule(net, in_keys=[keys.OBSERVATION], out_keys=[(keys.AGENTS, "loc"), (keys.AGENTS, "scale")])
+    return ProbabilisticActor(module, in_keys=[(keys.AGENTS, "loc"), (keys.AGENTS, "scale")], out_keys=[keys.ACTION],
+                              distribution_class=TanhNormal, distribution_kwargs={"low": -1.0, "high": 1.0},
+                              return_log_prob=True)
+
+
+def executed_transitions(batch: TensorDictBase) -> TensorDictBase:
+    """The batch as the replay buffer stores it: the action the env executed (after
+    the safety layer and the disturbance), done flags per agent, flattened.
+
+    TD(0) bootstraps unless ``terminated`` (every agent at its goal); a time-out is
+    ``truncated`` only, so the last step of a timed-out episode still bootstraps."""
+    batch = batch.clone(False)
+    batch.set(keys.ACTION, batch.get(("next", *keys.EXECUTED_ACTION)))
+    return per_agent_flags(batch).reshape(-1)
+
+
+def make_replay_buffer(algo, device) -> TensorDictReplayBuffer:
+    """An off-policy learner's buffer of executed transitions: ``algo.buffer_size`` of them, minibatches
+    of ``algo.batch_size`` drawn uniformly with replacement."""
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(algo.buffer_size, device=device), sampler=RandomSampler(),
+                                  batch_size=algo.batch_size)

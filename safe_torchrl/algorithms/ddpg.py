@@ -1,0 +1,141 @@
+"""What MADDPG and IDDPG share: deterministic actors with the authors' OU exploration, a replay
+buffer of executed transitions, and a ``DDPGLoss`` stepped by one optimizer per network with
+``SoftUpdate`` targets. Each algorithm module supplies the critics and the loss."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.objectives import DDPGLoss, SoftUpdate
+
+from safe_torchrl.algorithms import Learner, LearnerSpec, Update
+from safe_torchrl.algorithms.common import clip_grad_norm_per_agent, executed_transitions, make_replay_buffer
+from safe_torchrl.config import AlgoConfig, NoisePlacement, as_str, check_value
+from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DDPGConfig(AlgoConfig):
+    """A DDPG-shaped learner with the values of the authors' code (docs/PAPER.md)."""
+
+    actor_hidden: list[int] = field(default_factory=lambda: [100, 100])  # hidden widths of each agent's actor
+    critic_hidden: list[int] = field(default_factory=lambda: [500, 500])  # hidden widths of each agent's critic
+    actor_lr: float = 1e-4  # Adam learning rate of the actors
+    critic_lr: float = 1e-3  # Adam learning rate of the critics
+    gamma: float = 0.99  # discount factor
+    tau: float = 0.01  # soft target-update rate
+    batch_size: int = 128  # replay minibatch size
+    buffer_size: int = 30000  # replay buffer capacity (transitions)
+    updates_per_iteration: int = 50  # gradient steps after each iteration's collection
+    ou_theta: float = 0.15  # Ornstein-Uhlenbeck mean reversion of the exploration noise
+    ou_sigma_init: float = 0.7  # noise scale at the first iteration (annealed linearly)
+    ou_sigma_end: float = 0.05  # noise scale at the last iteration
+    max_grad_norm: Optional[float] = None  # per agent and per critic
+    noise: NoisePlacement = NoisePlacement.before_layer  # the exploration noise before or after the safety layer
+
+
+def check_config(cfg) -> None:
+    """A DDPG-shaped learner's rules (``cfg`` is the whole run's config)."""
+    algo, check = cfg.algo, check_value
+    check(as_str(cfg.safety.strategy) != "lagrangian", "safety", "lagrangian",
+          f"the Lagrangian baseline trains an on-policy learner's objective, and algo={algo.name} is off-policy; "
+          "use algo=mappo or algo=ippo with safety=lagrangian, or safety=soft|hard with this algorithm")
+    check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
+    check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
+    for key in ("batch_size", "buffer_size"):
+        check(algo[key] >= 1, f"algo.{key}", algo[key], "it must be >= 1")
+    check(algo.updates_per_iteration >= 0, "algo.updates_per_iteration", algo.updates_per_iteration,
+          "it must be >= 0")
+    for key in ("actor_lr", "critic_lr"):
+        check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
+    for key in ("actor_hidden", "critic_hidden"):
+        check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
+              "give at least one hidden layer width, each >= 1")
+    check(algo.max_grad_norm is None or algo.max_grad_norm > 0, "algo.max_grad_norm", algo.max_grad_norm,
+          "use a norm > 0, or null for no clipping")
+    check(0 < algo.ou_theta <= 1, "algo.ou_theta", algo.ou_theta, "the OU mean reversion must be in (0, 1]")
+    check(algo.ou_sigma_init >= 0, "algo.ou_sigma_init", algo.ou_sigma_init, "it must be >= 0")
+    check(0 <= algo.ou_sigma_end <= algo.ou_sigma_init, "algo.ou_sigma_end", algo.ou_sigma_end,
+          f"it must be in [0, algo.ou_sigma_init={algo.ou_sigma_init}]")
+
+
+class DDPGLearner(Learner):
+    """Off-policy: OU exploration in the collection policy, executed transitions replayed,
+    ``algo.updates_per_iteration`` steps of the loss's critic and actor parts per iteration."""
+
+    on_policy = False
+
+    def __init__(self, algo, spec: LearnerSpec, actor: TensorDictModule, critic: TensorDictModule, loss: DDPGLoss):
+        super().__init__(actor, critic)
+        self.algo, self.loss = algo, loss
+        self.exploration = OrnsteinUhlenbeckNoise(theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
+                                                  sigma_end=algo.ou_sigma_end, annealing_steps=spec.iterations,
+                                                  device=spec.device)
+        self.actor_optim = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
+        self.critic_optim = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=algo.critic_lr)
+        self.target_update = SoftUpdate(loss, tau=algo.tau)
+        self.buffer = make_replay_buffer(algo, spec.device)
+        self.device = torch.device(spec.device)
+
+    def collection_policy(self, layer):
+        # algo.noise: ours filters the noise through the layer; the paper's Algorithm 1 adds it to the safe action.
+        layers = [layer] if layer is not None else []
+        steps = ([self.actor, *layers, self.exploration] if as_str(self.algo.noise) == "after_layer"
+                 else [self.actor, self.exploration, *layers])
+        return TensorDictSequential(*steps)
+
+    def begin(self, iteration: int) -> None:
+        self.exploration.anneal(iteration)
+
+    def update(self, batch: TensorDictBase, iteration: int) -> Update:
+        """Store the executed transitions, then ``algo.updates_per_iteration`` steps (each agent's
+        gradients clipped alone, ``algo.max_grad_norm``); a non-finite loss skips its step."""
+        self.buffer.extend(executed_transitions(batch))
+        algo, loss = self.algo, self.loss
+        sums = {"loss_actor": 0.0, "loss_value": 0.0}
+        done = skipped = 0
+        for _ in range(algo.updates_per_iteration):
+            sample = self.buffer.sample().to(self.device)
+            loss_value, _ = loss.loss_value(sample)
+            loss_actor, _ = loss.loss_actor(sample)
+            if not (torch.isfinite(loss_value) and torch.isfinite(loss_actor)):
+                skipped += 1
+                log.warning("non-finite loss (value %s, actor %s): update skipped", loss_value.item(),
+                            loss_actor.item())
+                continue
+            self.critic_optim.zero_grad(set_to_none=True)
+            self.actor_optim.zero_grad(set_to_none=True)
+            (loss_value + loss_actor).backward()  # disjoint parameters: the actor loss sees a detached critic
+            for optim, params in ((self.critic_optim, loss.value_network_params),
+                                  (self.actor_optim, loss.actor_network_params)):
+                if algo.max_grad_norm:  # each agent's actor and critic alone: one agent cannot shrink another's step
+                    clip_grad_norm_per_agent(params.flatten_keys().values(), algo.max_grad_norm)
+                optim.step()
+            self.target_update.step()
+            sums["loss_actor"] += loss_actor.item()
+            sums["loss_value"] += loss_value.item()
+            done += 1
+        sigma = self.exploration.sigma
+        self.exploration.anneal(iteration + 1)  # sigma for the next batch
+        return Update({"exploration_sigma": sigma, **{k: v / max(done, 1) for k, v in sums.items()}}, skipped)
+
+    def state_dict(self) -> dict:
+        return {"modules": {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                            "loss": self.loss.state_dict(), "exploration": self.exploration.state_dict()},
+                "optimizers": {"actor": self.actor_optim.state_dict(), "critic": self.critic_optim.state_dict()},
+                "buffer": self.buffer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        modules = state["modules"]
+        for name, module in (("actor", self.actor), ("critic", self.critic), ("loss", self.loss),
+                             ("exploration", self.exploration)):
+            module.load_state_dict(modules[name])
+        self.actor_optim.load_state_dict(state["optimizers"]["actor"])
+        self.critic_optim.load_state_dict(state["optimizers"]["critic"])
+        self.buffer.load_state_dict(state["buffer"])

@@ -1,0 +1,147 @@
+"""Multi-agent SAC (MASAC) from TorchRL parts: each agent's tanh-Gaussian policy on its own
+observation, twin centralized critics Q_i(x, a) per agent on the joint observation and joint
+action (MADDPG's critics, two of them), a learned temperature, and TorchRL's ``SACLoss``.
+
+Off-policy through the replay path, as MADDPG: the layer is a module of the collection policy
+(after the policy's sample), and the buffer stores the executed action, so the critics learn
+what ran. The policy explores by sampling itself; the test phase runs its mode.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
+
+from safe_torchrl import keys
+from safe_torchrl.algorithms import Learner, LearnerSpec, Update
+from safe_torchrl.algorithms.common import STATE_ACTION_VALUE, executed_transitions, make_policy, make_replay_buffer
+from safe_torchrl.algorithms.maddpg import make_critic
+from safe_torchrl.config import AlgoConfig, as_str, check_value
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class MASACConfig(AlgoConfig):
+    """MASAC on MADDPG's schedule (replay buffer, updates per iteration, target rate)."""
+
+    name: str = "masac"  # the learner (safe_torchrl/algorithms/__init__.py lists them)
+    actor_hidden: list[int] = field(default_factory=lambda: [100, 100])  # hidden widths of each agent's policy
+    critic_hidden: list[int] = field(default_factory=lambda: [256, 256])  # hidden widths of each twin critic
+    actor_lr: float = 3e-4  # Adam learning rate of the policies
+    critic_lr: float = 1e-3  # Adam learning rate of the critics
+    alpha_lr: float = 3e-4  # Adam learning rate of the (log) temperature
+    alpha_init: float = 0.2  # the temperature's start value
+    gamma: float = 0.99  # discount factor
+    tau: float = 0.01  # soft target-update rate
+    batch_size: int = 128  # replay minibatch size
+    buffer_size: int = 30000  # replay buffer capacity (transitions)
+    updates_per_iteration: int = 50  # gradient steps after each iteration's collection
+    max_grad_norm: Optional[float] = None  # the policies' and the critics' gradients, each clipped alone
+
+
+def check_config(cfg) -> None:
+    algo, check = cfg.algo, check_value
+    check(as_str(cfg.safety.strategy) != "lagrangian", "safety", "lagrangian",
+          "the Lagrangian baseline trains an on-policy learner's objective, and algo=masac is off-policy; use "
+          "algo=mappo or algo=ippo with safety=lagrangian, or safety=soft|hard with this algorithm")
+    check(not cfg.safety.differentiable, "safety.differentiable", cfg.safety.differentiable,
+          "SAC's actor loss scores the sampled action with its log-probability, and a projected action has no "
+          "density under the policy; set safety.differentiable=false (maddpg and iddpg support it)")
+    check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
+    check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
+    check(algo.alpha_init > 0, "algo.alpha_init", algo.alpha_init, "the temperature must start > 0")
+    for key in ("batch_size", "buffer_size"):
+        check(algo[key] >= 1, f"algo.{key}", algo[key], "it must be >= 1")
+    check(algo.updates_per_iteration >= 0, "algo.updates_per_iteration", algo.updates_per_iteration, "it must be >= 0")
+    for key in ("actor_lr", "critic_lr", "alpha_lr"):
+        check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
+    for key in ("actor_hidden", "critic_hidden"):
+        check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
+              "give at least one hidden layer width, each >= 1")
+    check(algo.max_grad_norm is None or algo.max_grad_norm > 0, "algo.max_grad_norm", algo.max_grad_norm,
+          "use a norm > 0, or null for no clipping")
+
+
+class MASACLearner(Learner):
+    """``algo.updates_per_iteration`` steps of SACLoss's actor, twin-critic and temperature parts
+    per iteration, from replayed executed transitions; SoftUpdate targets."""
+
+    on_policy = False
+
+    def __init__(self, algo, spec: LearnerSpec):
+        n, obs, act = spec.n_agents, spec.observation_dim, spec.action_dim
+        actor = make_policy(n, obs, act, algo.actor_hidden, share_params=False, device=spec.device,
+                            activation=torch.nn.ReLU)
+        critic = make_critic(n, obs, act, algo.critic_hidden, spec.device)
+        super().__init__(actor, critic)
+        self.algo, self.device = algo, torch.device(spec.device)
+        # the entropy target per agent (SAC's -dim(a)): each agent's log-probability is one term
+        self.loss = SACLoss(actor, critic, num_qvalue_nets=2, loss_function="l2", alpha_init=algo.alpha_init,
+                            target_entropy=-float(act), delay_qvalue=True)
+        self.loss.set_keys(state_action_value=STATE_ACTION_VALUE, action=keys.ACTION, reward=keys.REWARD,
+                           done=keys.DONE, terminated=keys.TERMINATED, log_prob=(keys.AGENTS, "action_log_prob"))
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)
+        # SACLoss keeps the twin critics' parameters (both copies, stacked) apart from ``critic``: they
+        # are what critic.pt and the checkpoint save
+        self.critic = self.loss.qvalue_network_params
+        self.actor_optim = torch.optim.Adam(self.loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
+        self.critic_optim = torch.optim.Adam(self.loss.qvalue_network_params.flatten_keys().values(),
+                                             lr=algo.critic_lr)
+        self.alpha_optim = torch.optim.Adam([self.loss.log_alpha], lr=algo.alpha_lr)
+        self.target_update = SoftUpdate(self.loss, tau=algo.tau)
+        self.buffer = make_replay_buffer(algo, spec.device)
+
+    def collection_policy(self, layer: TensorDictModule | None):
+        return TensorDictSequential(self.actor, *([layer] if layer is not None else []))
+
+    def update(self, batch: TensorDictBase, iteration: int) -> Update:
+        self.buffer.extend(executed_transitions(batch))
+        algo = self.algo
+        sums = {"loss_actor": 0.0, "loss_qvalue": 0.0, "loss_alpha": 0.0, "alpha": 0.0}
+        done = skipped = 0
+        for _ in range(algo.updates_per_iteration):
+            out = self.loss(self.buffer.sample().to(self.device))
+            total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+            if not torch.isfinite(total):
+                skipped += 1
+                log.warning("non-finite SAC loss (%s): update skipped", float(total))
+                continue
+            optims = (self.actor_optim, self.critic_optim, self.alpha_optim)
+            for optim in optims:
+                optim.zero_grad(set_to_none=True)
+            total.backward()
+            if algo.max_grad_norm:
+                for optim in optims[:2]:
+                    torch.nn.utils.clip_grad_norm_(optim.param_groups[0]["params"], algo.max_grad_norm)
+            for optim in optims:
+                optim.step()
+            self.target_update.step()
+            for name in sums:
+                sums[name] += float(out[name].detach())
+            done += 1
+        return Update({k: v / max(done, 1) for k, v in sums.items()}, skipped)
+
+    def state_dict(self) -> dict:
+        return {"modules": {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                            "loss": self.loss.state_dict()},
+                "optimizers": {"actor": self.actor_optim.state_dict(), "critic": self.critic_optim.state_dict(),
+                               "alpha": self.alpha_optim.state_dict()},
+                "buffer": self.buffer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["modules"]["actor"])
+        self.critic.load_state_dict(state["modules"]["critic"])
+        self.loss.load_state_dict(state["modules"]["loss"])
+        for name, optim in (("actor", self.actor_optim), ("critic", self.critic_optim), ("alpha", self.alpha_optim)):
+            optim.load_state_dict(state["optimizers"][name])
+        self.buffer.load_state_dict(state["buffer"])
+
+
+def build_learner(algo, spec: LearnerSpec) -> MASACLearner:
+    return MASACLearner(algo, spec)
