@@ -332,7 +332,7 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     for key, value in _leaves(plain):
         _check(not (isinstance(value, float) and not math.isfinite(value)), key, value,
                "every number must be finite")
-    env, safety, algo = cfg.env, cfg.safety, cfg.algo
+    env, safety = cfg.env, cfg.safety
     _check(0 <= cfg.seed <= 2**32 - 1, "seed", cfg.seed, "use a seed in 0..2**32 - 1 (4294967295), as numpy and "
            "VMAS require")
     _check(env.n_agents >= 2, "env.n_agents", env.n_agents, "at least 2 agents are needed")

@@ -24,15 +24,15 @@ GROUPS = [("", config.ConfigSchema, "the run"), ("env.", config.EnvConfig, "the 
 
 
 def algorithm_groups() -> list[tuple[str, type, str, object]]:
-    """One ``algo.`` section per registered algorithm: (prefix, config class, title, the module
-    whose ``check_config`` holds its rules)."""
-    from safe_torchrl.algorithms import ALGORITHMS, algorithm_module, config_class
+    """One ``algo.`` section per registered algorithm: (prefix, config class, title, the modules
+    that hold its rules: its ``check_config``'s and the shared checks of ``algorithms.common``)."""
+    from safe_torchrl.algorithms import ALGORITHMS, algorithm_module, common, config_class
 
     groups = []
     for name, entry in ALGORITHMS.items():
         check = getattr(algorithm_module(name), "check_config", None)
-        groups.append(("algo.", config_class(name), f"`algo={name}`, the {entry.display_name} learner",
-                       inspect.getmodule(check) if check else None))
+        modules = [inspect.getmodule(check), common] if check else []
+        groups.append(("algo.", config_class(name), f"`algo={name}`, the {entry.display_name} learner", modules))
     return groups
 
 
@@ -134,8 +134,11 @@ def reference() -> str:
            "keys to other values than the defaults shown here: `python train.py [overrides] --cfg job` prints "
            "the composed config.", ""]
     sections = [(prefix, cls, title, rules) for prefix, cls, title in GROUPS]
-    for prefix, cls, title, module in algorithm_groups():
-        own = validation_rules(module) if module is not None else {}
+    for prefix, cls, title, modules in algorithm_groups():
+        own: dict[str, list[str]] = {}
+        for module in modules:
+            for key, found in validation_rules(module).items():
+                own.setdefault(key, []).extend(r for r in found if r not in own.get(key, []))
         sections.append((prefix, cls, title, {k: rules.get(k, []) + [r for r in own.get(k, []) if r not in
                                                                      rules.get(k, [])] for k in set(rules) | set(own)}))
     for prefix, cls, title, rules in sections:

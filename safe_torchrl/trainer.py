@@ -29,7 +29,6 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
-from safe_torchrl import keys
 from safe_torchrl.algorithms import display_name
 from safe_torchrl.builders import build_constraint, build_env, build_parts, constraint_model_config
 from safe_torchrl.checkpoint import rng_from_tensors, rng_to_tensors, save_checkpoint

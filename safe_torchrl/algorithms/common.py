@@ -13,6 +13,7 @@ from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import DDPGLoss
 
 from safe_torchrl import keys
+from safe_torchrl.config import as_str, check_value
 from safe_torchrl.envs import per_agent_flags
 
 STATE_ACTION_VALUE = (keys.AGENTS, "state_action_value")
@@ -90,3 +91,32 @@ def make_replay_buffer(algo, device) -> TensorDictReplayBuffer:
     of ``algo.batch_size`` drawn uniformly with replacement."""
     return TensorDictReplayBuffer(storage=LazyTensorStorage(algo.buffer_size, device=device), sampler=RandomSampler(),
                                   batch_size=algo.batch_size)
+
+
+
+def check_network_settings(algo, learning_rates=("actor_lr", "critic_lr")) -> None:
+    """The rules every learner here shares: the discount, its learning rates, hidden widths and
+    gradient-norm cap."""
+    check = check_value
+    check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
+    for key in learning_rates:
+        check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
+    for key in ("actor_hidden", "critic_hidden"):
+        check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
+              "give at least one hidden layer width, each >= 1")
+    check(algo.max_grad_norm is None or algo.max_grad_norm > 0, "algo.max_grad_norm", algo.max_grad_norm,
+          "use a norm > 0, or null for no clipping")
+
+
+def check_replay_settings(cfg) -> None:
+    """An off-policy learner's rules: no Lagrangian baseline (an on-policy objective), the Polyak
+    rate, the replay sizes and updates per iteration."""
+    algo, check = cfg.algo, check_value
+    check(as_str(cfg.safety.strategy) != "lagrangian", "safety", "lagrangian",
+          f"the Lagrangian baseline trains an on-policy learner's objective, and algo={algo.name} is off-policy; "
+          "use algo=mappo or algo=ippo with safety=lagrangian, or safety=soft|hard with this algorithm")
+    check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
+    for key in ("batch_size", "buffer_size"):
+        check(algo[key] >= 1, f"algo.{key}", algo[key], "it must be >= 1")
+    check(algo.updates_per_iteration >= 0, "algo.updates_per_iteration", algo.updates_per_iteration,
+          "it must be >= 0")

@@ -13,7 +13,8 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.objectives import DDPGLoss, SoftUpdate
 
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import clip_grad_norm_per_agent, executed_transitions, make_replay_buffer
+from safe_torchrl.algorithms.common import (check_network_settings, check_replay_settings, clip_grad_norm_per_agent,
+                                            executed_transitions, make_replay_buffer)
 from safe_torchrl.config import AlgoConfig, NoisePlacement, as_str, check_value
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 
@@ -43,22 +44,8 @@ class DDPGConfig(AlgoConfig):
 def check_config(cfg) -> None:
     """A DDPG-shaped learner's rules (``cfg`` is the whole run's config)."""
     algo, check = cfg.algo, check_value
-    check(as_str(cfg.safety.strategy) != "lagrangian", "safety", "lagrangian",
-          f"the Lagrangian baseline trains an on-policy learner's objective, and algo={algo.name} is off-policy; "
-          "use algo=mappo or algo=ippo with safety=lagrangian, or safety=soft|hard with this algorithm")
-    check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
-    check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
-    for key in ("batch_size", "buffer_size"):
-        check(algo[key] >= 1, f"algo.{key}", algo[key], "it must be >= 1")
-    check(algo.updates_per_iteration >= 0, "algo.updates_per_iteration", algo.updates_per_iteration,
-          "it must be >= 0")
-    for key in ("actor_lr", "critic_lr"):
-        check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
-    for key in ("actor_hidden", "critic_hidden"):
-        check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
-              "give at least one hidden layer width, each >= 1")
-    check(algo.max_grad_norm is None or algo.max_grad_norm > 0, "algo.max_grad_norm", algo.max_grad_norm,
-          "use a norm > 0, or null for no clipping")
+    check_replay_settings(cfg)
+    check_network_settings(algo)
     check(0 < algo.ou_theta <= 1, "algo.ou_theta", algo.ou_theta, "the OU mean reversion must be in (0, 1]")
     check(algo.ou_sigma_init >= 0, "algo.ou_sigma_init", algo.ou_sigma_init, "it must be >= 0")
     check(0 <= algo.ou_sigma_end <= algo.ou_sigma_init, "algo.ou_sigma_end", algo.ou_sigma_end,

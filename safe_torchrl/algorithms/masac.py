@@ -19,9 +19,10 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import STATE_ACTION_VALUE, executed_transitions, make_policy, make_replay_buffer
+from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, check_network_settings, check_replay_settings,
+                                            executed_transitions, make_policy, make_replay_buffer)
 from safe_torchrl.algorithms.maddpg import make_critic
-from safe_torchrl.config import AlgoConfig, as_str, check_value
+from safe_torchrl.config import AlgoConfig, check_value
 
 log = logging.getLogger(__name__)
 
@@ -47,25 +48,12 @@ class MASACConfig(AlgoConfig):
 
 def check_config(cfg) -> None:
     algo, check = cfg.algo, check_value
-    check(as_str(cfg.safety.strategy) != "lagrangian", "safety", "lagrangian",
-          "the Lagrangian baseline trains an on-policy learner's objective, and algo=masac is off-policy; use "
-          "algo=mappo or algo=ippo with safety=lagrangian, or safety=soft|hard with this algorithm")
+    check_replay_settings(cfg)
+    check_network_settings(algo, ("actor_lr", "critic_lr", "alpha_lr"))
     check(not cfg.safety.differentiable, "safety.differentiable", cfg.safety.differentiable,
           "SAC's actor loss scores the sampled action with its log-probability, and a projected action has no "
           "density under the policy; set safety.differentiable=false (maddpg and iddpg support it)")
-    check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
-    check(0 < algo.tau <= 1, "algo.tau", algo.tau, "the Polyak rate must be in (0, 1]")
     check(algo.alpha_init > 0, "algo.alpha_init", algo.alpha_init, "the temperature must start > 0")
-    for key in ("batch_size", "buffer_size"):
-        check(algo[key] >= 1, f"algo.{key}", algo[key], "it must be >= 1")
-    check(algo.updates_per_iteration >= 0, "algo.updates_per_iteration", algo.updates_per_iteration, "it must be >= 0")
-    for key in ("actor_lr", "critic_lr", "alpha_lr"):
-        check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
-    for key in ("actor_hidden", "critic_hidden"):
-        check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
-              "give at least one hidden layer width, each >= 1")
-    check(algo.max_grad_norm is None or algo.max_grad_norm > 0, "algo.max_grad_norm", algo.max_grad_norm,
-          "use a norm > 0, or null for no clipping")
 
 
 class MASACLearner(Learner):

@@ -31,8 +31,8 @@ from torchrl.objectives.value import GAE
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import make_policy
-from safe_torchrl.config import AlgoConfig, as_str, check_value
+from safe_torchrl.algorithms.common import check_network_settings, make_policy
+from safe_torchrl.config import AlgoConfig, check_value
 from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.safety.layer import APPLIED_ACTION
 
@@ -92,19 +92,12 @@ def check_config(cfg) -> None:
     check(not cfg.safety.differentiable, "safety.differentiable", cfg.safety.differentiable,
           f"algo={algo.name} has no actor loss through the layer: the layer is part of the env and PPO's ratio "
           "uses the sampled action; set safety.differentiable=false")
-    check(0 < algo.gamma <= 1, "algo.gamma", algo.gamma, "the discount must be in (0, 1]")
+    check_network_settings(algo)
     check(0 <= algo.lmbda <= 1, "algo.lmbda", algo.lmbda, "GAE's lambda must be in [0, 1]")
     check(algo.clip_epsilon > 0, "algo.clip_epsilon", algo.clip_epsilon, "the ratio clip must be > 0 (0.2)")
     check(algo.entropy_coeff >= 0, "algo.entropy_coeff", algo.entropy_coeff, "use a weight >= 0")
     check(algo.epochs >= 1, "algo.epochs", algo.epochs, "it must be >= 1")
     check(algo.minibatch_size >= 1, "algo.minibatch_size", algo.minibatch_size, "it must be >= 1")
-    for key in ("actor_lr", "critic_lr"):
-        check(algo[key] > 0, f"algo.{key}", algo[key], "a learning rate must be > 0")
-    for key in ("actor_hidden", "critic_hidden"):
-        check(len(algo[key]) >= 1 and all(w >= 1 for w in algo[key]), f"algo.{key}", list(algo[key]),
-              "give at least one hidden layer width, each >= 1")
-    check(algo.max_grad_norm is None or algo.max_grad_norm > 0, "algo.max_grad_norm", algo.max_grad_norm,
-          "use a norm > 0, or null for no clipping")
 
 
 def check_sampled_actions(td: TensorDictBase) -> None:
