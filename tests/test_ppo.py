@@ -131,7 +131,9 @@ def test_mappo_resumed_equals_uninterrupted(strategy, tmp_path, monkeypatch):
 
 def test_ppo_evaluates_and_reports_as_its_own_method(tmp_path):
     from safe_torchrl.diagnose import diagnose
-    from safe_torchrl.evaluate import evaluate
+    from PIL import Image
+
+    from safe_torchrl.evaluate import evaluate, main as evaluate_main
     from safe_torchrl.report import collect, table
 
     runs = tmp_path / "runs"
@@ -141,6 +143,8 @@ def test_ppo_evaluates_and_reports_as_its_own_method(tmp_path):
     results = evaluate(runs / "ippo")
     assert all(results[k] == v for k, v in metrics.items() if k.startswith("test/"))
     evaluate(runs / "lagrangian")  # no layer, no constraint model: runs as trained
+    assert evaluate_main([str(runs / "mappo"), "--episodes", "1", "--video", "--video-episodes", "1"]) == 0
+    assert Image.open(runs / "mappo" / "eval.gif").n_frames == 20
     assert diagnose(runs / "ippo")["test_collisions_total"] == metrics["test/collisions_total"]
     text = table(collect(runs))
     for label in ("| nominal | soft MAPPO |", "| nominal | soft IPPO |", "| nominal | lagrangian MAPPO |"):
