@@ -20,7 +20,7 @@ hydra:
         safety=soft|hard|none             soft (default) or hard layer with our rows, or unconstrained
         safety=paper_soft|paper_hard      the same with the paper's rows (no drift, decay, robust rows or reserve)
         safety=lagrangian                 no layer: the Lagrangian baseline (a cost and a multiplier; algo=mappo|ippo)
-        algo=maddpg|iddpg|mappo|ippo      the learner: MADDPG (default), independent DDPG, MAPPO, IPPO
+        algo=maddpg|iddpg|mappo|ippo|masac  the learner: MADDPG (default), independent DDPG, MAPPO, IPPO, MASAC
         experiment=default|smoke|paper_ui|paper_ed|scale
                                           default: 2000 episodes (<= 10 min on 2 cores); smoke: seconds;
                                           paper_*: the paper's case studies at 8000 episodes;

@@ -16,10 +16,14 @@ if [[ $part == sweep || $part == all ]]; then
   $PY train.py $SWEEP algo=mappo safety=none seed=100,101 algo.epochs=5,10,20 algo.actor_lr=3e-4,1e-3 \
     hydra.sweep.dir=$OUT/sweep
 fi
+# (The UI MADDPG and IDDPG runs were made at commit 7381a74, the rest at the commit after the
+# review fixes; those fixes touch the on-policy telemetry, MASAC and validation only.)
 if [[ $part == table || $part == all ]]; then
   for case in "ui env.init=unsafe" "ed env.disturbance=1.0"; do
     set -- $case
-    $PY train.py $SWEEP $2 algo=maddpg,iddpg,mappo,ippo safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/$1
+    [[ -d $OUT/$1 && ${SKIP_DONE:-0} == 1 ]] || \
+      $PY train.py $SWEEP $2 algo=maddpg,iddpg safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/$1
+    $PY train.py $SWEEP $2 algo=mappo,ippo safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/${1}_ppo
     $PY train.py $SWEEP $2 algo=mappo,ippo safety=lagrangian seed=0,1,2 hydra.sweep.dir=$OUT/${1}_lagrangian
   done
 fi
@@ -28,7 +32,8 @@ if [[ $part == masac || $part == table || $part == all ]]; then
   $PY train.py $SWEEP env.disturbance=1.0 algo=masac safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/ed_masac
 fi
 if [[ $part == report || $part == all ]]; then
-  $PY -m safe_torchrl.report $OUT/ui $OUT/ui_lagrangian $OUT/ui_masac $OUT/ed $OUT/ed_lagrangian $OUT/ed_masac \
+  $PY -m safe_torchrl.report $OUT/ui $OUT/ui_ppo $OUT/ui_lagrangian $OUT/ui_masac $OUT/ed $OUT/ed_ppo \
+    $OUT/ed_lagrangian $OUT/ed_masac \
     --out docs/results_table_issue26.md \
     --plots docs/figures/issue26
 fi

@@ -146,7 +146,7 @@ class AlgoConfig:
     """What every algorithm's config has: its name. Each algorithm's own keys are in its config
     class, a subclass of this one (registered with it, :mod:`safe_torchrl.algorithms`)."""
 
-    name: str = "maddpg"  # the learner (safe_torchrl/algorithms: maddpg, iddpg, mappo, ippo)
+    name: str = "maddpg"  # the learner (safe_torchrl/algorithms: maddpg, iddpg, mappo, ippo, masac)
 
 
 @dataclass
@@ -320,7 +320,10 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(name in ALGORITHMS, "algo.name", name,
            f"choose one of {sorted(ALGORITHMS)} (algo=<name> picks conf/algo/<name>.yaml)")
     node_type = OmegaConf.get_type(cfg.algo)
-    _check(node_type in (None, dict, AlgoConfig) or issubclass(config_class(name), node_type), "algo.name", name,
+    if node_type in (None, dict, AlgoConfig):  # a plain or schema-default config: the named learner's defaults
+        cfg = OmegaConf.merge(run_schema(name), OmegaConf.to_container(cfg))
+        node_type = OmegaConf.get_type(cfg.algo)
+    _check(issubclass(config_class(name), node_type), "algo.name", name,
            f"the algo group holds {getattr(node_type, '__name__', node_type)}'s keys; pick the learner with "
            f"algo={name} (its conf/algo/{name}.yaml), not algo.name={name}")
     extra = unknown_keys(cfg)

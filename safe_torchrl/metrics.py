@@ -21,12 +21,14 @@ INTERVENTION_TOL = 1e-6  # an intervention smaller than this counts as none
 
 def safety_telemetry(batch: TensorDictBase) -> dict[str, torch.Tensor]:
     """The safety layer's per-step outputs, zeros when there is no layer: [*B] each. A layer in
-    the policy writes them beside the action; one in the env (``SafetyTransform``) into ``next``."""
+    the policy writes them beside the action; one in the env (``SafetyTransform``) into ``next``,
+    and a collector then also carries them to the root of the step after (the previous step's
+    values there): ``next`` wins when it is present."""
     shape = batch.shape
-    root = keys.INTERVENTION in batch.keys(True)
+    in_env = ("next", *keys.INTERVENTION) in batch.keys(True)
 
     def get(key):
-        return batch.get(key if root else ("next", *key), None)
+        return batch.get(("next", *key) if in_env else key, None)
 
     infeasible, intervention, slack = get(keys.INFEASIBLE), get(keys.INTERVENTION), get(keys.SLACK)
     return {

@@ -48,9 +48,9 @@ def method_name(config: dict) -> str:
     learner = display_name(algo)
     return learner if strategy == "none" else f"{strategy} {learner}"
 # Ratios of a group's mean to its unconstrained baseline's mean of the same metric.
-RATIOS = [("train/collisions_total", "collisions, training, vs MADDPG"),
-          ("train/collisions_new", "new collisions, training, vs MADDPG"),
-          ("test/collisions_new", "new collisions, test, vs MADDPG")]
+RATIOS = [("train/collisions_total", "collisions, training, vs unconstrained"),
+          ("train/collisions_new", "new collisions, training, vs unconstrained"),
+          ("test/collisions_new", "new collisions, test, vs unconstrained")]
 # Settings that do not change what a run computes; every other one separates groups.
 OPERATIONAL = {"seed", "progress", "logger", "threads", "safety.model.cache_dir", "resume", "checkpoint_every",
                "test_every", "test_episodes_periodic"}
@@ -180,9 +180,10 @@ def unusable(metrics) -> str | None:
 
 
 def _label(groups: list[Group]) -> None:
-    """Label each group by the settings that differ between groups of the same case and strategy."""
+    """Label each group by the settings that differ between groups of the same case and method
+    (strategy and learner: the method's name already tells learners apart)."""
     for group in groups:
-        peers = [g for g in groups if (g.case, g.strategy) == (group.case, group.strategy)]
+        peers = [g for g in groups if (g.case, method_name(g.config)) == (group.case, method_name(group.config))]
         keys = sorted({k for g in peers for k in set(g.settings) | set(group.settings)
                        if g.settings.get(k) != group.settings.get(k)})
         group.label = ", ".join(f"{k}={json.loads(group.settings[k]) if k in group.settings else '-'}"
@@ -234,7 +235,7 @@ def table(collection: Collection) -> str:
     columns = [(key, name) for key, name in COLUMNS if any(_values(g, key) for g in collection.groups)]
     present = {key for key, _ in columns}
     time_key = "timing.train_s" if "timing.train_s" in present else "wall_time_s"
-    ratios = [(key, name, "{:.2%}") for key, name in RATIOS if key in present] + [(time_key, "time vs MADDPG",
+    ratios = [(key, name, "{:.2%}") for key, name in RATIOS if key in present] + [(time_key, "time vs unconstrained",
                                                                                    "{:.2f}x")]
     names = [name for _, name in columns] + [name for _, name, _ in ratios]
     header = "| case | method | settings | seeds | episodes | " + " | ".join(names) + " |"
@@ -260,8 +261,8 @@ def legend(collection: Collection) -> str:
              "(mean +- t(0.975, n-1) * sd / sqrt(n), clipped at 0 for counts, shares and times) in "
              "parentheses; one seed: the value alone. Collisions "
              "are pair-steps (a colliding pair counted at every step it overlaps), summed over the phase's "
-             "episodes. The `vs MADDPG` columns are ratios of means against the unconstrained group with the "
-             "same settings."]
+             "episodes. The `vs unconstrained` columns are ratios of means against the unconstrained group with "
+             "the same settings and learner (safety=none)."]
     if few:
         lines.append(f"**Fewer than 3 seeds** in {len(few)} group(s) (marked `*` in `seeds`): their intervals are "
                      "too wide to read, or absent.")

@@ -15,6 +15,7 @@ from safe_torchrl.algorithms.ppo import COST_ADVANTAGE, PPOLearner, check_sample
 from safe_torchrl.builders import build_env, build_lagrangian_cost
 from safe_torchrl.config import validate
 from safe_torchrl.envs import per_agent_flags
+from safe_torchrl.metrics import safety_telemetry
 from safe_torchrl.safety.layer import StoreAppliedAction
 from safe_torchrl.trainer import Trainer, train
 from test_checkpoint import _interrupted
@@ -56,6 +57,9 @@ def test_the_first_epoch_ratio_is_one_while_the_layer_changes_the_executed_actio
     assert changed.float().mean() > 0.1
     sampled, executed = batch.get(keys.ACTION), batch.get(("next", "agents", "applied_action"))
     assert (sampled[changed] - executed[changed]).abs().max() > 1e-2  # the env ran another action than sampled
+    # the metrics read this step's telemetry (the collector also carries the previous step's to the root)
+    torch.testing.assert_close(safety_telemetry(batch)["intervention"], batch.get(("next", *keys.INTERVENTION)))
+    assert not torch.equal(batch.get(keys.INTERVENTION), batch.get(("next", *keys.INTERVENTION)))
     log_prob = trainer.learner.actor.get_dist(batch.clone(False)).log_prob(sampled)
     log_ratio = log_prob - batch.get(("agents", "action_log_prob"))
     assert log_ratio.abs().max() < 1e-4
@@ -159,7 +163,21 @@ def test_ppo_evaluates_and_reports_as_its_own_method(tmp_path):
     (["algo=ippo", "safety.differentiable=true"], r"safety.differentiable=True is invalid: .*sampled action"),
     (["algo=mappo", "algo.minibatch_size=0"], r"algo.minibatch_size=0 is invalid"),
     (["algo=mappo", "algo.lmbda=1.5"], r"algo.lmbda=1.5 is invalid"),
+    (["algo=mappo", "safety=paper_soft"], r"algo.noise='after_layer' is invalid: .*add algo.noise=null"),
+    (["algo=masac", "safety=paper_hard"], r"algo.noise='after_layer' is invalid: algo=masac explores by sampling"),
 ])
 def test_bad_learner_settings_are_refused_at_start_up(overrides, match):
     with pytest.raises(ValueError, match=match):
         validate(_cfg(*overrides))
+
+
+def test_a_schema_default_config_validates_as_its_learner():
+    from omegaconf import OmegaConf
+
+    from safe_torchrl.config import ConfigSchema
+
+    validate(ConfigSchema())  # MADDPG's defaults
+    cfg = OmegaConf.structured(ConfigSchema)
+    cfg.algo.name = "mappo"
+    validate(cfg)
+    validate(_cfg("algo=mappo", "safety=paper_soft", "algo.noise=null"))  # the paper's rows under MAPPO

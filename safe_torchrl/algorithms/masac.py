@@ -19,8 +19,9 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, check_network_settings, check_replay_settings,
-                                            executed_transitions, make_policy, make_replay_buffer)
+from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, check_network_settings, check_no_ou_noise,
+                                            check_replay_settings, clip_grad_norm_per_agent, executed_transitions,
+                                            make_policy, make_replay_buffer)
 from safe_torchrl.algorithms.maddpg import make_critic
 from safe_torchrl.config import AlgoConfig, check_value
 
@@ -43,13 +44,16 @@ class MASACConfig(AlgoConfig):
     batch_size: int = 128  # replay minibatch size
     buffer_size: int = 30000  # replay buffer capacity (transitions)
     updates_per_iteration: int = 50  # gradient steps after each iteration's collection
-    max_grad_norm: Optional[float] = None  # the policies' and the critics' gradients, each clipped alone
+    max_grad_norm: Optional[float] = None  # each agent's policy and each twin critic clipped alone
+    # Not used: SAC explores by sampling its own policy.
+    noise: Optional[str] = None
 
 
 def check_config(cfg) -> None:
     algo, check = cfg.algo, check_value
     check_replay_settings(cfg)
     check_network_settings(algo, ("actor_lr", "critic_lr", "alpha_lr"))
+    check_no_ou_noise(algo, "sampling its own policy")
     check(not cfg.safety.differentiable, "safety.differentiable", cfg.safety.differentiable,
           "SAC's actor loss scores the sampled action with its log-probability, and a projected action has no "
           "density under the policy; set safety.differentiable=false (maddpg and iddpg support it)")
@@ -104,9 +108,9 @@ class MASACLearner(Learner):
             for optim in optims:
                 optim.zero_grad(set_to_none=True)
             total.backward()
-            if algo.max_grad_norm:
-                for optim in optims[:2]:
-                    torch.nn.utils.clip_grad_norm_(optim.param_groups[0]["params"], algo.max_grad_norm)
+            if algo.max_grad_norm:  # the policies' leading dim is the agent's, the critics' the twin's
+                for params in (self.loss.actor_network_params, self.loss.qvalue_network_params):
+                    clip_grad_norm_per_agent(params.flatten_keys().values(), algo.max_grad_norm)
             for optim in optims:
                 optim.step()
             self.target_update.step()

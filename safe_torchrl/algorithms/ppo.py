@@ -31,7 +31,7 @@ from torchrl.objectives.value import GAE
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import check_network_settings, make_policy
+from safe_torchrl.algorithms.common import check_network_settings, check_no_ou_noise, make_policy
 from safe_torchrl.config import AlgoConfig, check_value
 from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.safety.layer import APPLIED_ACTION
@@ -63,7 +63,8 @@ class PPOConfig(AlgoConfig):
     normalize_advantage: bool = True  # standardize each agent's advantage in every minibatch
     epochs: int = 20  # passes over each iteration's rollout
     minibatch_size: int = 3000  # env steps (of every agent) per gradient step; a smaller rollout is one minibatch
-    max_grad_norm: Optional[float] = 1.0  # the policy's and the value networks' gradients, each clipped alone
+    # the policy's, the value network's and the cost value network's gradients, each network clipped alone
+    max_grad_norm: Optional[float] = 1.0
     # Not used: an on-policy learner explores by sampling its own policy, inside the env's layer.
     noise: Optional[str] = None
 
@@ -85,10 +86,7 @@ class IPPOConfig(PPOConfig):
 def check_config(cfg) -> None:
     """An on-policy learner's rules (``cfg`` is the whole run's config)."""
     algo, check = cfg.algo, check_value
-    check(algo.noise is None, "algo.noise", algo.noise,
-          f"algo={algo.name} explores by sampling its Gaussian policy, and the layer is part of the env; drop "
-          "algo.noise (it places maddpg's and iddpg's OU noise; the safety=paper_* presets set it for MADDPG's "
-          "Algorithm 1: add algo.noise=null to use their rows with this learner)")
+    check_no_ou_noise(algo, "sampling its Gaussian policy, and the layer is part of the env")
     check(not cfg.safety.differentiable, "safety.differentiable", cfg.safety.differentiable,
           f"algo={algo.name} has no actor loss through the layer: the layer is part of the env and PPO's ratio "
           "uses the sampled action; set safety.differentiable=false")
@@ -158,7 +156,7 @@ class PPOLearner(Learner):
         self.loss.set_keys(reward=keys.REWARD, action=keys.ACTION, value=STATE_VALUE, done=keys.DONE,
                            terminated=keys.TERMINATED)
         self.loss.make_value_estimator(ValueEstimators.GAE, gamma=algo.gamma, lmbda=algo.lmbda)
-        critic_params = list(critic.parameters())
+        self._networks = [list(actor.parameters()), list(critic.parameters())]  # each clipped alone
         self.cost_critic = None
         if spec.cost is not None:
             self.cost_critic = make_value(n, obs, algo.critic_hidden, algo.share_params, centralized,
@@ -166,10 +164,10 @@ class PPOLearner(Learner):
             self.cost_estimator = GAE(gamma=algo.gamma, lmbda=algo.lmbda, value_network=self.cost_critic)
             self.cost_estimator.set_keys(reward=COST, value=COST_VALUE, advantage=COST_ADVANTAGE,
                                          value_target=COST_VALUE_TARGET, done=keys.DONE, terminated=keys.TERMINATED)
-            critic_params += list(self.cost_critic.parameters())
+            self._networks.append(list(self.cost_critic.parameters()))
         self.multiplier = float(spec.lambda_init)
-        self.actor_optim = torch.optim.Adam(actor.parameters(), lr=algo.actor_lr)
-        self.critic_optim = torch.optim.Adam(critic_params, lr=algo.critic_lr)
+        self.actor_optim = torch.optim.Adam(self._networks[0], lr=algo.actor_lr)
+        self.critic_optim = torch.optim.Adam([p for params in self._networks[1:] for p in params], lr=algo.critic_lr)
 
     def collection_policy(self, layer):
         if layer is not None:
@@ -213,8 +211,8 @@ class PPOLearner(Learner):
                 self.critic_optim.zero_grad(set_to_none=True)
                 total.backward()
                 if algo.max_grad_norm:
-                    for optim in (self.actor_optim, self.critic_optim):
-                        torch.nn.utils.clip_grad_norm_(optim.param_groups[0]["params"], algo.max_grad_norm)
+                    for params in self._networks:
+                        torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
                 self.actor_optim.step()
                 self.critic_optim.step()
                 for name in sums:
