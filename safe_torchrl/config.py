@@ -323,9 +323,10 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     if node_type in (None, dict, AlgoConfig):  # a plain or schema-default config: the named learner's defaults
         cfg = OmegaConf.merge(run_schema(name), OmegaConf.to_container(cfg))
         node_type = OmegaConf.get_type(cfg.algo)
+    group_schema = getattr(node_type, "__name__", str(node_type))
     _check(issubclass(config_class(name), node_type), "algo.name", name,
-           f"the algo group holds {getattr(node_type, '__name__', node_type)}'s keys; pick the learner with "
-           f"algo={name} (its conf/algo/{name}.yaml), not algo.name={name}")
+           f"the algo group holds {group_schema}'s keys; pick the learner with algo={name} (its "
+           f"conf/algo/{name}.yaml), not algo.name={name}")
     extra = unknown_keys(cfg)
     if extra:
         raise ValueError(f"config: {', '.join(extra)} is not a key of the schema (added with '+'?): check the "
