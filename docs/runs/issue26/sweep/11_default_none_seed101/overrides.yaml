@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- algo=mappo
+- safety=none
+- seed=101
+- algo.epochs=20
+- algo.actor_lr=0.001

@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- algo=mappo
+- safety=none
+- seed=100
+- algo.epochs=10
+- algo.actor_lr=0.001
