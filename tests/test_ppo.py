@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import LearnerSpec
@@ -181,3 +182,26 @@ def test_a_schema_default_config_validates_as_its_learner():
     cfg.algo.name = "mappo"
     validate(cfg)
     validate(_cfg("algo=mappo", "safety=paper_soft", "algo.noise=null"))  # the paper's rows under MAPPO
+
+
+def test_a_saturated_action_starts_the_update_with_a_ratio_of_one(tmp_path):
+    """The sampler scores a fresh sample from its pre-tanh value; the loss rescores the stored
+    (float32) action through atanh. Where tanh saturates the two disagree, so the learner stores
+    the log-probability of the action as stored (StoredActionLogProb)."""
+    cfg = _cfg("algo=mappo", "safety=none", cache=tmp_path / "cache")
+    trainer = Trainer(cfg, tmp_path / "run")
+    actor = trainer.learner.actor
+    with torch.no_grad():  # push every loc far out: most samples saturate
+        last_bias = [p for name, p in actor.named_parameters() if name.endswith("bias")][-1]
+        last_bias[..., :2] += 8.0  # beyond atanh of the largest float32 below 1: the sample is clamped
+        last_bias[..., 2:] -= 3.0  # a smaller scale: a sharp density
+    batch = _first_batch(trainer)
+    action = batch.get(keys.ACTION)
+    assert (action.abs() > 0.999).float().mean() > 0.2
+    rescored = actor.get_dist(batch.clone(False)).log_prob(action)
+    torch.testing.assert_close(rescored, batch.get(("agents", "action_log_prob")), atol=1e-4, rtol=0)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # the sampler's own log-probability
+        own = actor(batch.select(keys.OBSERVATION, "is_init").clone())
+        own_ratio = actor.get_dist(own.clone(False)).log_prob(own.get(keys.ACTION)) - own.get(("agents", "action_log_prob"))
+    assert (own_ratio.abs() > 0.2).float().mean() > 0.05
+    assert trainer.learner.update(batch, 0).logs["ppo_first_outside_clip"] == 0.0

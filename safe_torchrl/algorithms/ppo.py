@@ -23,9 +23,9 @@ from typing import Optional
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.modules import MultiAgentMLP
+from torchrl.modules import MultiAgentMLP, ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 from torchrl.objectives.value import GAE
 
@@ -39,6 +39,7 @@ from safe_torchrl.safety.layer import APPLIED_ACTION
 log = logging.getLogger(__name__)
 
 STATE_VALUE = (keys.AGENTS, "state_value")
+LOG_PROB = (keys.AGENTS, "action_log_prob")  # where ProbabilisticActor writes the sample's log-probability
 COST = (keys.AGENTS, "cost")
 COST_VALUE = (keys.AGENTS, "cost_value")
 COST_ADVANTAGE = (keys.AGENTS, "cost_advantage")
@@ -128,6 +129,26 @@ class SampledActionPPOLoss(ClipPPOLoss):
         return super().forward(tensordict)
 
 
+class StoredActionLogProb(TensorDictModuleBase):
+    """Write the policy's log-probability of the action *as stored* (the float32 tanh of the sample).
+
+    ``TanhNormal`` scores a fresh sample from its pre-tanh value, but PPO rescores the stored
+    action through atanh, and a saturated action (|a| = 1 in float32) has lost that value: with
+    the sampler's own log-probability, 3% of a trained MAPPO policy's agent-steps (all of them
+    saturated) started the update outside the clip range, with or without the layer. Scored the
+    way the loss will score it, the first-epoch ratio is 1 (|log ratio| <= 2e-6)."""
+
+    def __init__(self, actor: ProbabilisticActor, action_key=keys.ACTION, log_prob_key=LOG_PROB):
+        super().__init__()
+        self.actor, self.action_key, self.log_prob_key = actor, action_key, log_prob_key
+        self.in_keys, self.out_keys = list(actor.in_keys) + [action_key], [log_prob_key]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        dist = self.actor.get_dist(tensordict.clone(False))
+        return tensordict.set(self.log_prob_key, dist.log_prob(tensordict.get(self.action_key)))
+
+
 def make_value(n_agents: int, obs_dim: int, hidden: list[int], share_params: bool, centralized: bool,
                out_key=STATE_VALUE, device="cpu") -> TensorDictModule:
     """Each agent's value, from the joint observation (``centralized``) or its own."""
@@ -173,7 +194,7 @@ class PPOLearner(Learner):
         if layer is not None:
             raise ValueError(f"{self.algo.name}: the safety layer must be part of the env for an on-policy learner "
                              "(env.append_transform(SafetyTransform(layer))), not a module of its policy")
-        return self.actor
+        return TensorDictSequential(self.actor, StoredActionLogProb(self.actor))
 
     def update(self, batch: TensorDictBase, iteration: int) -> Update:
         algo = self.algo
@@ -194,6 +215,8 @@ class PPOLearner(Learner):
             log_ratio = self.actor.get_dist(first.clone(False)).log_prob(first.get(keys.ACTION)) \
                 - first.get(self.loss.tensor_keys.sample_log_prob)
             logs["ppo_first_log_ratio_max"] = float(log_ratio.abs().max())
+            outside = (log_ratio.exp() - 1).abs() > algo.clip_epsilon
+            logs["ppo_first_outside_clip"] = float(outside.float().mean())  # share of agent-steps
         for _ in range(algo.epochs):
             order = torch.randperm(flat.shape[0], device=flat.device)
             for start in range(0, flat.shape[0], algo.minibatch_size):
