@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env.init=unsafe
+- algo=mappo
+- safety=none
+- seed=0

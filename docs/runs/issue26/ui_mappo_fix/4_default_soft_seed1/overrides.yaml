@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env.init=unsafe
+- algo=mappo
+- safety=soft
+- seed=1

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env.init=unsafe
+- algo=masac
+- safety=soft
+- seed=0
