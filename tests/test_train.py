@@ -22,9 +22,17 @@ REQUIRED = ["train/reward_mean", "train/collisions_total", "train/infeasible_epi
             "test/reward_mean", "test/collisions_total", "wall_time_s"]
 
 
+# The replay learners' sizes for tests (the smoke preset sets only keys every learner has, so
+# its MADDPG takes 50 updates of 128 an iteration: seconds for a user, minutes over the suite).
+REPLAY_SMOKE = {"batch_size": 16, "buffer_size": 200, "updates_per_iteration": 2}
+
+
 def _cfg(*overrides, cache=None):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=["experiment=smoke", *overrides])
+    for key, value in REPLAY_SMOKE.items():
+        if key in cfg.algo and not any(o.startswith(f"algo.{key}=") for o in overrides):
+            cfg.algo[key] = value
     if cache is not None:
         cfg.safety.model.cache_dir = str(cache)
     return cfg
