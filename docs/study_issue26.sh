@@ -5,6 +5,7 @@
 # {none, soft}, plus {MAPPO, IPPO} x lagrangian, seeds 0-2, experiment=default (2000 episodes =
 # 600,000 env steps for every algorithm). Two joblib jobs, one torch thread each.
 #   bash docs/study_issue26.sh [sweep|table|masac|report]   (table includes masac)
+#   CASES=ed bash docs/study_issue26.sh table                (one case study only: ui or ed)
 set -e
 cd "$(dirname "$0")/.."
 export SAFE_TORCHRL_CACHE=${SAFE_TORCHRL_CACHE:-$PWD/.cache/models}
@@ -21,6 +22,7 @@ fi
 if [[ $part == table || $part == all ]]; then
   for case in "ui env.init=unsafe" "ed env.disturbance=1.0"; do
     set -- $case
+    [[ ${CASES:-ui ed} == *$1* ]] || continue
     [[ -d $OUT/$1 && ${SKIP_DONE:-0} == 1 ]] || \
       $PY train.py $SWEEP $2 algo=maddpg,iddpg safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/$1
     $PY train.py $SWEEP $2 algo=mappo,ippo safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/${1}_ppo
@@ -28,8 +30,10 @@ if [[ $part == table || $part == all ]]; then
   done
 fi
 if [[ $part == masac || $part == table || $part == all ]]; then
-  $PY train.py $SWEEP env.init=unsafe algo=masac safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/ui_masac
-  $PY train.py $SWEEP env.disturbance=1.0 algo=masac safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/ed_masac
+  [[ ${CASES:-ui ed} != *ui* ]] || \
+    $PY train.py $SWEEP env.init=unsafe algo=masac safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/ui_masac
+  [[ ${CASES:-ui ed} != *ed* ]] || \
+    $PY train.py $SWEEP env.disturbance=1.0 algo=masac safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/ed_masac
 fi
 if [[ $part == report || $part == all ]]; then
   $PY -m safe_torchrl.report $OUT/ui $OUT/ui_ppo $OUT/ui_lagrangian $OUT/ui_masac $OUT/ed $OUT/ed_ppo \
