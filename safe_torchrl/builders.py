@@ -18,11 +18,12 @@ from torchrl.envs import EnvBase, InitTracker
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, build_learner
 from safe_torchrl.checkpoint import EnvSnapshot
+from safe_torchrl.collisions import ContactCounter
 from safe_torchrl.config import as_str
 from safe_torchrl.constraints import CollisionAvoidance
-from safe_torchrl.envs import make_env
-from safe_torchrl.envs.navigation import make_env_kwargs
-from safe_torchrl.fitting import FittedModel, constraint_model, constraint_model_config, fit_agents
+from safe_torchrl.envs.tasks import build_task_env, constraint_margins, task_geometry, team_size
+from safe_torchrl.fitting import FittedModel, constraint_model, constraint_model_config, fit_agents, static_models
+from safe_torchrl.obstacles import STATIC_KINDS, StaticConstraint
 from safe_torchrl.safety.layer import SafetyLayer, SafetyTransform
 
 __all__ = ["Parts", "Safety", "build_constraint", "build_env", "build_parts", "build_safety", "build_safety_layer",
@@ -32,23 +33,57 @@ log = logging.getLogger(__name__)
 
 
 def build_env(cfg: DictConfig, *, num_envs: int, seed: int, device: str = "cpu"):
-    return make_env(num_envs, max_steps=cfg.env.max_steps, device=device, seed=seed, **make_env_kwargs(cfg.env))
+    """The run's task env (:func:`safe_torchrl.envs.tasks.build_task_env`)."""
+    return build_task_env(cfg.env, num_envs=num_envs, seed=seed, device=device)
+
+
+def build_contact_counter(cfg: DictConfig) -> ContactCounter:
+    """Contacts of every kind the task has bodies for (counted whatever the layer's rows)."""
+    return ContactCounter.of_world(task_geometry(cfg.env))
+
+
+def constraint_kinds(cfg: DictConfig) -> list[str]:
+    return [as_str(k) for k in cfg.safety.constraints]
 
 
 def build_constraint(cfg: DictConfig) -> CollisionAvoidance:
-    """The run's constraint set (with its neighbour rows, if any)."""
+    """The run's agent-agent constraint set (with its neighbour rows, if any)."""
     n = cfg.safety.get("neighbours", None)
-    return CollisionAvoidance(cfg.env.n_agents, cfg.safety.margin, agent_radius=cfg.env.agent_radius,
+    geometry = task_geometry(cfg.env)
+    return CollisionAvoidance(team_size(cfg.env), constraint_margins_or_default(cfg),
+                              agent_radius=max(geometry.radii) if as_str(cfg.env.task) == "vmas" else cfg.env.agent_radius,
                               neighbours_k=n.k if n else None, neighbours_radius=n.radius if n else None,
                               unordered=bool(n.unordered) if n else False)
 
 
-def build_safety_layer(cfg: DictConfig, model, *, differentiable: bool = False) -> SafetyLayer:
+def constraint_margins_or_default(cfg: DictConfig) -> float:
+    """The agent-agent margin (also for a run without agent-agent rows: the Lagrangian cost and plots read it)."""
+    margins = constraint_margins(cfg) if "agent_agent" in constraint_kinds(cfg) else {}
+    return margins.get("agent_agent", cfg.safety.margin if cfg.safety.margin is not None else 0.0)
+
+
+def build_static_constraints(cfg: DictConfig) -> list[StaticConstraint]:
+    """The run's rows against obstacles and the arena, in safety.constraints' order."""
+    geometry, margins = task_geometry(cfg.env), constraint_margins(cfg)
+    out = []
+    for kind in constraint_kinds(cfg):
+        if kind in STATIC_KINDS:
+            out.append(StaticConstraint(kind, geometry.n_agents, margins[kind], arena=geometry.arena,
+                                        thickness=torch.tensor(geometry.segment_thickness), k=cfg.safety.obstacle_k,
+                                        num_segments=geometry.num_segments))
+    return out
+
+
+def build_safety_layer(cfg: DictConfig, model, *, differentiable: bool = False, static=()) -> SafetyLayer:
+    """The layer on the fitted agent-agent ``model`` (None: no agent-agent rows) and ``static``, the
+    fitted static models in :func:`build_static_constraints`' order."""
     s = cfg.safety
-    return SafetyLayer(model, build_constraint(cfg), soft=as_str(s.strategy) == "soft",
+    pairs = model is not None
+    return SafetyLayer(model, build_constraint(cfg) if pairs else None, soft=as_str(s.strategy) == "soft",
                        rho=s.rho, solver=as_str(s.solver), decay=s.decay,
                        disturbance=float(cfg.env.disturbance) if s.robust else 0.0, error_margin=s.error_margin,
-                       differentiable=differentiable, on_infeasible=as_str(s.infeasible))
+                       differentiable=differentiable, on_infeasible=as_str(s.infeasible), state_key=keys.AGENT_STATE,
+                       static_rows=list(zip(build_static_constraints(cfg), static)))
 
 
 @dataclass
@@ -56,20 +91,27 @@ class Safety:
     """The safety part of a run: the fitted model, the collector's layer and (with
     ``safety.differentiable``) the actor loss's differentiable twin; all None without a layer."""
 
-    fitted: FittedModel | None = None
+    fitted: FittedModel | None = None  # the agent-agent rows' model (None without agent_agent rows)
     layer: SafetyLayer | None = None
     projection: SafetyLayer | None = None
+    static: tuple = ()  # the fitted models of the obstacle and arena rows, in safety.constraints' order
 
 
 def build_safety(cfg: DictConfig, device) -> Safety:
     """The fitted constraint model (cache or fit) and the layers built on it (nothing for ``safety=none``)."""
     if as_str(cfg.safety.strategy) in ("none", "lagrangian"):
         return Safety()
-    fitted = constraint_model(cfg)
-    model = fitted.model.to(device)
-    log.info("constraint model %s (%s)", fitted.path, "reused" if fitted.reused else "fitted")
-    projection = build_safety_layer(cfg, model, differentiable=True) if cfg.safety.differentiable else None
-    return Safety(fitted, build_safety_layer(cfg, model), projection)
+    fitted = constraint_model(cfg) if "agent_agent" in constraint_kinds(cfg) else None
+    model = fitted.model.to(device) if fitted is not None else None
+    if fitted is not None:
+        log.info("constraint model %s (%s)", fitted.path, "reused" if fitted.reused else "fitted")
+    static = tuple(static_models(cfg))
+    for item in static:
+        log.info("constraint model %s (%s)", item.path, "reused" if item.reused else "fitted")
+    static_nets = [item.model.to(device) for item in static]
+    projection = (build_safety_layer(cfg, model, differentiable=True, static=static_nets)
+                  if cfg.safety.differentiable else None)
+    return Safety(fitted, build_safety_layer(cfg, model, static=static_nets), projection, static)
 
 
 @dataclass
@@ -88,10 +130,10 @@ def build_lagrangian_cost(cfg: DictConfig):
     the agent is within ``safety.margin`` of another agent (the set the layer keeps agents out of),
     else 0. An indicator rather than the violation's depth: the budget then reads as margin-violating
     steps per episode, the quantity the layer's rows drive to 0, on the same footing for every task."""
-    constraint, margin = build_constraint(cfg), float(cfg.safety.margin)
+    margin = constraint_margins_or_default(cfg)
 
     def cost(batch):
-        positions = constraint.positions(batch.get(("next", *keys.OBSERVATION)))  # [*B, N, 2]
+        positions = batch.get(("next", *keys.AGENT_STATE))[..., :2]  # [*B, N, 2]
         distance = torch.cdist(positions, positions)
         distance = distance + torch.eye(distance.shape[-1], device=distance.device) * 1e9
         return (distance.min(-1).values < margin).to(positions.dtype).unsqueeze(-1)
@@ -103,7 +145,7 @@ def learner_spec(cfg: DictConfig, env: EnvBase, safety: Safety) -> LearnerSpec:
     """What the learner is told about the run: sizes from ``env``'s specs, the schedule's length,
     the differentiable layer (if any) and, for safety=lagrangian, the cost and its budget."""
     lagrangian = as_str(cfg.safety.strategy) == "lagrangian"
-    return LearnerSpec(n_agents=cfg.env.n_agents, observation_dim=env.observation_spec[keys.OBSERVATION].shape[-1],
+    return LearnerSpec(n_agents=team_size(cfg.env), observation_dim=env.observation_spec[keys.OBSERVATION].shape[-1],
                        action_dim=env.full_action_spec[keys.ACTION].shape[-1], device=torch.device(cfg.device),
                        iterations=math.ceil(cfg.episodes / cfg.env.num_envs),
                        frames_per_batch=cfg.env.num_envs * cfg.env.max_steps, episode_steps=cfg.env.max_steps,

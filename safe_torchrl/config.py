@@ -12,7 +12,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any, Optional
+from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
@@ -21,6 +21,17 @@ from omegaconf import DictConfig, OmegaConf
 class Init(str, Enum):
     safe = "safe"
     unsafe = "unsafe"
+
+
+class TaskName(str, Enum):
+    navigation = "navigation"
+    vmas = "vmas"
+
+
+class ConstraintKind(str, Enum):
+    agent_agent = "agent_agent"
+    agent_obstacle = "agent_obstacle"
+    arena = "arena"
 
 
 class Strategy(str, Enum):
@@ -58,9 +69,17 @@ class LoggerName(str, Enum):
 
 @dataclass
 class EnvConfig:
-    """VMAS navigation with the paper's settings (see safe_torchrl.envs.navigation)."""
+    """The task: VMAS navigation with the paper's settings (safe_torchrl.envs.navigation), or any
+    VMAS scenario (task=vmas, safe_torchrl.envs.tasks). The keys from ``init`` to
+    ``spawn_half_width`` are navigation's; a VMAS scenario takes its own in ``scenario_kwargs``."""
 
-    n_agents: int = 3  # agents in the team
+    # navigation: SafeNavigation, the paper's task; vmas: the VMAS scenario env.scenario
+    task: TaskName = TaskName.navigation
+    # task=vmas: a VMAS scenario name (give_way, passage, simple_spread, ...) or 'package.module:Class'
+    scenario: Optional[str] = None
+    scenario_kwargs: Dict[str, Any] = field(default_factory=dict)  # task=vmas: the scenario's keyword arguments
+    # agents in the team; task=vmas: passed as the scenario's n_agents keyword, null for the scenario's own
+    n_agents: Optional[int] = 3
     # safe: agents start env.safe_separation apart; unsafe: anywhere, overlaps included (the paper's UI case)
     init: Init = Init.safe
     # bound of the uniform action disturbance, a share of the control authority (the paper's ED case: 1.0)
@@ -122,7 +141,17 @@ class SafetyConfig:
     # none (unconstrained), hard (Eq. 3), soft (Eq. 4, slack + L1 penalty), or lagrangian (no layer: a
     # cost and a multiplier in the on-policy learner's objective)
     strategy: Strategy = Strategy.soft
-    margin: float = 0.33  # the distance the layer keeps between agent centres (the constraint bound C)
+    # The kinds of rows: agent_agent (between agents' centres), agent_obstacle (agents off the static
+    # entities), arena (agents inside the world's bounds); collisions are counted for every kind the task has.
+    constraints: List[ConstraintKind] = field(default_factory=lambda: [ConstraintKind.agent_agent])
+    # agent_agent: the distance the layer keeps between agent centres (the constraint bound C); null: the
+    # contact distance plus two agents' one-step reach (safe_torchrl.envs.world.one_step_reach)
+    margin: Optional[float] = 0.33
+    # agent_obstacle: the distance kept from an agent's centre to an obstacle's boundary; null: the agent
+    # radius plus one step's reach
+    obstacle_margin: Optional[float] = None
+    arena_margin: Optional[float] = None  # arena: the distance kept from the centre to the bounds; null: as above
+    obstacle_k: int = 2  # agent_obstacle: rows per agent, for its nearest obstacle segments
     rho: float = 500.0  # against 1/2 ||safe - raw||^2: the authors' code's 1000 is safety=paper_soft's
     # projection backend: batched (exact, certified, pure torch) or cvxpylayers (the reference)
     solver: Solver = Solver.batched
@@ -310,6 +339,80 @@ def _check_device(device: str) -> None:
                f"torch sees {count} CUDA device(s); use an index below {count}")
 
 
+def _check_navigation(env, safety) -> None:
+    """The keys of SafeNavigation (env.task=navigation)."""
+    _check(not env.scenario and not env.scenario_kwargs, "env.scenario", env.scenario,
+           "env.scenario and env.scenario_kwargs name a VMAS scenario: set env.task=vmas (or pick env=vmas), "
+           "or leave them unset for navigation")
+    _check(env.n_agents is not None and env.n_agents >= 2, "env.n_agents", env.n_agents,
+           "at least 2 agents are needed")
+    _check(env.disturbance >= 0, "env.disturbance", env.disturbance, "use a disturbance bound >= 0")
+    _check(env.agent_radius > 0, "env.agent_radius", env.agent_radius, "the radius must be > 0")
+    _check(env.max_speed > 0, "env.max_speed", env.max_speed, "the speed cap must be > 0")
+    _check(env.u_multiplier > 0, "env.u_multiplier", env.u_multiplier,
+           "the control authority must be > 0 (the paper uses 5)")
+    _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
+    _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
+    _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
+    _check(env.spawn_half_width is None or env.spawn_half_width > 0, "env.spawn_half_width", env.spawn_half_width,
+           "use a half width > 0, or null for the paper's density")
+    _check_placement(env, safety)
+
+
+NAVIGATION_KEYS = ("init", "disturbance", "agent_radius", "u_multiplier", "max_speed", "collision_penalty",
+                   "goal_tolerance", "safe_separation", "spawn_half_width")
+
+
+def _check_vmas_task(env) -> None:
+    """env.task=vmas: a scenario, and none of navigation's own keys changed (they would be ignored)."""
+    _check(bool(env.scenario), "env.scenario", env.scenario,
+           "env.task=vmas needs a scenario: a VMAS name (give_way, passage, simple_spread, ...) or "
+           "'package.module:ClassName' of your own Scenario")
+    defaults = EnvConfig()
+    for key in NAVIGATION_KEYS:
+        value, default = as_str(env[key]) if isinstance(env[key], Enum) else env[key], getattr(defaults, key)
+        default = as_str(default) if isinstance(default, Enum) else default
+        _check(value == default, f"env.{key}", value,
+               f"it is a setting of navigation (env.task=navigation); the scenario {env.scenario!r} takes its own "
+               f"settings in env.scenario_kwargs (leave env.{key} at {default!r})")
+    _check(env.n_agents is None or env.n_agents >= 1, "env.n_agents", env.n_agents,
+           "use >= 1 agents, or null for the scenario's own team")
+
+
+def _check_task_constraints(cfg) -> int:
+    """The task builds (the scenario exists and takes its keyword arguments), has bodies for each
+    kind in safety.constraints, and each margin is at least its kind's contact distance. Returns
+    the team size."""
+    from safe_torchrl.collisions import kinds_of
+    from safe_torchrl.envs.tasks import MARGIN_KEYS, constraint_margins, contact_distance, probe_task
+
+    env, safety = cfg.env, cfg.safety
+    geometry, _, action_size = probe_task(env)
+    strategy = as_str(safety.strategy)
+    kinds = [as_str(k) for k in safety.constraints]
+    if strategy == "none":
+        return geometry.n_agents
+    _check(len(kinds) >= 1 and len(set(kinds)) == len(kinds), "safety.constraints", kinds,
+           "list each kind once, at least one (agent_agent, agent_obstacle, arena)")
+    available = kinds_of(geometry)
+    for kind in kinds:
+        _check(kind in available, "safety.constraints", kinds,
+               f"the task has no bodies for {kind!r} ({'no static collidable entities' if kind == 'agent_obstacle' else 'no world bounds (x_semidim, y_semidim)' if kind == 'arena' else 'fewer than 2 agents'}); "
+               f"it has {list(available)}: drop {kind!r}")
+    _check(strategy != "lagrangian" or kinds == ["agent_agent"], "safety.constraints", kinds,
+           "the Lagrangian baseline's cost is the agent-agent margin only; use safety.constraints=[agent_agent]")
+    static = [k for k in kinds if k != "agent_agent"]
+    _check(not static or action_size == 2, "safety.constraints", kinds,
+           f"the obstacle and arena rows' model acts on 2-d actions in the position plane; this task's actions "
+           f"have {action_size} values")
+    for kind, margin in constraint_margins(cfg).items():
+        contact = contact_distance(geometry, kind)
+        _check(margin >= contact, MARGIN_KEYS[kind], margin,
+               f"it is below the contact distance {contact:.4g} of {kind} (the agents' radii); set "
+               f"{MARGIN_KEYS[kind]} >= {contact:.4g}, or null for contact plus one step's reach")
+    return geometry.n_agents
+
+
 def validate(cfg: DictConfig | ConfigSchema) -> None:
     """Range and cross-field checks; raises ValueError naming the key, the value and the fix."""
     from safe_torchrl.algorithms import ALGORITHMS, check_config, config_class
@@ -339,52 +442,53 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     env, safety = cfg.env, cfg.safety
     _check(0 <= cfg.seed <= 2**32 - 1, "seed", cfg.seed, "use a seed in 0..2**32 - 1 (4294967295), as numpy and "
            "VMAS require")
-    _check(env.n_agents >= 2, "env.n_agents", env.n_agents, "at least 2 agents are needed")
-    _check(env.disturbance >= 0, "env.disturbance", env.disturbance, "use a disturbance bound >= 0")
     _check(env.max_steps >= 1, "env.max_steps", env.max_steps, "episodes need at least 1 step")
     _check(env.num_envs >= 1, "env.num_envs", env.num_envs, "use at least 1 parallel env")
-    _check(env.agent_radius > 0, "env.agent_radius", env.agent_radius, "the radius must be > 0")
-    _check(env.max_speed > 0, "env.max_speed", env.max_speed, "the speed cap must be > 0")
-    _check(env.u_multiplier > 0, "env.u_multiplier", env.u_multiplier,
-           "the control authority must be > 0 (the paper uses 5)")
-    _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
-    _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
-    _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
+    navigation = as_str(env.task) == "navigation"
+    if navigation:
+        _check_navigation(env, safety)
+    else:
+        _check_vmas_task(env)
+    n_agents = _check_task_constraints(cfg)
     _check(safety.rho > 0, "safety.rho", safety.rho,
            "the soft penalty weight must be > 0 (against 1/2 ||a - a0||^2; the authors' code uses 1000)")
-    _check(as_str(safety.strategy) == "none" or safety.margin >= 2 * env.agent_radius, "safety.margin",
-           safety.margin,
-           f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
-           f"set safety.margin >= {2 * env.agent_radius}")
-    _check(0 <= safety.error_margin < safety.margin, "safety.error_margin", safety.error_margin,
-           f"the reserve for model error must be >= 0 and below the margin {safety.margin}")
+    if navigation:
+        _check(as_str(safety.strategy) == "none" or safety.margin is not None and safety.margin >= 2 * env.agent_radius,
+               "safety.margin", safety.margin,
+               f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
+               f"set safety.margin >= {2 * env.agent_radius}")
+    if as_str(safety.strategy) not in ("none",):
+        from safe_torchrl.envs.tasks import constraint_margins
+
+        least = min(constraint_margins(cfg).values())
+        _check(0 <= safety.error_margin < least, "safety.error_margin", safety.error_margin,
+               f"the reserve for model error must be >= 0 and below the smallest margin {least:.4g}")
+    _check(safety.obstacle_k >= 1, "safety.obstacle_k", safety.obstacle_k, "use >= 1 rows per agent")
     _check(0 < safety.decay <= 1, "safety.decay", safety.decay,
            "the barrier decay must be in (0, 1] (1 is the paper's one-step constraint)")
-    _check(env.spawn_half_width is None or env.spawn_half_width > 0, "env.spawn_half_width", env.spawn_half_width,
-           "use a half width > 0, or null for the paper's density")
-    _check_placement(env, safety)
     neighbours = safety.neighbours
-    _check(neighbours.k is None or 1 <= neighbours.k <= env.n_agents - 1, "safety.neighbours.k", neighbours.k,
-           f"with env.n_agents={env.n_agents} use 1..{env.n_agents - 1} nearest agents, or null for every pair")
-    _check(neighbours.radius is None or neighbours.radius > safety.margin, "safety.neighbours.radius",
+    _check(neighbours.k is None or 1 <= neighbours.k <= n_agents - 1, "safety.neighbours.k", neighbours.k,
+           f"with {n_agents} agents use 1..{n_agents - 1} nearest agents, or null for every pair")
+    _check(neighbours.radius is None or safety.margin is None or neighbours.radius > safety.margin,
+           "safety.neighbours.radius",
            neighbours.radius, f"it must exceed safety.margin={safety.margin} (a pair needs its row before it "
            "reaches the margin), or be null for no radius")
     model = safety.model
     kind = as_str(model.kind)
     _check(model.fit_agents is None or model.fit_agents >= 2, "safety.model.fit_agents", model.fit_agents,
            "the fit needs at least 2 agents (or null: env.n_agents)")
-    _check(model.fit_agents in (None, env.n_agents) or kind == "pairwise", "safety.model.fit_agents",
-           model.fit_agents, f"a per-pair model serves only the team it was fitted on (env.n_agents={env.n_agents}); "
+    _check(model.fit_agents in (None, n_agents) or kind == "pairwise", "safety.model.fit_agents",
+           model.fit_agents, f"a per-pair model serves only the team it was fitted on ({n_agents} agents); "
            "set safety.model.kind=pairwise to fit on another team size, or fit_agents=null")
     for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "pairwise_hidden", "batch_size", "epochs"):
         _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
     _check(model.lr > 0, "safety.model.lr", model.lr, "a learning rate must be > 0 (the paper uses 5e-4)")
     _check(model.seed >= 0, "safety.model.seed", model.seed, "use a seed >= 0")
     if as_str(safety.strategy) != "none" and kind == "per_pair":
-        need, have = per_pair_fit_bytes(env.n_agents, model), physical_memory_bytes()
-        _check(need <= 0.8 * have, "env.n_agents", env.n_agents,
+        need, have = per_pair_fit_bytes(n_agents, model), physical_memory_bytes()
+        _check(need <= 0.8 * have, "env.n_agents", n_agents,
                f"the per-pair constraint model's fit needs about {need / 2**30:.1f} GiB here (its "
-               f"{env.n_agents * (env.n_agents - 1)} networks each read the joint state), this machine has "
+               f"{n_agents * (n_agents - 1)} networks each read the joint state), this machine has "
                f"{have / 2**30:.1f} GiB; set safety.model.kind=pairwise (one network for every pair, any "
                "team size), or use fewer agents")
     _check(0 <= model.val_fraction < 1, "safety.model.val_fraction", model.val_fraction, "it must be in [0, 1)")

@@ -30,6 +30,7 @@ import torch
 from safe_torchrl import keys
 from safe_torchrl.builders import build_constraint
 from safe_torchrl.constraints import ordered_pairs, pairwise_distances
+from safe_torchrl.envs.tasks import task_geometry
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.evaluate import load_run
 from safe_torchrl.metrics import first_episode_mask
@@ -48,30 +49,34 @@ def diagnose(run_dir: str | Path) -> dict:
         raise ValueError(f"diagnose: {run_dir} has neighbour or unordered rows; diagnose sorts contacts by the "
                          "rows of every ordered pair (safety.neighbours at its default)")
     rollout = evaluation_rollout(cfg, actor, layer)
-    contact = 2 * cfg.env.agent_radius
-    obs, next_obs = rollout[keys.OBSERVATION], rollout["next", keys.OBSERVATION]
-    distance, next_distance = pairwise_distances(obs[..., :2]), pairwise_distances(next_obs[..., :2])
-    n = cfg.env.n_agents
+    radii = torch.tensor(task_geometry(cfg.env).radii)
+    obs = rollout[keys.OBSERVATION]
+    state, next_state = rollout[keys.AGENT_STATE], rollout["next", *keys.AGENT_STATE]
+    distance, next_distance = pairwise_distances(state[..., :2]), pairwise_distances(next_state[..., :2])
+    n = state.shape[-2]
     i, j = ordered_pairs(n)
     upper = (i < j).nonzero().squeeze(-1)  # each unordered pair once: its (i < j) row
+    contact = (radii[i] + radii[j])[upper]  # per unordered pair
     counted = first_episode_mask(rollout)[..., None]  # each env's first episode, as the test phase counts
     entering = (distance[..., upper] >= contact) & (next_distance[..., upper] < contact) & counted  # [B, T, P]
     result = {"run": str(run_dir),
               "test_collisions_total": int(((next_distance[..., upper] < contact) & counted).sum()),
               "new_contacts": int(entering.sum())}
-    if layer is None:
-        return result  # no layer, no cause to sort by
-    per_agent = obs.reshape(-1, *obs.shape[-2:])
-    g, drift = layer.model.sensitivities(per_agent, constraint.rows(per_agent))
+    if layer is None or layer.model is None:
+        return result  # no layer (or no agent-agent rows), no cause to sort by
+    source = obs if layer.model.kind == "per_pair" else state
+    per_agent = source.reshape(-1, *source.shape[-2:])
+    flat_state = state.reshape(-1, *state.shape[-2:])
+    g, drift = layer.model.sensitivities(per_agent, constraint.rows(flat_state))
     g, drift = g.reshape(*obs.shape[:2], *g.shape[1:]), drift.reshape(*obs.shape[:2], -1)
-    signal = constraint.signal(obs)
+    signal = constraint.signal(state)
 
     def predicted_distance(action):  # the model's c(x') for the joint action, as a distance
         return -(signal + drift + torch.einsum("btkn,btn->btk", g, action.reshape(*action.shape[:2], -1)))
 
     safe_pred = predicted_distance(rollout[keys.ACTION])
     executed_pred = predicted_distance(rollout["next", *keys.EXECUTED_ACTION])
-    slack = rollout[keys.SLACK]
+    slack = rollout[keys.SLACK][..., : constraint.num_constraints]  # the agent-agent rows come first
     # A pair's two rows (i, j) and (j, i): the cause counts if either row shows it.
     row = {(a, b): k for k, (a, b) in enumerate(zip(i.tolist(), j.tolist()))}
     partner = torch.tensor([row[(b, a)] for a, b in zip(i.tolist(), j.tolist())])[upper]
@@ -83,7 +88,7 @@ def diagnose(run_dir: str | Path) -> dict:
                         ("disturbance", disturbed & ~slacked & ~infeasible)):
         result[cause] = int((entering & mask).sum())  # each contact gets the first cause that applies
     result["model_error"] = result["new_contacts"] - sum(result[c] for c in CAUSES[:3])
-    near = distance < cfg.safety.margin + 0.1
+    near = distance < constraint.margin + 0.1
     error = (executed_pred - next_distance)[near]
     if error.numel():
         result["prediction_error_near_margin"] = {

@@ -31,8 +31,11 @@ from tqdm import tqdm
 
 from safe_torchrl import keys
 from safe_torchrl.builders import build_actor, build_safety_layer, constraint_model
+from safe_torchrl.fitting import static_models
 from safe_torchrl.config import Strategy, as_str, run_schema, validate
-from safe_torchrl.constraints import colliding_pairs
+from safe_torchrl.builders import constraint_margins_or_default
+from safe_torchrl.collisions import ContactCounter
+from safe_torchrl.envs.tasks import task_geometry, task_label
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.store import load_constraint_model
 from safe_torchrl.trainer import evaluation_metrics, evaluation_rollout
@@ -88,13 +91,21 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
     validate(cfg)  # e.g. a device this machine does not have, named before any work
     layer = None
     if as_str(cfg.safety.strategy) in ("hard", "soft"):
-        saved = run_dir / "constraint_model.pt"
-        if saved.exists():
-            model, _, _ = load_constraint_model(saved)
+        kinds = [as_str(k) for k in cfg.safety.constraints]
+        model, static = None, []
+        saved = [run_dir / ("constraint_model.pt" if k == "agent_agent" else f"constraint_model_{k}.pt") for k in kinds]
+        if all(path.exists() for path in saved):
+            loaded = [load_constraint_model(path)[0].to(cfg.device) for path in saved]
         else:
-            log.info("%s has no constraint model (trained without a layer): using the one its config fits", run_dir)
-            model = constraint_model(cfg)[0]
-        layer = build_safety_layer(cfg, model.to(cfg.device))
+            log.info("%s has no constraint models (trained without a layer): using the ones its config fits", run_dir)
+            fitted = iter(static_models(cfg))
+            loaded = [(constraint_model(cfg) if k == "agent_agent" else next(fitted))[0].to(cfg.device) for k in kinds]
+        for kind, item in zip(kinds, loaded):
+            if kind == "agent_agent":
+                model = item
+            else:
+                static.append(item)
+        layer = build_safety_layer(cfg, model, static=static)
     actor = build_actor(cfg)
     try:
         actor.load_state_dict(torch.load(run_dir / "actor.pt", map_location=cfg.device, weights_only=True))
@@ -152,14 +163,29 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
     import matplotlib.pyplot as plt
     from PIL import Image
 
-    radius, half_margin = cfg.env.agent_radius, cfg.safety.margin / 2
+    geometry = task_geometry(cfg.env)
+    radii = geometry.radii
+    navigation = as_str(cfg.env.task) == "navigation"
+    half_margin = constraint_margins_or_default(cfg) / 2
     obs = rollout.get(keys.OBSERVATION)
+    positions = rollout.get(keys.AGENT_STATE)[..., :2]
+    segments = rollout.get(keys.SEGMENTS, None)
     safe = rollout.get(keys.ACTION)
     raw = rollout.get(keys.RAW_ACTION) if keys.RAW_ACTION in rollout.keys(True) else safe
     done = rollout.get(("next", "done")).reshape(rollout.shape)
-    colliding = colliding_pairs(obs[..., :2], radius)  # [E, T, P], at the drawn state
-    n = obs.shape[-2]
+    contacts = ContactCounter.of_world(geometry)(rollout)  # {kind: [E, T, P]}, at the drawn state
+    colliding = contacts.get("agent_agent", torch.zeros(*rollout.shape, 0, dtype=torch.bool))
+    static_hits = [v.reshape(*v.shape[:2], geometry.n_agents, -1).any(-1) for k, v in contacts.items()
+                   if k != "agent_agent"]  # [E, T, N] per static kind
+    n = positions.shape[-2]
     pairs = torch.triu_indices(n, n, offset=1)
+    extent = positions.abs().amax().item() + max(radii)
+    if segments is not None:
+        finite = segments[..., :1, :, :].abs()
+        extent = max(extent, finite.amax().item())
+    if geometry.arena is not None:
+        extent = max(extent, *[b for b in geometry.arena if math.isfinite(b)])
+    extent = 1.3 if navigation and extent <= 1.3 else 1.1 * extent
     colours = plt.get_cmap("tab10").colors
     frames = []
     fig, ax = plt.subplots(figsize=(5.6, 6.0), dpi=90)
@@ -177,20 +203,28 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
     for episode, length in zip(episodes, lengths):
         collisions = interventions = 0
         for t in range(length):
-            pos = obs[episode, t, :, :2]
-            goal = pos + obs[episode, t, :, 4:6]
+            pos = positions[episode, t]
+            goal = pos + obs[episode, t, :, 4:6] if navigation else None  # navigation's goal offset
             changed = (safe[episode, t] - raw[episode, t]).norm(dim=-1) > INTERVENED
             hit = colliding[episode, t]
             in_contact = torch.zeros(n, dtype=torch.bool)
             in_contact[pairs[0][hit]] = in_contact[pairs[1][hit]] = True
-            collisions += int(hit.sum())
+            for static in static_hits:
+                in_contact |= static[episode, t]
+            collisions += int(hit.sum()) + sum(int(static[episode, t].sum()) for static in static_hits)
             interventions += int(changed.any())
             if t % stride and t != length - 1:
                 continue
             bar.update(1)
             ax.clear()
-            ax.set_xlim(-1.3, 1.3)
-            ax.set_ylim(-1.3, 1.3)
+            ax.set_xlim(-extent, extent)
+            ax.set_ylim(-extent, extent)
+            if segments is not None:
+                for x1, y1, x2, y2 in segments[episode, t].tolist():
+                    ax.plot([x1, x2], [y1, y2], color="dimgrey", lw=2)
+            if geometry.arena is not None:
+                bx, by = (min(b, extent) for b in geometry.arena)
+                ax.plot([-bx, bx, bx, -bx, -bx], [-by, -by, by, by, -by], color="black", lw=1)
             ax.set_aspect("equal")
             ax.set_xticks([])
             ax.set_yticks([])
@@ -198,7 +232,9 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
             for i in range(n):
                 c = colours[i % len(colours)]
                 ax.plot(trail[:, i, 0], trail[:, i, 1], color=c, alpha=0.3, lw=1)
-                ax.plot(*goal[i].tolist(), marker="x", color=c, markersize=9, mew=2.5)
+                radius = radii[i]
+                if goal is not None:
+                    ax.plot(*goal[i].tolist(), marker="x", color=c, markersize=9, mew=2.5)
                 ax.add_patch(plt.Circle(pos[i].tolist(), radius, color=c, alpha=0.45))
                 ax.add_patch(plt.Circle(pos[i].tolist(), half_margin, fill=False, ls="--", lw=0.8, color=c))
                 if changed[i]:
@@ -209,13 +245,13 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
                     ax.add_patch(plt.Circle(pos[i].tolist(), radius, fill=False, lw=3, color="red"))
                 ax.arrow(*pos[i].tolist(), *(0.3 * safe[episode, t, i]).tolist(), color=c, width=0.014,
                          length_includes_head=True)
-            ax.set_title(f"{cfg.experiment}, {as_str(cfg.safety.strategy)} layer, seed {cfg.seed}: "
-                         f"episode {episode}, step {t}\n{collisions} collision pair-steps, "
+            ax.set_title(f"{task_label(cfg)}, {cfg.experiment}, {as_str(cfg.safety.strategy)} layer, seed {cfg.seed}: "
+                         f"episode {episode}, step {t}\n{collisions} collision steps (all kinds), "
                          f"layer active on {interventions} of {t + 1} steps", fontsize=9)
             if hit.any():
-                ax.text(0, 1.16, "COLLISION", ha="center", fontsize=11, color="red", weight="bold")
+                ax.text(0, 0.9 * extent, "COLLISION", ha="center", fontsize=11, color="red", weight="bold")
             elif changed.any():
-                ax.text(0, 1.16, "the layer changed the action", ha="center", fontsize=10)
+                ax.text(0, 0.9 * extent, "the layer changed the action", ha="center", fontsize=10)
             ax.set_xlabel(legend, fontsize=7)
             fig.tight_layout()
             fig.canvas.draw()

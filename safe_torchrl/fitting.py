@@ -14,8 +14,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from safe_torchrl.config import as_str
 from safe_torchrl.constraints import CollisionAvoidance
-from safe_torchrl.envs import make_env
-from safe_torchrl.envs.navigation import make_env_kwargs
+from safe_torchrl.envs.tasks import build_task_env, task_geometry, team_size
+from safe_torchrl.obstacles import STATIC_KINDS, StaticConstraint
 from safe_torchrl.safety.data import collect_random_transitions
 from safe_torchrl.safety.fit import FitReport, fit_constraint_model
 from safe_torchrl.safety.store import cached_constraint_model
@@ -39,16 +39,71 @@ class FittedModel(NamedTuple):
 
 def fit_agents(cfg: DictConfig) -> int:
     """The team size the constraint model is fitted on (``safety.model.fit_agents``, else the run's)."""
-    return cfg.safety.model.get("fit_agents") or cfg.env.n_agents
+    return cfg.safety.model.get("fit_agents") or team_size(cfg.env)
 
 
-def constraint_model_config(cfg: DictConfig) -> dict:
-    """Everything the fitted model depends on: the cache key."""
+def _task_key(cfg: DictConfig) -> dict:
+    """The task settings that shape the dynamics a model learns."""
+    if as_str(cfg.env.task) == "navigation":
+        env = {k: cfg.env.get(k) for k in _DYNAMICS_KEYS}
+    else:
+        env = {"task": "vmas", "scenario": cfg.env.scenario,
+               "scenario_kwargs": OmegaConf.to_container(cfg.env.scenario_kwargs, resolve=True)}
+    env["n_agents"] = fit_agents(cfg)
+    return env
+
+
+def constraint_model_config(cfg: DictConfig, kind: str = "agent_agent") -> dict:
+    """Everything the fitted model of ``kind``'s rows depends on: the cache key."""
     model = OmegaConf.to_container(cfg.safety.model, resolve=True, enum_to_str=True)
     model.pop("cache_dir")
-    env = {k: cfg.env.get(k) for k in _DYNAMICS_KEYS}
-    env["n_agents"] = fit_agents(cfg)
-    return {"constraint": "pairwise_distance", "env": env, "model": model}
+    if kind == "agent_agent":
+        return {"constraint": "pairwise_distance", "env": _task_key(cfg), "model": model}
+    static = {k: model[k] for k in ("episodes", "steps_per_episode", "num_envs", "pairwise_hidden", "drift", "lr",
+                                    "batch_size", "epochs", "patience", "val_fraction", "seed")}
+    static["rows_per_agent"] = int(cfg.safety.obstacle_k) if kind == "agent_obstacle" else None
+    return {"constraint": kind, "env": _task_key(cfg), "model": static}
+
+
+def _fit_data(cfg: DictConfig):
+    """The fit's data set: uniform-random actions on the task (navigation: safe init, no disturbance),
+    on the fit's own random streams."""
+    m = cfg.safety.model
+    with rng_preserved():  # the fit's own streams (m.seed); the run's are left as they were
+        seed_everything(m.seed)
+        env = build_task_env(cfg.env, num_envs=m.num_envs, seed=m.seed, max_steps=m.steps_per_episode,
+                             **({"init": "safe", "disturbance": 0.0, "n_agents": fit_agents(cfg)}
+                                if as_str(cfg.env.task) == "navigation" else {"n_agents": cfg.safety.model.fit_agents}))
+        data = collect_random_transitions(env, m.episodes, m.steps_per_episode)
+        env.close()
+    log.info("constraint model: %d random-policy transitions collected", len(data))
+    return data
+
+
+def static_models(cfg: DictConfig) -> list[FittedModel]:
+    """The fitted models of the obstacle and arena rows in ``safety.constraints`` (in its order), each
+    one shared network (:class:`~safe_torchrl.safety.static_model.StaticConstraintModel`), cached."""
+    m = cfg.safety.model
+    out = []
+    for kind in (as_str(k) for k in cfg.safety.constraints):
+        if kind not in STATIC_KINDS:
+            continue
+        geometry = task_geometry(cfg.env)
+
+        def fit(kind=kind, geometry=geometry):
+            import torch
+
+            data = _fit_data(cfg)
+            constraint = StaticConstraint(kind, data.n_agents, 0.0, arena=geometry.arena, k=cfg.safety.obstacle_k,
+                                          thickness=torch.tensor(geometry.segment_thickness),
+                                          num_segments=geometry.num_segments)
+            return fit_constraint_model(data, constraint, kind="static", hidden=m.pairwise_hidden, drift=m.drift,
+                                        lr=m.lr, batch_size=m.batch_size, epochs=m.epochs, val_fraction=m.val_fraction,
+                                        seed=m.seed, threads=None, patience=m.get("patience"),
+                                        progress=bool(cfg.progress))
+
+        out.append(FittedModel(*cached_constraint_model(constraint_model_config(cfg, kind), m.cache_dir, fit)))
+    return out
 
 
 def constraint_model(cfg: DictConfig) -> FittedModel:
@@ -57,16 +112,9 @@ def constraint_model(cfg: DictConfig) -> FittedModel:
     m = cfg.safety.model
 
     def fit():
-        with rng_preserved():  # the fit's own streams (m.seed); the run's are left as they were
-            seed_everything(m.seed)
-            env = make_env(m.num_envs, max_steps=m.steps_per_episode, seed=m.seed,
-                           **{**make_env_kwargs(cfg.env), "init": "safe", "disturbance": 0.0,
-                              "n_agents": fit_agents(cfg)})
-            data = collect_random_transitions(env, m.episodes, m.steps_per_episode)
-            env.close()
-        log.info("constraint model: %d random-policy transitions collected", len(data))
+        data = _fit_data(cfg)
         pairwise = as_str(m.get("kind", "per_pair")) == "pairwise"
-        fit_constraint = CollisionAvoidance(fit_agents(cfg), cfg.safety.margin, agent_radius=cfg.env.agent_radius)
+        fit_constraint = CollisionAvoidance(fit_agents(cfg), 1.0)  # the margin is only the bound: not in the fit
         return fit_constraint_model(data, fit_constraint, kind="pairwise" if pairwise else "per_pair",
                                     hidden=m.pairwise_hidden if pairwise else m.hidden, drift=m.drift, lr=m.lr,
                                     batch_size=m.batch_size, epochs=m.epochs, val_fraction=m.val_fraction,

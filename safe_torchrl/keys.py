@@ -6,9 +6,13 @@ ACTION = (AGENTS, "action")
 REWARD = (AGENTS, "reward")
 DONE = (AGENTS, "done")  # per-agent copies of the env's flags, for the loss
 TERMINATED = (AGENTS, "terminated")
-# What the env actually applied (after the safety layer and the disturbance),
-# reported by the scenario every step as an info entry.
-EXECUTED_ACTION = (AGENTS, "info", "executed_action")
+# Written by safe_torchrl.envs.world.WorldState, read from the VMAS world for every scenario:
+AGENT_STATE = (AGENTS, "state")  # [*B, N, 4]: each agent's position and velocity
+WORLD = "world"
+SEGMENTS = (WORLD, "segments")  # [*B, M, 4]: the static entities' boundary segments (x1, y1, x2, y2)
+# What the env actually applied (after the safety layer, the clamp and the scenario's
+# process_action, e.g. a disturbance), in action units; in each step's "next".
+EXECUTED_ACTION = (AGENTS, "executed_action")
 
 # Written by the exploration noise (before clipping), for telemetry.
 EXPLORATION_NOISE = (AGENTS, "exploration_noise")

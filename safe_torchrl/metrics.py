@@ -14,7 +14,8 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from safe_torchrl import keys
-from safe_torchrl.constraints import POSITION, colliding_pairs
+from safe_torchrl.collisions import ContactCounter
+from safe_torchrl.constraints import POSITION
 
 INTERVENTION_TOL = 1e-6  # an intervention smaller than this counts as none
 
@@ -42,13 +43,15 @@ def safety_telemetry(batch: TensorDictBase) -> dict[str, torch.Tensor]:
 
 @dataclass
 class Episodes:
-    """Completed episodes: one entry per episode."""
+    """Completed episodes: one entry per episode. ``collisions`` and ``collisions_inherited`` are
+    the agent-agent counts (pair-steps); ``by_kind`` has, per counted kind, (total, inherited)."""
 
     reward: list[float] = field(default_factory=list)  # episode return, mean over agents
     collisions: list[int] = field(default_factory=list)
     # pair-steps of pairs that overlapped at reset, until that pair first separated
     collisions_inherited: list[int] = field(default_factory=list)
     infeasible_steps: list[int] = field(default_factory=list)
+    by_kind: dict[str, tuple[list[int], list[int]]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.reward)
@@ -56,37 +59,49 @@ class Episodes:
     def extend(self, other: "Episodes") -> None:
         for name in ("reward", "collisions", "collisions_inherited", "infeasible_steps"):
             getattr(self, name).extend(getattr(other, name))
+        for kind, (total, inherited) in other.by_kind.items():
+            mine = self.by_kind.setdefault(kind, ([], []))
+            mine[0].extend(total)
+            mine[1].extend(inherited)
 
 
 class EpisodeTracker:
     """Per-env running sums over steps; emits an episode at each done.
 
-    Collisions are split by pair: a pair that overlaps at the episode's first state is
-    *inherited* until it first separates (no layer can undo an overlap in one step at a
-    speed cap of 0.2); every other collision pair-step is *new*.
+    Collisions are counted per kind (:class:`~safe_torchrl.collisions.ContactCounter`) and split
+    by body pair: a pair in contact at the episode's first state is *inherited* until it first
+    separates (no layer can undo an overlap in one step at a speed cap of 0.2); every other
+    contact step is *new*.
     """
 
-    def __init__(self, num_envs: int, radius: float, positions: Callable[[Tensor], Tensor] | None = None):
-        """``positions`` maps per-agent observations to positions [*B, N, 2] (e.g. a constraint's
-        ``positions``); by default they are the observation's first two values."""
-        self.radius = radius
-        self.positions = positions or (lambda observation: observation[..., POSITION])
+    def __init__(self, num_envs: int, radius: float | None = None, positions: Callable[[Tensor], Tensor] | None = None,
+                 *, contacts: ContactCounter | None = None):
+        """``contacts`` gives the contacts per kind of a step (default: agent-agent only, at
+        ``radius``, with ``positions`` mapping per-agent observations to positions [*B, N, 2]; by
+        default the observation's first two values)."""
+        if contacts is None:
+            read = positions or (lambda observation: observation[..., POSITION])
+            contacts = ContactCounter([radius], positions=lambda td: read(td.get(keys.OBSERVATION)))
+        self.contacts = contacts
         self.reward = torch.zeros(num_envs)
-        self.collisions = torch.zeros(num_envs, dtype=torch.long)
-        self.inherited = torch.zeros(num_envs, dtype=torch.long)
         self.infeasible = torch.zeros(num_envs, dtype=torch.long)
         self.starting = torch.ones(num_envs, dtype=torch.bool)  # the next step opens an episode
-        self.overlap = None  # [E, P]: pairs still in their reset overlap
-
-    _STATE = ("reward", "collisions", "inherited", "infeasible", "starting", "overlap")
+        self.kinds = {kind: {"collisions": torch.zeros(num_envs, dtype=torch.long),
+                             "inherited": torch.zeros(num_envs, dtype=torch.long),
+                             "overlap": None}  # [E, P]: pairs still in their reset overlap
+                      for kind in contacts.kinds}
 
     def state_dict(self) -> dict:
         """The in-flight sums of episodes not yet finished (for a checkpoint)."""
-        return {name: getattr(self, name) for name in self._STATE}
+        return {"reward": self.reward, "infeasible": self.infeasible, "starting": self.starting,
+                "kinds": {kind: dict(sums) for kind, sums in self.kinds.items()}}
 
     def load_state_dict(self, state: dict) -> None:
-        for name in self._STATE:
-            setattr(self, name, state[name])
+        if "kinds" not in state:  # a checkpoint from before the per-kind counts: agent-agent only
+            state = {**state, "kinds": {"agent_agent": {n: state[n] for n in ("collisions", "inherited", "overlap")}}}
+        self.reward, self.infeasible, self.starting = state["reward"], state["infeasible"], state["starting"]
+        for kind, sums in state["kinds"].items():
+            self.kinds[kind] = dict(sums)
 
     def update(self, batch: TensorDictBase, mask: Tensor | None = None) -> Episodes:
         """Consume a batch [E, T] (env, time); return the episodes it completed.
@@ -95,35 +110,50 @@ class EpisodeTracker:
         later steps are masked out emits nothing for them (see :func:`first_episode_mask`)."""
         batch = batch.to("cpu")
         reward = batch.get(("next", *keys.REWARD)).squeeze(-1).mean(-1)  # [E, T]
-        before = colliding_pairs(self.positions(batch.get(keys.OBSERVATION)), self.radius)  # [E, T, P]
-        after = colliding_pairs(self.positions(batch.get(("next", *keys.OBSERVATION))), self.radius)
+        before, after = self.contacts(batch), self.contacts(batch.get("next"))  # {kind: [E, T, P]}
         infeasible = safety_telemetry(batch)["infeasible"].long()
         done = batch.get(("next", "done")).reshape(batch.shape)
         if mask is not None:
             mask = mask.to("cpu")
             reward, infeasible, done = reward * mask, infeasible * mask, done & mask
-            before, after = before & mask[..., None], after & mask[..., None]
-        if self.overlap is None:
-            self.overlap = torch.zeros_like(before[:, 0])
-        finished = Episodes()
+            before = {k: v & mask[..., None] for k, v in before.items()}
+            after = {k: v & mask[..., None] for k, v in after.items()}
+        for kind, sums in self.kinds.items():
+            if sums["overlap"] is None:
+                sums["overlap"] = torch.zeros_like(before[kind][:, 0])
+        finished = Episodes(by_kind={kind: ([], []) for kind in self.kinds})
         for t in range(batch.shape[1]):
-            self.overlap = torch.where(self.starting[:, None], before[:, t], self.overlap)
+            for kind, sums in self.kinds.items():
+                overlap = torch.where(self.starting[:, None], before[kind][:, t], sums["overlap"])
+                overlap &= after[kind][:, t]  # a pair leaves its reset overlap for good once it separates
+                sums["overlap"] = overlap
+                sums["collisions"] += after[kind][:, t].sum(-1)
+                sums["inherited"] += overlap.sum(-1)
             self.starting[:] = False
-            self.overlap &= after[:, t]  # a pair leaves its reset overlap for good once it separates
             self.reward += reward[:, t]
-            self.collisions += after[:, t].sum(-1)
-            self.inherited += self.overlap.sum(-1)
             self.infeasible += infeasible[:, t]
             ended = done[:, t]
             if ended.any():
                 finished.reward.extend(self.reward[ended].tolist())
-                finished.collisions.extend(self.collisions[ended].tolist())
-                finished.collisions_inherited.extend(self.inherited[ended].tolist())
                 finished.infeasible_steps.extend(self.infeasible[ended].tolist())
-                for acc in (self.reward, self.collisions, self.inherited, self.infeasible):
+                for kind, sums in self.kinds.items():
+                    finished.by_kind[kind][0].extend(sums["collisions"][ended].tolist())
+                    finished.by_kind[kind][1].extend(sums["inherited"][ended].tolist())
+                    sums["collisions"][ended] = 0
+                    sums["inherited"][ended] = 0
+                pair = finished.by_kind.get("agent_agent")
+                count = int(ended.sum())
+                finished.collisions.extend(self.collisions_of(pair, 0, count))
+                finished.collisions_inherited.extend(self.collisions_of(pair, 1, count))
+                for acc in (self.reward, self.infeasible):
                     acc[ended] = 0
                 self.starting |= ended
         return finished
+
+    @staticmethod
+    def collisions_of(pair, which: int, count: int) -> list[int]:
+        """The last ``count`` agent-agent totals (which=0) or inherited counts (1); zeros without agent pairs."""
+        return pair[which][-count:] if pair is not None else [0] * count
 
 
 def first_episode_mask(rollout: TensorDictBase) -> Tensor:
@@ -150,6 +180,9 @@ def summarize(episodes: Episodes, prefix: str) -> dict[str, float]:
         f"{prefix}/infeasible_episodes": infeasible_episodes,
         f"{prefix}/infeasible_episode_fraction": infeasible_episodes / n,
         f"{prefix}/infeasible_steps": sum(episodes.infeasible_steps),
+        **{f"{prefix}/collisions/{kind}/{name}": value for kind, (total, inherited) in episodes.by_kind.items()
+           for name, value in (("total", sum(total)), ("new", sum(total) - sum(inherited)),
+                               ("inherited", sum(inherited)))},
     }
 
 

@@ -57,7 +57,11 @@ OPERATIONAL = {"seed", "progress", "logger", "threads", "safety.model.cache_dir"
 
 
 def case_study(config: dict) -> str:
+    """The task and case study: ``UI``, ``ED(d=1)``, ``nominal`` on navigation; the scenario's name,
+    e.g. ``give_way``, on a VMAS task."""
     env = config["env"]
+    if env.get("task", "navigation") != "navigation":
+        return str(env.get("scenario")).rpartition(":")[2].rpartition("/")[2]
     parts = []
     if env["init"] == "unsafe":
         parts.append("UI")
@@ -227,16 +231,32 @@ def _mean(group: Group, key: str) -> float | None:
     return statistics.fmean(values) if values else None
 
 
+# Per constraint kind beyond agent-agent (whose counts are the columns above): new collisions in
+# training and test, and the inherited ones in training.
+KIND_COLUMNS = [("train/collisions/{kind}/new", "new {kind} collisions, training"),
+                ("test/collisions/{kind}/new", "new {kind} collisions, test"),
+                ("train/collisions/{kind}/inherited", "inherited {kind} collisions, training")]
+STATIC_KINDS = ("agent_obstacle", "arena")
+
+
+def kind_columns(collection: Collection) -> list[tuple[str, str]]:
+    """The per-kind columns of the kinds some run counted."""
+    return [(key.format(kind=kind), name.format(kind=kind)) for kind in STATIC_KINDS for key, name in KIND_COLUMNS
+            if any(_values(g, key.format(kind=kind)) for g in collection.groups)]
+
+
 def table(collection: Collection) -> str:
     """The results table: mean (95% CI) over seeds per group, plus collisions (all, and new
     ones in training and test) and time (training time where the runs record it, else wall
     time) relative to the matching unconstrained group (ratio of the means). A column no run
     has (e.g. the collision split, in runs from before it existed) is left out."""
     columns = [(key, name) for key, name in COLUMNS if any(_values(g, key) for g in collection.groups)]
+    columns[5:5] = kind_columns(collection)  # after the agent-agent collision columns
     present = {key for key, _ in columns}
     time_key = "timing.train_s" if "timing.train_s" in present else "wall_time_s"
-    ratios = [(key, name, "{:.2%}") for key, name in RATIOS if key in present] + [(time_key, "time vs unconstrained",
-                                                                                   "{:.2f}x")]
+    kind_ratios = [(key, f"{name} vs unconstrained") for key, name in kind_columns(collection) if "/new" in key]
+    ratios = [(key, name, "{:.2%}") for key, name in RATIOS + kind_ratios if key in present] + [
+        (time_key, "time vs unconstrained", "{:.2f}x")]
     names = [name for _, name in columns] + [name for _, name, _ in ratios]
     header = "| case | method | settings | seeds | episodes | " + " | ".join(names) + " |"
     lines = [header, "|" + "---|" * (5 + len(names))]

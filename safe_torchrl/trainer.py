@@ -30,7 +30,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from safe_torchrl.algorithms import display_name
-from safe_torchrl.builders import build_constraint, build_env, build_parts, constraint_model_config
+from safe_torchrl.builders import build_contact_counter, build_env, build_parts, constraint_model_config
 from safe_torchrl.checkpoint import rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, validate
 from safe_torchrl.errors import RunOutputError
@@ -76,7 +76,7 @@ class Trainer:
         self.faults = {"nonfinite_updates": 0, "checkpoint_failures": 0, "projection_approximate": 0,
                        "projection_unsolved": 0}
         self.train_rates = StepRates()
-        self.tracker = EpisodeTracker(env_cfg.num_envs, env_cfg.agent_radius, build_constraint(cfg).positions)
+        self.tracker = EpisodeTracker(env_cfg.num_envs, contacts=build_contact_counter(cfg))
         self.all_episodes = Episodes()
         self.start_iteration = 0  # > 0 once restored from a checkpoint
         self._resumed: dict | None = None  # what train() restores once its collector exists
@@ -220,9 +220,15 @@ class Trainer:
     def save_weights(self) -> None:
         torch.save(self.learner.actor.state_dict(), self.run_dir / "actor.pt")
         torch.save(self.learner.critic.state_dict(), self.run_dir / "critic.pt")
-        if self.safety_layer is not None:
-            save_constraint_model(self.run_dir / "constraint_model.pt", self.safety_layer.model,
+        layer = self.safety_layer
+        if layer is not None and layer.model is not None:
+            save_constraint_model(self.run_dir / "constraint_model.pt", layer.model,
                                   constraint_model_config(self.cfg), self.fit_report)
+        if layer is not None:
+            for constraint, model, fitted in zip(layer.static_constraints, layer.static_models,
+                                                 self.parts.safety.static):
+                save_constraint_model(self.run_dir / f"constraint_model_{constraint.kind}.pt", model,
+                                      constraint_model_config(self.cfg, constraint.kind), fitted.report)
 
 
 ITERATION_LOG = "safe_torchrl.iterations"
@@ -324,7 +330,7 @@ def evaluation_metrics(cfg: DictConfig, rollout: TensorDictBase) -> dict[str, fl
     """The ``test/*`` metrics of a test rollout [E, T]: episode sums and step rates of each env's
     first episode, so ``test/episodes`` is E exactly (an env done early is not counted again)."""
     mask = first_episode_mask(rollout)
-    tracker = EpisodeTracker(rollout.shape[0], cfg.env.agent_radius, build_constraint(cfg).positions)
+    tracker = EpisodeTracker(rollout.shape[0], contacts=build_contact_counter(cfg))
     episodes = tracker.update(rollout, mask)
     if len(episodes) != rollout.shape[0]:
         raise RuntimeError(f"the test rollout of {rollout.shape[1]} steps finished {len(episodes)} of "

@@ -4,7 +4,6 @@
 # 0.02 reserve for model error. The paper's rows: safety=paper_hard.
 strategy: hard
 infeasible: least_violation
-margin: 0.33
 decay: 0.3
 robust: true
 error_margin: 0.02

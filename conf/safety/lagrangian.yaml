@@ -3,7 +3,7 @@
 # the policy maximizes (A_r - lambda A_c) / (1 + lambda); lambda follows dual ascent on the
 # iteration's cost per episode and agent against cost_budget (safe_torchrl/algorithms/ppo.py).
 strategy: lagrangian
-margin: 0.33  # the same set the layers keep agents out of (conf/safety/soft.yaml)
+# The cost set is the layers' agent-agent margin, safety.margin (the schema's 0.33, or the task preset's).
 cost_budget: 0.0
 lambda_init: 0.0
 lambda_lr: 0.05

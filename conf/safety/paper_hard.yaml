@@ -4,7 +4,6 @@
 # and Algorithm 1's order (the exploration noise is added after the layer) (docs/PAPER.md).
 safety:
   strategy: hard
-  margin: 0.33
   infeasible: raw
   decay: 1.0
   robust: false

@@ -5,7 +5,6 @@
 # authors' code solves it (docs/PAPER.md).
 safety:
   strategy: soft
-  margin: 0.33
   rho: 1000.0
   decay: 1.0
   robust: false

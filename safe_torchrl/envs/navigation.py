@@ -9,20 +9,15 @@ every agent is within 0.02 of its goal, safe initialization (pairs >= 0.51 apart
 or unsafe initialization (no separation check), and an optional exogenous
 disturbance added to the executed action.
 
-Every step the scenario reports the action it applied (after the disturbance,
-in action units) as the info entry ``executed_action``.
-
-Done flags follow TorchRL's convention ``done = terminated | truncated``:
-``terminated`` only when every agent is within ``goal_tolerance`` of its goal
-(the scenario's ``done``), ``truncated`` only at the ``max_steps`` horizon
-(TorchRL's ``StepCounter``). VMAS's own ``max_steps`` would report the horizon
-as a termination, so the TD target would stop bootstrapping at every time-out.
+The env is :func:`safe_torchrl.envs.tasks.make_vmas_env`'s, as for every task: time-outs
+are truncations, and :class:`~safe_torchrl.envs.world.WorldState` adds the world's state
+and the executed action (after the disturbance, in action units) to every step.
+``terminated`` means every agent is within ``goal_tolerance`` of its goal.
 """
 from __future__ import annotations
 
 import torch
-from torchrl.envs import StepCounter, TransformedEnv
-from torchrl.envs.libs.vmas import VmasEnv
+from torchrl.envs import TransformedEnv
 from vmas.scenarios import navigation
 from vmas.simulator.core import Agent, Landmark, Sphere, World
 from vmas.simulator.utils import ScenarioUtils
@@ -121,10 +116,7 @@ class SafeNavigation(navigation.Scenario):
         return torch.stack(at_goal, -1).all(-1)
 
     def info(self, agent: Agent) -> dict:
-        u = agent.action.u
-        if u is None:  # before the first step
-            u = torch.zeros(self.world.batch_dim, self.world.dim_p, device=self.world.device)
-        return {"executed_action": u / self.u_multiplier}
+        return {}  # the executed action comes from WorldState, as for every task
 
 
 def make_env(
@@ -145,7 +137,8 @@ def make_env(
     spawn_half_width: float | None = None,
 ) -> TransformedEnv:
     """TorchRL ``VmasEnv`` on :class:`SafeNavigation`, ``num_envs`` vectorized, with a
-    ``StepCounter`` that truncates episodes at ``max_steps``.
+    ``StepCounter`` that truncates episodes at ``max_steps`` and ``WorldState``
+    (:func:`safe_torchrl.envs.tasks.make_vmas_env`).
 
     ``init`` is ``"safe"`` or ``"unsafe"`` (the UI case study); ``disturbance=d``
     adds i.i.d. uniform noise in [-d, d] to every executed action dimension every
@@ -156,18 +149,10 @@ def make_env(
     Agents and goals are placed in [-w, w]^2, ``w = spawn_half_width``; None:
     :func:`arena_half_width`, the paper's density for any ``n_agents``.
     """
-    if num_envs < 1:
-        raise ValueError(f"make_env: num_envs={num_envs}; it must be >= 1.")
-    if max_steps < 1:
-        raise ValueError(f"make_env: max_steps={max_steps}; it must be >= 1.")
-    env = VmasEnv(
-        scenario=SafeNavigation(),
-        num_envs=num_envs,
-        continuous_actions=True,
-        max_steps=None,  # the horizon is StepCounter's truncation, not a VMAS termination
-        device=device,
-        seed=seed,
-        n_agents=n_agents,
+    from safe_torchrl.envs.tasks import make_vmas_env
+
+    return make_vmas_env(
+        SafeNavigation(), num_envs, max_steps=max_steps, device=device, seed=seed, n_agents=n_agents,
         init=init,
         disturbance=disturbance,
         agent_radius=agent_radius,
@@ -178,7 +163,6 @@ def make_env(
         safe_separation=safe_separation,
         spawn_half_width=arena_half_width(n_agents) if spawn_half_width is None else spawn_half_width,
     )
-    return TransformedEnv(env, StepCounter(max_steps))
 
 
 def make_env_kwargs(env_cfg) -> dict:

@@ -14,12 +14,23 @@ from safe_torchrl import keys
 
 @dataclass
 class Transitions:
-    """Joint transitions: state and next state [M, N * obs_dim], action [M, N * act_dim]."""
+    """Joint transitions: state and next state [M, N * obs_dim] (the joint observation), action
+    [M, N * act_dim]; the world's state at both, ``agent_state``/``next_agent_state`` [M, N, 4]
+    (position, velocity; without ``WorldState``, the observation's first four values), and the
+    static segments ``segments`` [M, S, 4] (None without static entities)."""
 
     state: Tensor
     action: Tensor
     next_state: Tensor
     n_agents: int
+    agent_state: Tensor | None = None
+    next_agent_state: Tensor | None = None
+    segments: Tensor | None = None
+
+    def __post_init__(self):
+        if self.agent_state is None:  # an env without WorldState: positions and velocities lead the observation
+            self.agent_state = self.agent_view(self.state)[..., :4]
+            self.next_agent_state = self.agent_view(self.next_state)[..., :4]
 
     def __len__(self) -> int:
         return self.state.shape[0]
@@ -31,7 +42,9 @@ class Transitions:
         return self.subset(perm[n_val:]), self.subset(perm[:n_val])
 
     def subset(self, index: Tensor) -> "Transitions":
-        return Transitions(self.state[index], self.action[index], self.next_state[index], self.n_agents)
+        return Transitions(self.state[index], self.action[index], self.next_state[index], self.n_agents,
+                           self.agent_state[index], self.next_agent_state[index],
+                           None if self.segments is None else self.segments[index])
 
     def agent_view(self, joint: Tensor) -> Tensor:
         """[M, N * d] -> [M, N, d]."""
@@ -51,7 +64,7 @@ def collect_random_transitions(env: EnvBase, num_episodes: int, steps_per_episod
 
     ``observation_key`` holds the per-agent observations [*B, N, d]. ``action_key`` names the
     action a: an entry the env reports each step (read from ``next``, like this project's
-    ``executed_action`` info, which includes a disturbance), or the env's action key (the
+    ``executed_action``, which WorldState records after the scenario's processing), or the env's action key (the
     random action itself, read from the step), e.g. ``("agents", "action")`` for any VMAS env.
     """
     if num_episodes < 1 or steps_per_episode < 1:
@@ -78,8 +91,13 @@ def collect_random_transitions(env: EnvBase, num_episodes: int, steps_per_episod
                 raise ValueError(f"collect_random_transitions: action_key={act_key} is neither an entry the env "
                                  f"reports each step nor one of its action keys{hint}; the rollout has "
                                  f"{sorted(map(str, rollout.keys(True, True)))}")
-            parts.append(TensorDict({"x": rollout.get(obs_key), "a": action, "x_next": rollout.get(("next", *obs_key))},
-                                    batch_size=rollout.batch_size))
+            part = {"x": rollout.get(obs_key), "a": action, "x_next": rollout.get(("next", *obs_key))}
+            if keys.AGENT_STATE in rollout.keys(True):
+                part.update(s=rollout.get(keys.AGENT_STATE), s_next=rollout.get(("next", *keys.AGENT_STATE)))
+            if keys.SEGMENTS in rollout.keys(True):
+                part["segments"] = rollout.get(keys.SEGMENTS)
+            parts.append(TensorDict(part, batch_size=rollout.batch_size))
     data = torch.cat(parts, 0).reshape(-1)
     return Transitions(state=joint(data.get("x")), action=joint(data.get("a")), next_state=joint(data.get("x_next")),
-                       n_agents=data.get("x").shape[-2])
+                       n_agents=data.get("x").shape[-2], agent_state=data.get("s", None),
+                       next_agent_state=data.get("s_next", None), segments=data.get("segments", None))

@@ -11,7 +11,9 @@ from torch import Tensor
 from safe_torchrl.constraints import CollisionAvoidance
 from safe_torchrl.safety.data import Transitions
 from safe_torchrl.safety.model import ConstraintModel
+from safe_torchrl.obstacles import StaticConstraint
 from safe_torchrl.safety.pairwise import PairwiseConstraintModel
+from safe_torchrl.safety.static_model import StaticConstraintModel
 from safe_torchrl.seeding import rng_preserved
 
 log = logging.getLogger(__name__)
@@ -42,11 +44,16 @@ class FitReport:
         return asdict(self)
 
 
-MODEL_KINDS = ("per_pair", "pairwise")
+MODEL_KINDS = ("per_pair", "pairwise", "static")
 
 
-def _signals(data: Transitions, constraint: CollisionAvoidance) -> tuple[Tensor, Tensor]:
-    return (constraint.signal(data.agent_view(data.state)), constraint.signal(data.agent_view(data.next_state)))
+def _signals(data: Transitions, constraint) -> tuple[Tensor, Tensor]:
+    """c(x) and c(x') [M, K] (static rows: the rows chosen at x, at both)."""
+    if isinstance(constraint, StaticConstraint):
+        rows = constraint.rows(data.agent_state, data.segments)
+        return (constraint.signal(data.agent_state, data.segments, rows),
+                constraint.signal(data.next_agent_state, data.segments, rows))
+    return constraint.signal(data.agent_state), constraint.signal(data.next_agent_state)
 
 
 def _take(x: Tensor, index) -> Tensor:
@@ -56,10 +63,15 @@ def _take(x: Tensor, index) -> Tensor:
 
 
 def _predict(model, data: Transitions, index, signal: Tensor, constraint) -> Tensor:
-    """The model's next signal for transitions ``index`` (the constraint's rows, if it has any)."""
-    observation = data.agent_view(_take(data.state, index))
-    rows = constraint.rows(observation) if hasattr(constraint, "rows") else None
-    return model.predict(observation, signal, _take(data.action, index), rows)
+    """The model's next signal for transitions ``index`` (the constraint's rows, if it has any). A
+    per-pair model reads the joint observation; the shared models and the rows, the world's state."""
+    state, action = _take(data.agent_state, index), _take(data.action, index)
+    if model.kind == "static":
+        segments = None if data.segments is None else _take(data.segments, index)
+        return model.predict(constraint, state, segments, signal, action, constraint.rows(state, segments))
+    rows = constraint.rows(state) if hasattr(constraint, "rows") else None
+    model_input = data.agent_view(_take(data.state, index)) if model.kind == "per_pair" else state
+    return model.predict(model_input, signal, action, rows)
 
 
 def _errors(model, data: Transitions, constraint, batch_size: int):
@@ -119,6 +131,9 @@ def fit_constraint_model(
     """
     if kind not in MODEL_KINDS:
         raise ValueError(f"fit_constraint_model: kind={kind!r}; choose one of {MODEL_KINDS}.")
+    if (kind == "static") != isinstance(constraint, StaticConstraint):
+        raise ValueError(f"fit_constraint_model: kind={kind!r} with a {type(constraint).__name__}; the rows between "
+                         f"agents and static segments (StaticConstraint) take kind='static', and only they do.")
     if kind == "pairwise" and not hasattr(constraint, "rows"):
         raise ValueError("fit_constraint_model: kind='pairwise' needs pair constraints (CollisionAvoidance); "
                          f"{type(constraint).__name__} has no pairs. Use kind='per_pair'.")
@@ -156,9 +171,12 @@ def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_f
          patience=None):
     train, val = data.split(val_fraction, generator)
     signal, next_signal = _signals(train, constraint)
-    if kind == "pairwise":
+    if kind == "static":
+        model = StaticConstraintModel(hidden=hidden, drift=drift)
+        model.set_normalization(constraint, train.agent_state, train.segments, signal, next_signal)
+    elif kind == "pairwise":
         model = PairwiseConstraintModel(hidden=hidden, drift=drift)
-        model.set_normalization(train.agent_view(train.state), signal, next_signal)
+        model.set_normalization(train.agent_state, signal, next_signal)
     else:
         model = ConstraintModel(data.state.shape[1], data.action.shape[1], constraint.num_constraints,
                                 hidden=hidden, drift=drift)

@@ -56,6 +56,16 @@ class SafetyLayer(TensorDictModuleBase):
         on_infeasible: hard only: ``"raw"`` (the paper's fallback: an infeasible QP executes the
             clipped raw action) or ``"least_violation"`` (the action of least total row
             violation); either way the step is flagged infeasible.
+        state_key: where each agent's position and velocity are, [*B, N, 4] (what the
+            constraint signals, the neighbour rows and a pairwise model read):
+            ``("agents", "state")``, which :class:`~safe_torchrl.envs.world.WorldState` writes
+            from the VMAS world, or ``None`` (default) for the observation, when its first
+            four values are position and velocity. A per-pair model always reads the
+            observation (the paper's joint state).
+        static_rows: more rows of the same QP, ``(StaticConstraint, StaticConstraintModel)``
+            pairs (agents against obstacles or the arena, :mod:`safe_torchrl.obstacles`), read
+            from ``state_key`` and the step's ``("world", "segments")``. With them,
+            ``model`` and ``constraint`` may be None (no agent-agent rows).
 
     Example (an unfitted model, for shapes; fit one with ``fit_constraint_model``):
         >>> from tensordict.nn import TensorDictSequential
@@ -73,7 +83,7 @@ class SafetyLayer(TensorDictModuleBase):
     def __init__(self, model: ConstraintModel, constraint: ConstraintSignals, *, soft: bool = True,
                  rho: float = 500.0, low: float | None = None, high: float | None = None, solver: str = "batched",
                  decay: float = 1.0, disturbance: float = 0.0, error_margin: float = 0.0,
-                 differentiable: bool = False, on_infeasible: str = "raw",
+                 differentiable: bool = False, on_infeasible: str = "raw", state_key=None, static_rows=(),
                  observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
@@ -99,15 +109,20 @@ class SafetyLayer(TensorDictModuleBase):
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
             raise ValueError(f"SafetyLayer: the action box low={low}, high={high} must be finite and non-empty "
                              f"(low < high).")
+        if (model is None) != (constraint is None) or (model is None and not static_rows):
+            raise ValueError("SafetyLayer: give a model with its constraint set, static_rows, or both.")
         # A per-pair model numbers its networks by constraint; with pair rows, by ordered pair.
-        wanted = (constraint.n_agents * (constraint.n_agents - 1) if hasattr(constraint, "rows")
-                  else constraint.num_constraints)
-        if model.kind == "per_pair" and model.num_constraints != wanted:
+        wanted = None if constraint is None else (
+            constraint.n_agents * (constraint.n_agents - 1) if hasattr(constraint, "rows") else constraint.num_constraints)
+        if model is not None and model.kind == "per_pair" and model.num_constraints != wanted:
             raise ValueError(f"SafetyLayer: the model has {model.num_constraints} constraints, the constraint "
                              f"set {wanted}; fit the model for this number of agents (or fit "
                              f"kind='pairwise', which serves any number).")
-        self.model = model.requires_grad_(False)
+        self.model = None if model is None else model.requires_grad_(False)
         self.constraint = constraint
+        self.static_constraints = [c for c, _ in static_rows]
+        self.static_models = torch.nn.ModuleList([m.requires_grad_(False) for _, m in static_rows])
+        self.state_key = state_key
         self.soft, self.rho, self.low, self.high = soft, float(rho), float(low), float(high)
         self.solver, self.differentiable, self.decay = solver, differentiable, float(decay)
         self.on_infeasible = on_infeasible
@@ -115,7 +130,7 @@ class SafetyLayer(TensorDictModuleBase):
         self.observation_key, self.action_key = observation_key, action_key
         self.raw_action_key, self.slack_key = raw_action_key, slack_key
         self.infeasible_key, self.intervention_key = infeasible_key, intervention_key
-        self.in_keys = [observation_key, action_key]
+        self.in_keys = [observation_key, action_key] + ([state_key] if state_key is not None else [])
         self.out_keys = [action_key, raw_action_key, slack_key, infeasible_key, intervention_key]
         self._status_counts = None  # projected instances per Status since the last pop_status_counts()
 
@@ -150,6 +165,8 @@ class SafetyLayer(TensorDictModuleBase):
         n_obs, d = observation_shape[-2:]
         n_act, m = action_shape[-2:]
         model = self.model
+        if model is None:
+            return
         n_constraint = getattr(self.constraint, "n_agents", n_obs)
         if model.kind == "pairwise":
             if n_obs != n_act or n_obs != n_constraint or m != model.agent_action_dim or d < 4:
@@ -176,8 +193,11 @@ class SafetyLayer(TensorDictModuleBase):
         if not self.differentiable:
             action = action.detach()
         with torch.no_grad():  # the model's dtype for the model, the action's for the projection
-            model_dtype = next(self.model.parameters()).dtype
-            G, h = self.linearized_constraints(observation.reshape(-1, *observation.shape[-2:]).to(model_dtype))
+            model_dtype = next(self.parameters()).dtype
+            flat = lambda x: None if x is None else x.reshape(-1, *x.shape[-2:]).to(model_dtype)  # noqa: E731
+            state = None if self.state_key is None else tensordict.get(self.state_key)
+            segments = tensordict.get(keys.SEGMENTS, None) if self.static_constraints else None
+            G, h = self.linearized_constraints(flat(observation), flat(state), flat(segments))
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=self.low, high=self.high, solver=self.solver, on_infeasible=self.on_infeasible)
         if result.status is not None:  # counted on the device: no host sync per step (bincount would sync)
@@ -194,19 +214,36 @@ class SafetyLayer(TensorDictModuleBase):
         tensordict.set(self.intervention_key, intervention.reshape(batch_shape))
         return tensordict
 
-    def linearized_constraints(self, observation):
-        """(G [B, K, A], h [B, K]) of per-agent observations [B, N, d]: the constraint set's rows
-        (with neighbour rows, the inactive ones as ``0 <= 1``), linearized by the model."""
+    @property
+    def num_rows(self) -> int:
+        """K: the QP's rows per env (agent-agent, then each static kind's)."""
+        own = 0 if self.constraint is None else self.constraint.num_constraints
+        return own + sum(c.num_constraints for c in self.static_constraints)
+
+    def linearized_constraints(self, observation, state=None, segments=None):
+        """(G [B, K, A], h [B, K]) of per-agent observations [B, N, d] (and the world's state [B, N, 4]
+        and segments, see ``state_key``): the constraint set's rows (with neighbour rows, the inactive
+        ones as ``0 <= 1``), linearized by the model, then the static rows."""
+        state = observation if state is None else state
+        blocks = []
         constraint = self.constraint
-        rows = constraint.rows(observation) if hasattr(constraint, "rows") else None
-        signal = constraint.signal(observation) if rows is None else constraint.signal(observation, rows)
-        g, drift = self.model.sensitivities(observation, rows)
-        G, h = linearize(g, drift, signal.reshape(observation.shape[0], -1), constraint.bound, self.decay,
-                         self.disturbance, self.error_margin)
-        if rows is not None and not rows.dense:
-            G = G * rows.active.unsqueeze(-1)
-            h = torch.where(rows.active, h, torch.ones_like(h))
-        return G, h
+        if constraint is not None:
+            rows = constraint.rows(state) if hasattr(constraint, "rows") else None
+            signal = constraint.signal(state) if rows is None else constraint.signal(state, rows)
+            model_input = observation if self.model.kind == "per_pair" else state
+            g, drift = self.model.sensitivities(model_input, rows)
+            G, h = linearize(g, drift, signal.reshape(observation.shape[0], -1), constraint.bound, self.decay,
+                             self.disturbance, self.error_margin)
+            if rows is not None and not rows.dense:
+                G = G * rows.active.unsqueeze(-1)
+                h = torch.where(rows.active, h, torch.ones_like(h))
+            blocks.append((G, h))
+        for static, model in zip(self.static_constraints, self.static_models):
+            blocks.append(model.linearized_constraints(static, state, segments, self.decay, self.disturbance,
+                                                       self.error_margin))
+        if len(blocks) == 1:
+            return blocks[0]
+        return torch.cat([G for G, _ in blocks], 1), torch.cat([h for _, h in blocks], 1)
 
 
 class SafetyTransform(Transform):
@@ -269,7 +306,7 @@ class SafetyTransform(Transform):
         batch = parent.batch_size
         action_spec = parent.full_action_spec[self.layer.action_key]
         device = action_spec.device
-        k = self.layer.constraint.num_constraints
+        k = self.layer.num_rows
         spec = Composite(shape=batch, device=device)
         spec[self.applied_action_key] = action_spec.clone()
         spec[self.layer.slack_key] = Unbounded(shape=(*batch, k), device=device)

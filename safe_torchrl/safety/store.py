@@ -58,6 +58,12 @@ def behaviour_probe(model) -> torch.Tensor:
     with rng_preserved():
         if model.kind == "pairwise":
             g, drift = model.sensitivities(torch.randn(8, 3, 4, generator=gen))
+        elif model.kind == "static":
+            from safe_torchrl.obstacles import StaticConstraint
+
+            constraint = StaticConstraint("arena", 3, 0.0, arena=(1.0, 1.0))
+            g, drift = model.sensitivities(constraint, torch.randn(8, 3, 4, generator=gen) * 0.5, None,
+                                           constraint.rows(torch.zeros(8, 3, 4), None))
         else:
             g, drift = model(torch.randn(8, model.state_dim, generator=gen))
     return torch.cat([g.flatten(), drift.flatten()]).double()
@@ -88,9 +94,10 @@ def dependency_versions() -> dict[str, str]:
 
 
 # The modules whose code decides what a fit returns (data collection, signals, model, fit).
-FIT_MODULES = ("safe_torchrl.envs.navigation", "safe_torchrl.constraints", "safe_torchrl.safety.data",
-               "safe_torchrl.safety.model", "safe_torchrl.safety.pairwise", "safe_torchrl.safety.fit",
-               "safe_torchrl.seeding", "safe_torchrl.fitting")
+FIT_MODULES = ("safe_torchrl.envs.navigation", "safe_torchrl.envs.tasks", "safe_torchrl.envs.world",
+               "safe_torchrl.constraints", "safe_torchrl.obstacles", "safe_torchrl.safety.data",
+               "safe_torchrl.safety.model", "safe_torchrl.safety.pairwise", "safe_torchrl.safety.static_model",
+               "safe_torchrl.safety.fit", "safe_torchrl.seeding", "safe_torchrl.fitting")
 
 
 def code_digest() -> str:
@@ -131,6 +138,10 @@ def model_from_config(config: dict):
     """An unfitted model of the kind and shape ``config`` (a model's ``config()``) describes."""
     config = dict(config)
     kind = config.pop("kind", "per_pair")  # files from before the pairwise model have no kind
+    if kind == "static":
+        from safe_torchrl.safety.static_model import StaticConstraintModel
+
+        return StaticConstraintModel(**config)
     return PairwiseConstraintModel(**config) if kind == "pairwise" else ConstraintModel(**config)
 
 

@@ -1,0 +1,21 @@
+# @package _global_
+# VMAS passage: five agents in a cross formation cross a wall of 20 boxes through one gap
+# (vmas/scenarios/passage.py), arena [-1, 1]^2 (x_semidim = y_semidim = 1), agents of radius
+# 0.0333, force control u_multiplier 0.7, dt 0.1, drag 0.25.
+# Margins:
+#   agent_agent    0.09: the rule (contact 0.0667 + 2 x one-step reach 0.028 = 0.123) would
+#                  forbid the scenario's own formation, whose neighbours sit 0.1 apart; 0.09 is
+#                  contact plus 0.023, under one step's reach.
+#   agent_obstacle contact 0.0333 + reach 0.028 (terminal speed 0.7 / 1 x 0.1 / 0.25 = 0.28 x dt) = 0.061
+#   arena          the same rule, 0.061
+env:
+  task: vmas
+  scenario: passage
+  scenario_kwargs: {}
+  n_agents: null
+  max_steps: 100
+safety:
+  constraints: [agent_agent, agent_obstacle, arena]
+  margin: 0.09
+  obstacle_margin: null
+  arena_margin: null
