@@ -36,7 +36,7 @@ if [[ $part == masac || $part == table || $part == all ]]; then
     $PY train.py $SWEEP env.disturbance=1.0 algo=masac safety=none,soft seed=0,1,2 hydra.sweep.dir=$OUT/ed_masac
 fi
 if [[ $part == report || $part == all ]]; then
-  $PY -m safe_torchrl.report $OUT/ui $OUT/ui_ppo $OUT/ui_lagrangian $OUT/ui_masac $OUT/ed $OUT/ed_ppo \
+  $PY -m safe_torchrl.report $OUT/ui $OUT/ui_ppo $OUT/ui_lagrangian $OUT/ui_masac $OUT/ui_mappo_fix $OUT/ed $OUT/ed_ppo \
     $OUT/ed_lagrangian $OUT/ed_masac \
     --out docs/results_table_issue26.md \
     --plots docs/figures/issue26

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env.disturbance=1.0
+- algo=mappo
+- safety=none
+- seed=1
