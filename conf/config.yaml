@@ -1,4 +1,4 @@
-# Safe multi-agent RL on VMAS navigation (MADDPG by default). Every key is typed by safe_torchrl/config.py.
+# Safe multi-agent RL on VMAS tasks (navigation and MADDPG by default). Every key is typed by safe_torchrl/config.py.
 defaults:
   - config_schema
   - env: navigation
@@ -11,12 +11,15 @@ hydra:
   help:  # python train.py --help
     app_name: safe_torchrl
     template: |-
-      safe_torchrl: safe multi-agent RL on VMAS navigation, with a learned safety layer (README.md).
+      safe_torchrl: safe multi-agent RL on VMAS tasks, with a learned safety layer (README.md).
 
       Usage: python train.py [key=value ...]     one run, into outputs/<date>/<time>_<experiment>_<safety>_seed<seed>/
              python train.py -m [key=a,b ...]    a sweep, into multirun/<date>/<time>/
 
       Groups (key=option):
+        env=navigation|give_way|passage|simple_spread|vmas
+                                          the task: the paper's navigation (default), three VMAS tasks, or
+                                          any VMAS scenario (env=vmas env.scenario=<name or module:Class>)
         safety=soft|hard|none             soft (default) or hard layer with our rows, or unconstrained
         safety=paper_soft|paper_hard      the same with the paper's rows (no drift, decay, robust rows or reserve)
         safety=lagrangian                 no layer: the Lagrangian baseline (a cost and a multiplier; algo=mappo|ippo)
@@ -31,6 +34,7 @@ hydra:
       Most used keys:
         seed=3 episodes=2000 test_episodes=100 device=cpu|cuda threads=1 progress=false logger=csv|tensorboard|wandb
         env.init=safe|unsafe (UI)  env.disturbance=1.0 (ED)  env.n_agents=3  env.num_envs=100
+        safety.constraints=[agent_agent,agent_obstacle,arena] safety.obstacle_margin=null (kinds of rows, margins)
         safety.margin=0.33 safety.rho=500 safety.decay=0.5 safety.robust=true safety.error_margin=0.02
         safety.infeasible=raw|least_violation (hard) algo.noise=before_layer|after_layer (maddpg, iddpg)
         safety.cost_budget=0 safety.lambda_lr=0.05 (lagrangian) algo.epochs=20 algo.minibatch_size=3000 (mappo, ippo)

@@ -22,7 +22,8 @@ from safe_torchrl.collisions import ContactCounter
 from safe_torchrl.config import as_str
 from safe_torchrl.constraints import CollisionAvoidance
 from safe_torchrl.envs.tasks import build_task_env, constraint_margins, task_geometry, team_size
-from safe_torchrl.fitting import FittedModel, constraint_model, constraint_model_config, fit_agents, static_models
+from safe_torchrl.fitting import (FittedModel, constraint_model, constraint_model_config, fit_agents,
+                                  shared_fit_data, static_models)
 from safe_torchrl.obstacles import STATIC_KINDS, StaticConstraint
 from safe_torchrl.safety.layer import SafetyLayer, SafetyTransform
 
@@ -101,11 +102,12 @@ def build_safety(cfg: DictConfig, device) -> Safety:
     """The fitted constraint model (cache or fit) and the layers built on it (nothing for ``safety=none``)."""
     if as_str(cfg.safety.strategy) in ("none", "lagrangian"):
         return Safety()
-    fitted = constraint_model(cfg) if "agent_agent" in constraint_kinds(cfg) else None
+    data = shared_fit_data(cfg)  # one data set for every kind's fit
+    fitted = constraint_model(cfg, data) if "agent_agent" in constraint_kinds(cfg) else None
     model = fitted.model.to(device) if fitted is not None else None
     if fitted is not None:
         log.info("constraint model %s (%s)", fitted.path, "reused" if fitted.reused else "fitted")
-    static = tuple(static_models(cfg))
+    static = tuple(static_models(cfg, data))
     for item in static:
         log.info("constraint model %s (%s)", item.path, "reused" if item.reused else "fitted")
     static_nets = [item.model.to(device) for item in static]

@@ -6,7 +6,8 @@ the future of a run depends on, and where it is kept:
 - networks, their target copies, both optimizers, the exploration process's state and
   the replay buffer: their ``state_dict``s;
 - every random stream (torch, numpy, random, VMAS): :func:`rng_to_tensors`;
-- the env's state: VMAS's world (every entity's position, velocity, rotation) and what
+- the env's state: VMAS's world (every entity's position, velocity, rotation, and the
+  tensors a scenario keeps on itself, its entities and their controllers) and what
   the env last returned (the observation, step count, ``is_init``...), which is what a
   TorchRL collector carries into its next step. :class:`EnvSnapshot`, a transform at
   the end of the env's chain, records the latter as the env runs (no collector
@@ -73,8 +74,20 @@ class EnvSnapshot(Transform):
         world = self._world()
         entities = [{"pos": e.state.pos.clone(), "vel": e.state.vel.clone(), "rot": e.state.rot.clone(),
                      "ang_vel": e.state.ang_vel.clone()} for e in world.entities]
+        extras = {f"{name}.{attr}": value for name, owner in self._owners().items()
+                  for attr, value in _tensor_attributes(owner).items()}
         return {"entities": entities, "steps": self.parent.base_env._env.steps.clone(),
-                "carried": self.current.to_dict()}
+                "carried": self.current.to_dict(), "extras": extras}
+
+    def _owners(self) -> dict:
+        """The objects whose tensor attributes are a scenario's own state (goals, reward terms, a
+        controller's integrators, delay queues): the scenario, every entity, every agent's controller."""
+        vmas_env = self.parent.base_env._env
+        owners = {"scenario": vmas_env.scenario, **{f"entity{i}": e for i, e in enumerate(vmas_env.world.entities)}}
+        for i, agent in enumerate(vmas_env.world.agents):
+            if getattr(agent, "controller", None) is not None:
+                owners[f"controller{i}"] = agent.controller
+        return owners
 
     def restore(self, state: dict) -> None:
         """Put ``state`` back at the next (full) reset, which then returns what the env returned then."""
@@ -90,6 +103,21 @@ class EnvSnapshot(Transform):
             entity.set_rot(saved["rot"], batch_index=None)
             entity.set_ang_vel(saved["ang_vel"], batch_index=None)
         self.parent.base_env._env.steps = state["steps"].clone()
+        owners = self._owners()
+        for path, value in state.get("extras", {}).items():  # absent in checkpoints from before the task seam
+            name, _, attr = path.partition(".")
+            setattr(owners[name], attr, [v.clone() for v in value] if isinstance(value, list) else value.clone())
+
+
+def _tensor_attributes(owner) -> dict:
+    """``owner``'s attributes that are tensors or lists of tensors, cloned."""
+    out = {}
+    for attr, value in vars(owner).items():
+        if isinstance(value, torch.Tensor):
+            out[attr] = value.clone()
+        elif isinstance(value, list) and value and all(isinstance(v, torch.Tensor) for v in value):
+            out[attr] = [v.clone() for v in value]
+    return out
 
 
 def rng_to_tensors(state: dict) -> dict:

@@ -315,7 +315,8 @@ def unknown_keys(cfg: DictConfig) -> list[str]:
                 continue
             if key not in reference:
                 yield f"{prefix}{key}"
-            elif OmegaConf.is_dict(node[key]) and OmegaConf.is_dict(reference[key]):
+            elif (OmegaConf.is_dict(node[key]) and OmegaConf.is_dict(reference[key])
+                  and OmegaConf.get_type(reference[key]) is not dict):  # a free-form dict (scenario_kwargs) has any keys
                 yield from walk(node[key], reference[key], f"{prefix}{key}.")
 
     return list(walk(cfg, schema, ""))

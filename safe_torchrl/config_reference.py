@@ -110,6 +110,8 @@ def _default(f: dataclasses.Field):
         return None
     if isinstance(value, Enum):
         value = value.value
+    if isinstance(value, list):
+        value = [v.value if isinstance(v, Enum) else v for v in value]
     return "null" if value is None else repr(value).replace("'", "")
 
 
@@ -118,6 +120,12 @@ def _type(f: dataclasses.Field) -> str:
     enum = getattr(config, kind.removeprefix("Optional[").removesuffix("]"), None)
     if isinstance(enum, type) and issubclass(enum, Enum):
         return " \\| ".join(m.value for m in enum)
+    if kind.startswith("List["):  # a list of an enum's members
+        member = getattr(config, kind.removeprefix("List[").removesuffix("]"), None)
+        if isinstance(member, type) and issubclass(member, Enum):
+            return "list of " + " \\| ".join(m.value for m in member)
+    if kind.startswith("Dict["):
+        return "dict"
     return kind.replace("Optional[", "").replace("]", "") + (" or null" if "Optional" in kind else "")
 
 

@@ -6,6 +6,7 @@ a fit returns (:data:`safe_torchrl.safety.store.FIT_MODULES` names this module).
 """
 from __future__ import annotations
 
+import functools
 import logging
 from pathlib import Path
 from typing import NamedTuple
@@ -80,10 +81,18 @@ def _fit_data(cfg: DictConfig):
     return data
 
 
-def static_models(cfg: DictConfig) -> list[FittedModel]:
+def shared_fit_data(cfg: DictConfig):
+    """A callable giving the fit's data set, collected on its first call only: the models of a run's
+    kinds are fitted on the same data (those that are cached collect none)."""
+    return functools.cache(lambda: _fit_data(cfg))
+
+
+def static_models(cfg: DictConfig, data=None) -> list[FittedModel]:
     """The fitted models of the obstacle and arena rows in ``safety.constraints`` (in its order), each
-    one shared network (:class:`~safe_torchrl.safety.static_model.StaticConstraintModel`), cached."""
+    one shared network (:class:`~safe_torchrl.safety.static_model.StaticConstraintModel`), cached.
+    ``data``: a :func:`shared_fit_data` (default: a fresh one)."""
     m = cfg.safety.model
+    data = data or shared_fit_data(cfg)
     out = []
     for kind in (as_str(k) for k in cfg.safety.constraints):
         if kind not in STATIC_KINDS:
@@ -93,11 +102,11 @@ def static_models(cfg: DictConfig) -> list[FittedModel]:
         def fit(kind=kind, geometry=geometry):
             import torch
 
-            data = _fit_data(cfg)
-            constraint = StaticConstraint(kind, data.n_agents, 0.0, arena=geometry.arena, k=cfg.safety.obstacle_k,
+            transitions = data()
+            constraint = StaticConstraint(kind, transitions.n_agents, 0.0, arena=geometry.arena, k=cfg.safety.obstacle_k,
                                           thickness=torch.tensor(geometry.segment_thickness),
                                           num_segments=geometry.num_segments)
-            return fit_constraint_model(data, constraint, kind="static", hidden=m.pairwise_hidden, drift=m.drift,
+            return fit_constraint_model(transitions, constraint, kind="static", hidden=m.pairwise_hidden, drift=m.drift,
                                         lr=m.lr, batch_size=m.batch_size, epochs=m.epochs, val_fraction=m.val_fraction,
                                         seed=m.seed, threads=None, patience=m.get("patience"),
                                         progress=bool(cfg.progress))
@@ -106,13 +115,15 @@ def static_models(cfg: DictConfig) -> list[FittedModel]:
     return out
 
 
-def constraint_model(cfg: DictConfig) -> FittedModel:
+def constraint_model(cfg: DictConfig, data=None) -> FittedModel:
     """The fitted constraint model for ``cfg``, from the cache or fitted now (safe init,
-    no disturbance, uniform-random actions, on the fit's own random streams)."""
+    no disturbance, uniform-random actions, on the fit's own random streams). ``data``: a
+    :func:`shared_fit_data` (default: a fresh one)."""
     m = cfg.safety.model
+    data_source = data or shared_fit_data(cfg)
 
     def fit():
-        data = _fit_data(cfg)
+        data = data_source()
         pairwise = as_str(m.get("kind", "per_pair")) == "pairwise"
         fit_constraint = CollisionAvoidance(fit_agents(cfg), 1.0)  # the margin is only the bound: not in the fit
         return fit_constraint_model(data, fit_constraint, kind="pairwise" if pairwise else "per_pair",

@@ -34,6 +34,7 @@ from safe_torchrl.builders import build_contact_counter, build_env, build_parts,
 from safe_torchrl.checkpoint import rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, validate
 from safe_torchrl.errors import RunOutputError
+from safe_torchrl.obstacles import STATIC_KINDS
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
 from safe_torchrl.plots import plot_training
 from safe_torchrl.resume import check_resumable, load_resumable
@@ -243,6 +244,9 @@ def iteration_line(row: dict, iterations: int, episodes_per_iteration: int) -> s
         parts.append(f"reward {row['train/reward_mean']:.1f} per episode")
         parts.append(f"collision pair-steps {row['train/collisions_total']} ({row['train/collisions_new']} new), "
                      f"{row['train/collisions_cumulative']} so far")
+        parts.extend(f"{kind.replace('_', '-')} contacts {row[f'train/collisions/{kind}/total']} "
+                     f"({row[f'train/collisions/{kind}/new']} new)" for kind in STATIC_KINDS
+                     if f"train/collisions/{kind}/total" in row)
     parts.append(f"layer active on {row['train/intervention_rate']:.1%} of steps")
     if row.get("train/infeasible_step_rate"):
         parts.append(f"infeasible QP on {row['train/infeasible_step_rate']:.2%} of steps")
@@ -283,6 +287,10 @@ def summary_lines(metrics: dict, run_dir: Path) -> list[str]:
         text = (f"{name:9s}{metrics[p + 'episodes']} episodes, reward {metrics[p + 'reward_mean']:.1f} per episode, "
                 f"{metrics[p + 'collisions_total']} collision pair-steps ({metrics[p + 'collisions_new']} new, "
                 f"{metrics[p + 'collisions_inherited']} inherited from overlapping starts)")
+        for kind in STATIC_KINDS:
+            if f"{p}collisions/{kind}/total" in metrics:
+                text += (f", {kind.replace('_', '-')} contact-steps {metrics[f'{p}collisions/{kind}/total']} "
+                         f"({metrics[f'{p}collisions/{kind}/new']} new)")
         if f"{p}intervention_rate" in metrics:
             text += (f", layer active on {metrics[p + 'intervention_rate']:.1%} of steps, infeasible QP in "
                      f"{metrics[p + 'infeasible_episode_fraction']:.1%} of episodes")

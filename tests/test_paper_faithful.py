@@ -69,9 +69,11 @@ def _rollout(done_at: list[list[int]], steps: int, n_agents: int = 3) -> TensorD
         done[e, ts] = True
     obs = torch.zeros(E, steps, n_agents, 18)
     obs[..., 0] = torch.arange(n_agents, dtype=torch.float32) * 2.0  # 2 apart: no pair overlaps
+    state = obs[..., :4]  # the world's positions and velocities (WorldState's ("agents", "state"))
     return TensorDict({
-        keys.OBSERVATION: obs,
-        "next": TensorDict({keys.OBSERVATION: obs.clone(), keys.REWARD: torch.ones(E, steps, n_agents, 1),
+        keys.OBSERVATION: obs, keys.AGENT_STATE: state.clone(),
+        "next": TensorDict({keys.OBSERVATION: obs.clone(), keys.AGENT_STATE: state.clone(),
+                            keys.REWARD: torch.ones(E, steps, n_agents, 1),
                             "done": done, "terminated": done.clone()}, [E, steps]),
     }, [E, steps])
 

@@ -13,6 +13,12 @@ env:
   n_agents: null
   max_steps: 200  # ~2x the 4.6 corridor length at full speed (0.5 x dt 0.05 per step)
 safety:
+  model:
+    # The shared pair network on the world's state (relative position, velocities), not the paper's
+    # per-pair networks on the joint observation: a VMAS scenario's observation need not hold what a
+    # distance's dynamics depend on. On passage, the per-pair model's error near the margin had a p99
+    # of 0.07 (48 of 51 new test contacts); the pairwise one's 1e-4 (docs/RESULTS.md, "Tasks").
+    kind: pairwise
   constraints: [agent_agent, agent_obstacle]
   margin: null
   obstacle_margin: null

@@ -217,6 +217,7 @@ class WorldState(Transform):
         super().__init__()
         self._world = None
         self._entities = None
+        self._segments = None  # static entities move only at a reset: read there, reused every step
 
     def _attach(self):
         """Find the world and wrap the scenario's ``process_action`` to record the executed action."""
@@ -233,7 +234,9 @@ class WorldState(Transform):
         world = self._world
         out.set(keys.AGENT_STATE, agent_state(world))
         if self._entities:
-            out.set(keys.SEGMENTS, static_segments(world, self._entities))
+            if self._segments is None or not executed:
+                self._segments = static_segments(world, self._entities)
+            out.set(keys.SEGMENTS, self._segments)
         if executed:
             out.set(keys.EXECUTED_ACTION, torch.stack([a.executed_action for a in world.agents], 1))
         return out

@@ -26,6 +26,8 @@ class Transitions:
     agent_state: Tensor | None = None
     next_agent_state: Tensor | None = None
     segments: Tensor | None = None
+    frames: object | None = None  # a model's per-row features, precomputed for a fit (it indexes like the rest)
+    signals: tuple[Tensor, Tensor] | None = None  # c(x), c(x') of a fit's rows, precomputed with the frames
 
     def __post_init__(self):
         if self.agent_state is None:  # an env without WorldState: positions and velocities lead the observation
@@ -44,7 +46,9 @@ class Transitions:
     def subset(self, index: Tensor) -> "Transitions":
         return Transitions(self.state[index], self.action[index], self.next_state[index], self.n_agents,
                            self.agent_state[index], self.next_agent_state[index],
-                           None if self.segments is None else self.segments[index])
+                           None if self.segments is None else self.segments[index],
+                           None if self.frames is None else self.frames.take(index),
+                           None if self.signals is None else tuple(x[index] for x in self.signals))
 
     def agent_view(self, joint: Tensor) -> Tensor:
         """[M, N * d] -> [M, N, d]."""

@@ -13,7 +13,7 @@ from safe_torchrl.safety.data import Transitions
 from safe_torchrl.safety.model import ConstraintModel
 from safe_torchrl.obstacles import StaticConstraint
 from safe_torchrl.safety.pairwise import PairwiseConstraintModel
-from safe_torchrl.safety.static_model import StaticConstraintModel
+from safe_torchrl.safety.static_model import StaticConstraintModel, StaticFrames
 from safe_torchrl.seeding import rng_preserved
 
 log = logging.getLogger(__name__)
@@ -47,12 +47,27 @@ class FitReport:
 MODEL_KINDS = ("per_pair", "pairwise", "static")
 
 
+STATIC_CHUNK = 16384  # transitions per pass over the static segments ([chunk, N, M, 2] tensors)
+
+
+def _static_chunks(data: Transitions, constraint: StaticConstraint, fn):
+    """``fn(state, next_state, segments, rows)`` over ``data`` in chunks (``rows``: the constraint's
+    at the state), each output concatenated."""
+    parts = []
+    for start in range(0, len(data), STATIC_CHUNK):
+        part = slice(start, start + STATIC_CHUNK)
+        state, segments = data.agent_state[part], None if data.segments is None else data.segments[part]
+        parts.append(fn(state, data.next_agent_state[part], segments, constraint.rows(state, segments)))
+    return [torch.cat(x) for x in zip(*parts)]
+
+
 def _signals(data: Transitions, constraint) -> tuple[Tensor, Tensor]:
     """c(x) and c(x') [M, K] (static rows: the rows chosen at x, at both)."""
     if isinstance(constraint, StaticConstraint):
-        rows = constraint.rows(data.agent_state, data.segments)
-        return (constraint.signal(data.agent_state, data.segments, rows),
-                constraint.signal(data.next_agent_state, data.segments, rows))
+        if data.signals is not None:
+            return data.signals
+        return tuple(_static_chunks(data, constraint, lambda s, s_next, seg, rows: (
+            constraint.signal(s, seg, rows), constraint.signal(s_next, seg, rows))))
     return constraint.signal(data.agent_state), constraint.signal(data.next_agent_state)
 
 
@@ -67,8 +82,11 @@ def _predict(model, data: Transitions, index, signal: Tensor, constraint) -> Ten
     per-pair model reads the joint observation; the shared models and the rows, the world's state."""
     state, action = _take(data.agent_state, index), _take(data.action, index)
     if model.kind == "static":
+        if data.frames is not None:
+            return model.predict(data.frames.take(index), signal, action)
         segments = None if data.segments is None else _take(data.segments, index)
-        return model.predict(constraint, state, segments, signal, action, constraint.rows(state, segments))
+        return model.predict(model.frames(constraint, state, segments, constraint.rows(state, segments)), signal,
+                             action)
     rows = constraint.rows(state) if hasattr(constraint, "rows") else None
     model_input = data.agent_view(_take(data.state, index)) if model.kind == "per_pair" else state
     return model.predict(model_input, signal, action, rows)
@@ -173,7 +191,11 @@ def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_f
     signal, next_signal = _signals(train, constraint)
     if kind == "static":
         model = StaticConstraintModel(hidden=hidden, drift=drift)
-        model.set_normalization(constraint, train.agent_state, train.segments, signal, next_signal)
+        for part in (p for p in (train, val) if len(p)):  # the rows' frames depend on the data only: computed once
+            part.frames = StaticFrames(*_static_chunks(part, constraint, lambda s, s_next, seg, rows: tuple(
+                model.frames(constraint, s, seg, rows))))
+            part.signals = (signal, next_signal) if part is train else _signals(part, constraint)
+        model.set_normalization(train.frames, signal, next_signal)
     elif kind == "pairwise":
         model = PairwiseConstraintModel(hidden=hidden, drift=drift)
         model.set_normalization(train.agent_state, signal, next_signal)

@@ -15,12 +15,28 @@ standardized and outputs scaled by the fit data's statistics (buffers).
 from __future__ import annotations
 
 import torch
+from typing import NamedTuple
+
 from torch import Tensor, nn
 
 from safe_torchrl.obstacles import StaticConstraint, StaticRows
 from safe_torchrl.safety.model import linearize
 
 NUM_FEATURES = 3  # clearance, v (e1, e2)
+
+
+class StaticFrames(NamedTuple):
+    """The rows' frames and features of a batch, [B, K, ...]: what the network reads, fixed by the
+    data (a fit computes them once, not every epoch)."""
+
+    e1: Tensor
+    e2: Tensor
+    features: Tensor
+    agent: Tensor  # [B, K]: each row's agent
+
+    def take(self, index) -> "StaticFrames":
+        pick = (lambda x: x.index_select(0, index)) if torch.is_tensor(index) else (lambda x: x[index])  # noqa: E731
+        return StaticFrames(*(pick(x) for x in self))
 
 
 class StaticConstraintModel(nn.Module):
@@ -47,13 +63,20 @@ class StaticConstraintModel(nn.Module):
         features = torch.stack([clearance.clamp(max=self.distance_cap), (vel * e1).sum(-1), (vel * e2).sum(-1)], -1)
         return e1, e2, features
 
-    def row_terms(self, constraint: StaticConstraint, state: Tensor, segments, rows: StaticRows):
-        """(g_i [B, K, 2] in world axes, drift [B, K]) of ``rows``."""
+    def frames(self, constraint: StaticConstraint, state: Tensor, segments, rows: StaticRows) -> StaticFrames:
         e1, e2, features = self._features(constraint, state, segments, rows)
-        out = self.net((features - self.feature_mean) / self.feature_std) * self.output_scale
-        g = out[..., :1] * e1 + out[..., 1:2] * e2
+        return StaticFrames(e1, e2, features, rows.agent.expand(state.shape[0], -1))
+
+    def frame_terms(self, frames: StaticFrames):
+        """(g_i [B, K, 2] in world axes, drift [B, K]) of precomputed ``frames``."""
+        out = self.net((frames.features - self.feature_mean) / self.feature_std) * self.output_scale
+        g = out[..., :1] * frames.e1 + out[..., 1:2] * frames.e2
         drift = out[..., 2] if self.drift else torch.zeros_like(out[..., 2])
         return g, drift
+
+    def row_terms(self, constraint: StaticConstraint, state: Tensor, segments, rows: StaticRows):
+        """(g_i [B, K, 2] in world axes, drift [B, K]) of ``rows``."""
+        return self.frame_terms(self.frames(constraint, state, segments, rows))
 
     def sensitivities(self, constraint: StaticConstraint, state: Tensor, segments, rows: StaticRows):
         """(g [B, K, N * 2], drift [B, K]): each row acts on its agent's action only."""
@@ -64,12 +87,12 @@ class StaticConstraintModel(nn.Module):
         g.scatter_(2, index, g_i.unsqueeze(2))
         return g.flatten(2), drift
 
-    def predict(self, constraint: StaticConstraint, state: Tensor, segments, signal: Tensor, action: Tensor,
-                rows: StaticRows) -> Tensor:
-        """The predicted next signal [B, K] (``action``: the joint action [B, N * 2])."""
-        g_i, drift = self.row_terms(constraint, state, segments, rows)
+    def predict(self, frames: StaticFrames, signal: Tensor, action: Tensor) -> Tensor:
+        """The predicted next signal [B, K] of rows with ``frames`` (:meth:`frames`) for the joint
+        action [B, N * 2]."""
+        g_i, drift = self.frame_terms(frames)
         a = action.reshape(action.shape[0], -1, self.agent_action_dim)
-        a_i = a.gather(1, rows.agent.expand(a.shape[0], -1).unsqueeze(-1).expand(-1, -1, self.agent_action_dim))
+        a_i = a.gather(1, frames.agent.unsqueeze(-1).expand(-1, -1, self.agent_action_dim))
         return signal + drift + (g_i * a_i).sum(-1)
 
     def linearized_constraints(self, constraint: StaticConstraint, state: Tensor, segments, decay: float = 1.0,
@@ -81,10 +104,10 @@ class StaticConstraintModel(nn.Module):
                          disturbance, error_margin)
 
     @torch.no_grad()
-    def set_normalization(self, constraint: StaticConstraint, state: Tensor, segments, signal: Tensor,
-                          next_signal: Tensor) -> None:
-        rows = constraint.rows(state, segments)
-        features = self._features(constraint, state, segments, rows)[2].reshape(-1, NUM_FEATURES)
+    def set_normalization(self, frames: StaticFrames, signal: Tensor, next_signal: Tensor) -> None:
+        """Standardize the features and scale the outputs by the fit data's statistics (its rows'
+        ``frames`` and signals [M, K])."""
+        features = frames.features.reshape(-1, NUM_FEATURES)
         self.feature_mean.copy_(features.mean(0))
         self.feature_std.copy_(features.std(0).clamp(min=1e-6))
         self.output_scale.copy_((next_signal - signal).std().clamp(min=1e-6))
