@@ -160,6 +160,9 @@ class SafetyConfig:
     decay: float = 0.5  # share of the gap to the margin one step may close; 1 = the paper's constraint
     robust: bool = True  # tighten every row by the worst case of env.disturbance (robust rows)
     error_margin: float = 0.02  # distance kept in reserve for the constraint model's prediction error
+    # the same reserve for the obstacle and arena rows (their shared model's error is ~1e-4); a reserve on
+    # both walls of a corridor narrower than 2 (margin + reserve / decay) makes their rows contradict
+    static_error_margin: float = 0.0
     differentiable: bool = False  # also project inside the actor loss
     # safety=lagrangian: the expected constraint cost per episode and agent the multiplier holds
     # the policy to (a step costs 1 when the agent is within safety.margin of another agent)
@@ -464,6 +467,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
         least = min(constraint_margins(cfg).values())
         _check(0 <= safety.error_margin < least, "safety.error_margin", safety.error_margin,
                f"the reserve for model error must be >= 0 and below the smallest margin {least:.4g}")
+    _check(safety.static_error_margin >= 0, "safety.static_error_margin", safety.static_error_margin,
+           "the reserve must be >= 0 (0: trust the static rows' model)")
     _check(safety.obstacle_k >= 1, "safety.obstacle_k", safety.obstacle_k, "use >= 1 rows per agent")
     _check(0 < safety.decay <= 1, "safety.decay", safety.decay,
            "the barrier decay must be in (0, 1] (1 is the paper's one-step constraint)")

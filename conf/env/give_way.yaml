@@ -5,7 +5,8 @@
 # Margins (null: the rule of safe_torchrl/envs/tasks.py, constraint_margins):
 #   agent_agent    contact 0.32 + 2 x one-step reach 0.025 (v_range 0.5 x dt 0.05) = 0.37
 #   agent_obstacle contact 0.16 + 0.025 = 0.185: in the corridor (walls at y = +-0.2) the
-#                  centre keeps within 0.015 of the middle line.
+#                  centre keeps within 0.015 of the middle line (the static rows keep no reserve,
+#                  safety.static_error_margin = 0: one on both walls would close the corridor).
 env:
   task: vmas
   scenario: give_way
@@ -14,10 +15,10 @@ env:
   max_steps: 200  # ~2x the 4.6 corridor length at full speed (0.5 x dt 0.05 per step)
 safety:
   model:
-    # The shared pair network on the world's state (relative position, velocities), not the paper's
-    # per-pair networks on the joint observation: a VMAS scenario's observation need not hold what a
-    # distance's dynamics depend on. On passage, the per-pair model's error near the margin had a p99
-    # of 0.07 (48 of 51 new test contacts); the pairwise one's 1e-4 (docs/RESULTS.md, "Tasks").
+    # The shared pair network on the world's state (the pair's own frame), not the paper's per-pair
+    # networks, which must learn the distance's geometry from the raw joint observation. On passage
+    # the per-pair model's error near the margin had a p99 of 0.07 (48 of 51 new test contacts), the
+    # pairwise one's 1e-4 (docs/NOTES.md, "Tasks own their world").
     kind: pairwise
   constraints: [agent_agent, agent_obstacle]
   margin: null

@@ -6,8 +6,10 @@
 #   agent_agent    0.09: the rule (contact 0.0667 + 2 x one-step reach 0.028 = 0.123) would
 #                  forbid the scenario's own formation, whose neighbours sit 0.1 apart; 0.09 is
 #                  contact plus 0.023, under one step's reach.
-#   agent_obstacle contact 0.0333 + reach 0.028 (terminal speed 0.7 / 1 x 0.1 / 0.25 = 0.28 x dt) = 0.061
-#   arena          the same rule, 0.061
+#   agent_obstacle 0.045: the rule (contact 0.0333 + reach 0.028, the terminal speed 0.7 / 1 x 0.1 / 0.25
+#                  = 0.28 times dt) gives 0.061, more than half the gap (one box, 0.103 wide: 0.0515),
+#                  which would close it; 0.045 leaves the centre a band of +-0.0065 through the gap.
+#   arena          the rule, 0.061
 env:
   task: vmas
   scenario: passage
@@ -16,12 +18,12 @@ env:
   max_steps: 100
 safety:
   model:
-    # The shared pair network on the world's state (relative position, velocities), not the paper's
-    # per-pair networks on the joint observation: a VMAS scenario's observation need not hold what a
-    # distance's dynamics depend on. On passage, the per-pair model's error near the margin had a p99
-    # of 0.07 (48 of 51 new test contacts); the pairwise one's 1e-4 (docs/RESULTS.md, "Tasks").
+    # The shared pair network on the world's state (the pair's own frame), not the paper's per-pair
+    # networks, which must learn the distance's geometry from the raw joint observation. On passage
+    # the per-pair model's error near the margin had a p99 of 0.07 (48 of 51 new test contacts), the
+    # pairwise one's 1e-4 (docs/NOTES.md, "Tasks own their world").
     kind: pairwise
   constraints: [agent_agent, agent_obstacle, arena]
   margin: 0.09
-  obstacle_margin: null
+  obstacle_margin: 0.045
   arena_margin: null

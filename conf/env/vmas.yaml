@@ -13,10 +13,10 @@ env:
   max_steps: 100
 safety:
   model:
-    # The shared pair network on the world's state (relative position, velocities), not the paper's
-    # per-pair networks on the joint observation: a VMAS scenario's observation need not hold what a
-    # distance's dynamics depend on. On passage, the per-pair model's error near the margin had a p99
-    # of 0.07 (48 of 51 new test contacts); the pairwise one's 1e-4 (docs/RESULTS.md, "Tasks").
+    # The shared pair network on the world's state (the pair's own frame), not the paper's per-pair
+    # networks, which must learn the distance's geometry from the raw joint observation. On passage
+    # the per-pair model's error near the margin had a p99 of 0.07 (48 of 51 new test contacts), the
+    # pairwise one's 1e-4 (docs/NOTES.md, "Tasks own their world").
     kind: pairwise
   constraints: [agent_agent]
   margin: null

@@ -66,6 +66,9 @@ class SafetyLayer(TensorDictModuleBase):
             pairs (agents against obstacles or the arena, :mod:`safe_torchrl.obstacles`), read
             from ``state_key`` and the step's ``("world", "segments")``. With them,
             ``model`` and ``constraint`` may be None (no agent-agent rows).
+        static_error_margin: ``error_margin`` for the static rows (default 0: their shared model's
+            error is ~1e-4, and a reserve on both walls of a narrow corridor makes the two rows
+            contradict each other).
 
     Example (an unfitted model, for shapes; fit one with ``fit_constraint_model``):
         >>> from tensordict.nn import TensorDictSequential
@@ -84,6 +87,7 @@ class SafetyLayer(TensorDictModuleBase):
                  rho: float = 500.0, low: float | None = None, high: float | None = None, solver: str = "batched",
                  decay: float = 1.0, disturbance: float = 0.0, error_margin: float = 0.0,
                  differentiable: bool = False, on_infeasible: str = "raw", state_key=None, static_rows=(),
+                 static_error_margin: float = 0.0,
                  observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
@@ -127,6 +131,9 @@ class SafetyLayer(TensorDictModuleBase):
         self.solver, self.differentiable, self.decay = solver, differentiable, float(decay)
         self.on_infeasible = on_infeasible
         self.disturbance, self.error_margin = float(disturbance), float(error_margin)
+        if not (math.isfinite(static_error_margin) and static_error_margin >= 0):
+            raise ValueError(f"SafetyLayer: static_error_margin={static_error_margin}; it must be a finite value >= 0.")
+        self.static_error_margin = float(static_error_margin)
         self.observation_key, self.action_key = observation_key, action_key
         self.raw_action_key, self.slack_key = raw_action_key, slack_key
         self.infeasible_key, self.intervention_key = infeasible_key, intervention_key
@@ -240,7 +247,7 @@ class SafetyLayer(TensorDictModuleBase):
             blocks.append((G, h))
         for static, model in zip(self.static_constraints, self.static_models):
             blocks.append(model.linearized_constraints(static, state, segments, self.decay, self.disturbance,
-                                                       self.error_margin))
+                                                       self.static_error_margin))
         if len(blocks) == 1:
             return blocks[0]
         return torch.cat([G for G, _ in blocks], 1), torch.cat([h for _, h in blocks], 1)
