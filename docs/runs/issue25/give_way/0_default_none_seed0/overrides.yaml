@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env=give_way
+- safety=none
+- seed=0
+- episodes=1000

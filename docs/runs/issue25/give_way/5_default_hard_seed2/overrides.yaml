@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env=give_way
+- safety=hard
+- seed=2
+- episodes=1000

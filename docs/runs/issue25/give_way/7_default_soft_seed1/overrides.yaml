@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env=give_way
+- safety=soft
+- seed=1
+- episodes=1000

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env=passage
+- safety=soft
+- seed=0
+- episodes=1000

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env=simple_spread
+- safety=hard
+- seed=0
+- episodes=1000

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env=simple_spread
+- safety=soft
+- seed=2
+- episodes=1000
