@@ -1,0 +1,4 @@
+- safety=hard
+- seed=0
+- threads=1
+- progress=false

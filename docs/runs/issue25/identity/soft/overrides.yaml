@@ -1,0 +1,4 @@
+- safety=soft
+- seed=0
+- threads=1
+- progress=false
