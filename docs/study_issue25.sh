@@ -4,16 +4,20 @@
 # task's own horizon: 200 steps for give_way, 100 for passage and simple_spread). Two joblib jobs,
 # one torch thread each.
 #   bash docs/study_issue25.sh [table|report]
+#   ALGO=iddpg JOBS=1 TASKS="simple_spread give_way" bash docs/study_issue25.sh table   (IDDPG rows, one job)
 set -e
 cd "$(dirname "$0")/.."
 export SAFE_TORCHRL_CACHE=${SAFE_TORCHRL_CACHE:-$PWD/.cache/models}
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-multirun/issue25}
-SWEEP="-m hydra/launcher=joblib hydra.launcher.n_jobs=2 progress=false threads=1"
+SWEEP="-m hydra/launcher=joblib hydra.launcher.n_jobs=${JOBS:-2} progress=false threads=1"
+ALGO=${ALGO:-maddpg}
+SUFFIX=$([[ $ALGO == maddpg ]] && echo "" || echo "_$ALGO")
 part=${1:-all}
 if [[ $part == table || $part == all ]]; then
   for task in ${TASKS:-give_way passage simple_spread}; do
-    $PY train.py $SWEEP env=$task safety=none,hard,soft seed=0,1,2 episodes=1000 hydra.sweep.dir=$OUT/$task
+    $PY train.py $SWEEP env=$task algo=$ALGO safety=none,hard,soft seed=0,1,2 episodes=1000 \
+      hydra.sweep.dir=$OUT/$task$SUFFIX
   done
 fi
 if [[ $part == report || $part == all ]]; then
