@@ -130,16 +130,30 @@ class Parts:
 
 def build_lagrangian_cost(cfg: DictConfig):
     """safety=lagrangian's per-agent step cost [E, T, N, 1] of a batch: 1 where, after the step,
-    the agent is within ``safety.margin`` of another agent (the set the layer keeps agents out of),
-    else 0. An indicator rather than the violation's depth: the budget then reads as margin-violating
-    steps per episode, the quantity the layer's rows drive to 0, on the same footing for every task."""
+    the agent is inside a margin of ``safety.constraints`` (within ``safety.margin`` of another agent,
+    within the obstacle margin of an obstacle, within the arena margin of the bounds: the set the
+    layer keeps agents out of), else 0. An indicator rather than the violation's depth: the budget
+    then reads as margin-violating steps per episode, the quantity the layer's rows drive to 0, on
+    the same footing for every task."""
+    kinds = constraint_kinds(cfg)
     margin = constraint_margins_or_default(cfg)
+    static = build_static_constraints(cfg)
 
     def cost(batch):
-        positions = batch.get(("next", *keys.AGENT_STATE))[..., :2]  # [*B, N, 2]
-        distance = torch.cdist(positions, positions)
-        distance = distance + torch.eye(distance.shape[-1], device=distance.device) * 1e9
-        return (distance.min(-1).values < margin).to(positions.dtype).unsqueeze(-1)
+        state = batch.get(("next", *keys.AGENT_STATE))
+        positions = state[..., :2]  # [*B, N, 2]
+        inside = torch.zeros(positions.shape[:-1], dtype=torch.bool, device=positions.device)
+        if "agent_agent" in kinds:
+            distance = torch.cdist(positions, positions)
+            distance = distance + torch.eye(distance.shape[-1], device=distance.device) * 1e9
+            inside |= distance.min(-1).values < margin
+        segments = batch.get(("next", *keys.SEGMENTS), None)
+        for rows in static:
+            flat = state.reshape(-1, *state.shape[-2:])
+            flat_segments = None if segments is None else segments.reshape(-1, *segments.shape[-2:])
+            clearance = rows.clearances(flat, flat_segments)[0].min(-1).values
+            inside |= (clearance < rows.margin).reshape(inside.shape)
+        return inside.to(positions.dtype).unsqueeze(-1)
 
     return cost
 

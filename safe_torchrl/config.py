@@ -165,7 +165,7 @@ class SafetyConfig:
     static_error_margin: float = 0.0
     differentiable: bool = False  # also project inside the actor loss
     # safety=lagrangian: the expected constraint cost per episode and agent the multiplier holds
-    # the policy to (a step costs 1 when the agent is within safety.margin of another agent)
+    # the policy to (a step costs 1 when the agent ends inside a margin of safety.constraints)
     cost_budget: float = 0.0
     lambda_init: float = 0.0  # safety=lagrangian: the multiplier's start value
     lambda_lr: float = 0.05  # safety=lagrangian: the dual-ascent step on (episode cost - budget)
@@ -403,8 +403,6 @@ def _check_task_constraints(cfg) -> int:
         _check(kind in available, "safety.constraints", kinds,
                f"the task has no bodies for {kind!r} ({'no static collidable entities' if kind == 'agent_obstacle' else 'no world bounds (x_semidim, y_semidim)' if kind == 'arena' else 'fewer than 2 agents'}); "
                f"it has {list(available)}: drop {kind!r}")
-    _check(strategy != "lagrangian" or kinds == ["agent_agent"], "safety.constraints", kinds,
-           "the Lagrangian baseline's cost is the agent-agent margin only; use safety.constraints=[agent_agent]")
     static = [k for k in kinds if k != "agent_agent"]
     _check(not static or action_size == 2, "safety.constraints", kinds,
            f"the obstacle and arena rows' model acts on 2-d actions in the position plane; this task's actions "

@@ -91,13 +91,25 @@ def test_a_batch_that_holds_another_action_than_the_sampled_one_is_refused(tmp_p
 
 def test_the_lagrangian_cost_is_one_where_an_agent_is_within_the_margin():
     cfg = _cfg("algo=mappo", "safety=lagrangian")
-    obs = torch.zeros(1, 3, 10)
-    obs[0, 0, :2] = torch.tensor([0.0, 0.0])
-    obs[0, 1, :2] = torch.tensor([0.3, 0.0])  # 0.3 < margin 0.33 from agent 0
-    obs[0, 2, :2] = torch.tensor([1.0, 1.0])
-    batch = TensorDict({"next": {"agents": {"observation": obs}}}, [1])
+    state = torch.zeros(1, 3, 4)  # the world's positions and velocities
+    state[0, 0, :2] = torch.tensor([0.0, 0.0])
+    state[0, 1, :2] = torch.tensor([0.3, 0.0])  # 0.3 < margin 0.33 from agent 0
+    state[0, 2, :2] = torch.tensor([1.0, 1.0])
+    batch = TensorDict({"next": {"agents": {"state": state}}}, [1])
     cost = build_lagrangian_cost(cfg)(batch)
     assert cost.shape == (1, 3, 1) and cost.flatten().tolist() == [1.0, 1.0, 0.0]
+
+
+def test_the_lagrangian_cost_counts_every_kind_of_the_task_s_rows():
+    """On give_way (agent_agent and agent_obstacle rows) an agent near a wall costs 1 too: the floor
+    is the segment y = -0.2, the obstacle margin 0.185."""
+    cfg = _cfg("env=give_way", "algo=mappo", "safety=lagrangian")
+    segments = build_env(cfg, num_envs=1, seed=0).reset()["world", "segments"]  # the corridor's 8 walls
+    state = torch.zeros(1, 2, 4)
+    state[0, 0, :2] = torch.tensor([-1.0, -0.03])  # 0.17 from the floor
+    state[0, 1, :2] = torch.tensor([1.0, 0.0])  # 0.2 from it, 2 from the other agent
+    batch = TensorDict({"next": {"agents": {"state": state}, "world": {"segments": segments}}}, [1])
+    assert build_lagrangian_cost(cfg)(batch).flatten().tolist() == [1.0, 0.0]
 
 
 def test_the_multiplier_follows_dual_ascent_and_weights_the_cost_advantage(tmp_path):

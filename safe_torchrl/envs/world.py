@@ -210,7 +210,7 @@ class WorldState(Transform):
         >>> env = TransformedEnv(VmasEnv("give_way", num_envs=2, continuous_actions=True), WorldState())
         >>> td = env.rollout(3)
         >>> td["agents", "state"].shape, td["world", "segments"].shape
-        (torch.Size([2, 3, 2, 4]), torch.Size([2, 3, 10, 4]))
+        (torch.Size([2, 3, 2, 4]), torch.Size([2, 3, 8, 4]))
     """
 
     def __init__(self):
