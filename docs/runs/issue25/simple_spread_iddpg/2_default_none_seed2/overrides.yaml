@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- env=simple_spread
+- algo=iddpg
+- safety=none
+- seed=2
+- episodes=1000
