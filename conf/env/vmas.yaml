@@ -1,5 +1,5 @@
 # @package _global_
-# Any VMAS scenario: python train.py env=vmas env.scenario=<name> [env.scenario_kwargs={...}]
+# Any VMAS scenario: python train.py env=vmas env.scenario=<name> [+env.scenario_kwargs.<key>=<value> ...]
 # <name>: one of VMAS's (vmas.scenarios: give_way, passage, simple_spread, wheel, ...) or a Scenario
 # subclass of your own as 'package.module:ClassName' (README, "Your own task"). Sizes come from the
 # env's specs, radii, obstacles and bounds from the VMAS world (safe_torchrl/envs/world.py); the
