@@ -1,0 +1,7 @@
+- env=give_way
+- +env.scenario_kwargs.use_velocity_controller=false
+- safety=soft
+- seed=0
+- episodes=1000
+- progress=false
+- threads=1
