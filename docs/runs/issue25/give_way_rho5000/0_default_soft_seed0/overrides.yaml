@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- env=give_way
+- safety=soft
+- safety.rho=5000
+- seed=0
+- episodes=1000
