@@ -21,7 +21,8 @@ hydra:
                                           the task: the paper's navigation (default), three VMAS tasks, or
                                           any VMAS scenario (env=vmas env.scenario=<name or module:Class>)
         safety=soft|hard|none             soft (default) or hard layer with our rows, or unconstrained
-        safety=paper_soft|paper_hard      the same with the paper's rows (no drift, decay, robust rows or reserve)
+        safety=paper_soft|paper_hard      as the authors' code ran: the paper's rows (no drift, decay, robust rows or
+                                          reserve), the noise before the layer, paper_soft without the action box
         safety=lagrangian                 no layer: the Lagrangian baseline (a cost and a multiplier; algo=mappo|ippo)
         algo=maddpg|iddpg|mappo|ippo|masac  the learner: MADDPG (default), independent DDPG, MAPPO, IPPO, MASAC
         experiment=default|smoke|paper_ui|paper_ed|scale

@@ -84,7 +84,7 @@ def build_safety_layer(cfg: DictConfig, model, *, differentiable: bool = False, 
                        rho=s.rho, solver=as_str(s.solver), decay=s.decay,
                        disturbance=float(cfg.env.disturbance) if s.robust else 0.0, error_margin=s.error_margin,
                        differentiable=differentiable, on_infeasible=as_str(s.infeasible), state_key=keys.AGENT_STATE,
-                       static_error_margin=s.static_error_margin,
+                       static_error_margin=s.static_error_margin, action_box=s.action_box,
                        static_rows=list(zip(build_static_constraints(cfg), static)))
 
 

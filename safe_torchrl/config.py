@@ -153,6 +153,9 @@ class SafetyConfig:
     arena_margin: Optional[float] = None  # arena: the distance kept from the centre to the bounds; null: as above
     obstacle_k: int = 2  # agent_obstacle: rows per agent, for its nearest obstacle segments
     rho: float = 500.0  # against 1/2 ||safe - raw||^2: the authors' code's 1000 is safety=paper_soft's
+    # keep the action box [-1, 1] in the QP; false (safety=paper_soft: the authors' soft QP has none): the QP
+    # is solved without it and its answer clipped to the env's action range, which VMAS enforces
+    action_box: bool = True
     # projection backend: batched (exact, certified, pure torch) or cvxpylayers (the reference)
     solver: Solver = Solver.batched
     infeasible: OnInfeasible = OnInfeasible.raw  # hard: what an infeasible QP executes

@@ -2,6 +2,7 @@
 evaluates and reports like MADDPG, in every case and with every safety strategy."""
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -109,10 +110,9 @@ def test_iddpg_evaluates_and_reports_as_its_own_method(tmp_path):
 def test_an_unknown_algorithm_is_refused_by_name():
     cfg = _cfg()
     cfg.algo.name = "qmix"
-    with pytest.raises(ValueError, match=r"algo.name='qmix' is invalid: choose one of \['iddpg', 'ippo', 'maddpg', "
-                                         r"'mappo', 'masac'\]"):
+    with pytest.raises(ValueError, match=re.escape(f"algo.name='qmix' is invalid: choose one of {sorted(ALGORITHMS)}")):
         validate(cfg)
-    assert sorted(ALGORITHMS) == ["iddpg", "ippo", "maddpg", "mappo", "masac"]
+    assert {"iddpg", "ippo", "maddpg", "mappo", "masac"} <= set(ALGORITHMS)  # the shipped ones; more may register
 
 
 THROWAWAY = '''"""A throwaway learner for the seam's test: behaviour cloning of the executed action.

@@ -435,3 +435,32 @@ def test_set_keys_renames_what_the_layer_reads_and_writes(constraint):
     assert out.get(("team", "act")).shape == (4, 3, 2) and ("team", "raw") in out.keys(True)
     with pytest.raises(ValueError, match="unknown key name"):
         layer.set_keys(actions=("x",))
+
+
+def test_a_layer_without_the_action_box_clips_the_unboxed_projection():
+    """action_box=False (the authors' soft QP): the soft QP without a box (cvxpy), then the clip."""
+    import cvxpy as cp
+    from tensordict import TensorDict
+
+    g, margin = known_g(), MARGIN + 0.6  # a wide margin: rows the raw actions break, some only beyond the box
+    unboxed = SafetyLayer(constant_model(g), CollisionAvoidance(N_AGENTS, margin), soft=True, rho=1000.0,
+                          action_box=False)
+    boxed = SafetyLayer(constant_model(g), CollisionAvoidance(N_AGENTS, margin), soft=True, rho=1000.0)
+    obs = make_env(16, seed=3).reset().get(keys.OBSERVATION)
+    raw = torch.sign(torch.randn(16, N_AGENTS, 2, generator=torch.Generator().manual_seed(0))) * 0.95
+    td = TensorDict({keys.OBSERVATION: obs, keys.ACTION: raw}, batch_size=[16])
+    safe = flat(unboxed(td.clone()).get(keys.ACTION)).double()
+    G, h = expected_G_h(obs, g, margin)
+    free = []
+    for b in range(16):
+        a, eps = cp.Variable(2 * N_AGENTS), cp.Variable(K, nonneg=True)
+        goal = 0.5 * cp.sum_squares(a - flat(raw)[b].double().numpy()) + 1000.0 * cp.sum(eps)
+        cp.Problem(cp.Minimize(goal), [G[b].double().numpy() @ a <= h[b].double().numpy() + eps]).solve(
+            solver=cp.CLARABEL)
+        free.append(torch.as_tensor(a.value))
+    free = torch.stack(free)
+    torch.testing.assert_close(safe, free.clamp(-1, 1), atol=1e-4, rtol=0)
+    beyond = (free.abs() > 1 + 1e-3).any(1)
+    assert beyond.any()  # the unboxed answer leaves the box on some instance ...
+    with_box = flat(boxed(td.clone()).get(keys.ACTION)).double()
+    assert not torch.allclose(safe[beyond], with_box[beyond], atol=1e-3)  # ... where the box changes the answer

@@ -12,6 +12,7 @@ from tensordict import TensorDict
 from safe_torchrl import keys
 from safe_torchrl.algorithms.common import clip_grad_norm_per_agent, make_actor
 from safe_torchrl.metrics import first_episode_mask
+from safe_torchrl.safety.layer import SafetyLayer
 from safe_torchrl.safety.projection import LEAST_VIOLATION_RHO, Status, project
 from safe_torchrl.trainer import Trainer, evaluation_metrics
 from test_train import _cfg
@@ -19,26 +20,37 @@ from test_train import _cfg
 
 # -- noise order ---------------------------------------------------------------------------------
 
-def test_the_paper_presets_add_the_noise_after_the_layer_and_ours_before():
-    for group, where in [("paper_hard", "after_layer"), ("paper_soft", "after_layer"), ("hard", "before_layer"),
-                         ("soft", "before_layer"), ("none", "before_layer")]:
-        assert _cfg(f"safety={group}").algo.noise.value == where, group
-    assert _cfg("safety=paper_soft", "algo.noise=before_layer").algo.noise.value == "before_layer"
+def test_the_paper_presets_add_the_noise_before_the_layer_as_the_authors_code_does():
+    """The authors' final scripts project the noisy action (docs/PAPER.md); Algorithm 1's text
+    (noise after the layer) stays a setting."""
+    for group in ("paper_hard", "paper_soft", "hard", "soft", "none"):
+        assert _cfg(f"safety={group}").algo.noise.value == "before_layer", group
+    assert _cfg("safety=paper_soft", "algo.noise=after_layer").algo.noise.value == "after_layer"
+
+
+def test_only_the_paper_soft_preset_drops_the_action_box():
+    assert _cfg("safety=paper_soft").safety.action_box is False
+    for group in ("paper_hard", "hard", "soft"):
+        assert _cfg(f"safety={group}").safety.action_box is True, group
 
 
 @pytest.mark.parametrize("noise", ["before_layer", "after_layer"])
-def test_the_layer_sees_the_noisy_action_only_when_the_noise_goes_first(noise, tmp_path):
-    trainer = Trainer(_cfg("safety=soft", f"algo.noise={noise}", cache=tmp_path / "cache"), tmp_path / "run")
+def test_the_layer_sees_the_noisy_action_only_when_the_noise_goes_first(noise, tmp_path, caplog):
+    with caplog.at_level("WARNING"):
+        trainer = Trainer(_cfg("safety=soft", f"algo.noise={noise}", cache=tmp_path / "cache"), tmp_path / "run")
+    assert ("noise is added to the safe action" in caplog.text) == (noise == "after_layer")
     td = trainer.env.reset()
     out = trainer.policy(td.clone())
     actor_action = trainer.actor(td.clone()).get(keys.ACTION)
     raw = out.get(keys.RAW_ACTION)  # what the layer was given
+    noise_value = out.get(keys.EXPLORATION_NOISE)
     if noise == "after_layer":  # Algorithm 1: project pi(x), then add the noise to the safe action
         torch.testing.assert_close(raw, actor_action)
-        safe_plus_noise = (out.get(keys.ACTION) - out.get(keys.EXPLORATION_NOISE)).abs()
-        assert (out.get(keys.ACTION) != raw).any() and safe_plus_noise.max() <= 1.0 + 1e-6
+        layer = next(m for m in trainer.policy.module if isinstance(m, SafetyLayer))
+        safe = layer(td.clone().set(keys.ACTION, actor_action)).get(keys.ACTION)
+        torch.testing.assert_close(out.get(keys.ACTION), (safe + noise_value).clamp(-1, 1))
     else:  # ours: the layer filters the noise too
-        torch.testing.assert_close(raw, (actor_action + out.get(keys.EXPLORATION_NOISE)).clamp(-1, 1))
+        torch.testing.assert_close(raw, (actor_action + noise_value).clamp(-1, 1))
 
 
 # -- the penalty's scale -------------------------------------------------------------------------
@@ -190,8 +202,20 @@ def test_least_violation_leaves_solved_instances_alone():
     assert (out.slack[2:] == 0).all()
 
 
-def test_least_violation_rho_dominates_every_move_in_the_box():
-    assert LEAST_VIOLATION_RHO >= 1e5
+def test_least_violation_holds_for_weak_rows():
+    """Rows scaled by 0.01 (the weakest well-posed |g| of the module doc): the same sets, but each
+    unit of violation weighs 100x less against the distance; the fallback still minimizes the
+    violation first (a penalty that did not dominate every move in the box would trade it)."""
+    a0, G, h = _infeasible_problems(6, seed=5)
+    G, h = 0.01 * G, 0.01 * h
+    out = project(a0, G, h, soft=False, low=-1.0, high=1.0, on_infeasible="least_violation")
+    for b in range(a0.shape[0]):
+        _, best = _least_violation_reference(a0[b].numpy(), G[b].numpy(), h[b].numpy(), -1.0, 1.0)
+        violation = (G[b] @ out.action[b] - h[b]).clamp(min=0).sum().item()
+        assert violation == pytest.approx(best, abs=1e-8)
+    weak = project(a0, G, h, soft=True, rho=10.0, low=-1.0, high=1.0)  # a penalty that trades it
+    assert ((G @ weak.action.unsqueeze(-1)).squeeze(-1) - h).clamp(min=0).sum() > 1.5 * (
+        (G @ out.action.unsqueeze(-1)).squeeze(-1) - h).clamp(min=0).sum()
 
 
 def test_the_infeasible_setting_reaches_the_layer(tmp_path):
@@ -223,7 +247,7 @@ def test_a_soft_instance_the_solver_does_not_finish_keeps_its_best_point_with_it
                             soft_tries_hard_first=False, checkpoint_pdas_rounds=0, final_pdas_rounds=0)
     box = torch.ones(B, n, dtype=torch.float64)
     rho = 20.0
-    out = batched.solve(a0, G, h, soft=True, rho=rho, low=-box, high=box, options=starved)
+    out = batched.solve(a0, G, h, soft=True, rho=rho / 2, low=-box, high=box, options=starved)  # project's rho
     assert (out.status == int(Status.APPROXIMATE)).all() and not out.infeasible.any()
     assert rows_satisfied(G, h, out.action, out.slack).all() and (out.action.abs() <= 1).all()
 
@@ -233,7 +257,7 @@ def test_a_soft_instance_the_solver_does_not_finish_keeps_its_best_point_with_it
     clip = a0.clamp(-1, 1)
     assert (objective(out.action) <= objective(clip) + 1e-12).all()
     assert (objective(out.action) < objective(clip) - 1e-6).float().mean() > 0.5
-    exact = batched.solve(a0, G, h, soft=True, rho=rho, low=-box, high=box)  # unstarved: the optimum
+    exact = batched.solve(a0, G, h, soft=True, rho=rho / 2, low=-box, high=box)  # unstarved: the optimum
     assert (exact.status == int(Status.SOLVED)).all()
     assert (objective(exact.action) <= objective(out.action) + 1e-9).all()
 
@@ -248,7 +272,8 @@ def test_cvxpylayers_flags_infeasible_only_with_a_checked_certificate():
 
 def test_cvxpylayers_without_a_proof_is_unsolved_not_infeasible(monkeypatch):
     """Phase 1 calls a feasible instance infeasible (injected): without a Farkas certificate the
-    instance is UNSOLVED (clipped action, not flagged), the others are solved."""
+    instance is UNSOLVED, not INFEASIBLE; it executes the clipped action, so it is flagged (the
+    step's fallback is counted); the others are solved."""
     from safe_torchrl.safety.solvers import cvxpylayers as backend
 
     a0 = torch.tensor([[0.9, 0.9], [0.9, 0.9]], dtype=torch.float64)
@@ -257,14 +282,15 @@ def test_cvxpylayers_without_a_proof_is_unsolved_not_infeasible(monkeypatch):
     monkeypatch.setattr(backend, "_infeasible", lambda *args: torch.tensor([True, False]))
     out = project(a0, G, h, soft=False, low=-1.0, high=1.0, solver="cvxpylayers")
     assert out.status.tolist() == [int(Status.UNSOLVED), int(Status.SOLVED)]
-    assert out.infeasible.tolist() == [False, False]
+    assert out.infeasible.tolist() == [True, False]
+    torch.testing.assert_close(out.action[0], a0[0])  # the clipped action (inside the box already)
     torch.testing.assert_close(out.action[1], torch.tensor([0.5, 0.9], dtype=torch.float64), atol=1e-6, rtol=0)
 
 
 def test_cvxpylayers_solver_failures_are_unsolved_or_approximate_never_infeasible(monkeypatch):
     """Clarabel fails on every instance (injected): hard instances are UNSOLVED (the clipped
-    action, not flagged); soft ones keep the clip with the slack that meets their rows
-    (APPROXIMATE, not flagged)."""
+    action, flagged as the fallback); soft ones keep the clip with the slack that meets their rows
+    (APPROXIMATE, not flagged: that is a solution of the soft problem's rows)."""
     from safe_torchrl.safety.solvers import cvxpylayers as backend
     from safe_torchrl.safety.solvers.result import rows_satisfied
 
@@ -276,8 +302,32 @@ def test_cvxpylayers_solver_failures_are_unsolved_or_approximate_never_infeasibl
     G = torch.tensor([[[1.0, 0.0]], [[1.0, 1.0]]], dtype=torch.float64)
     h = torch.tensor([[0.5], [0.1]], dtype=torch.float64)
     hard = project(a0, G, h, soft=False, low=-1.0, high=1.0, solver="cvxpylayers")
-    assert (hard.status == int(Status.UNSOLVED)).all() and not hard.infeasible.any()
+    assert (hard.status == int(Status.UNSOLVED)).all() and hard.infeasible.all()
     torch.testing.assert_close(hard.action, a0.clamp(-1, 1))
     soft = project(a0, G, h, soft=True, rho=10.0, low=-1.0, high=1.0, solver="cvxpylayers")
     assert (soft.status == int(Status.APPROXIMATE)).all() and not soft.infeasible.any()
     assert rows_satisfied(G, h, soft.action, soft.slack).all()
+
+
+def test_unsolved_hard_instances_are_flagged_as_the_fallback_they_execute(monkeypatch):
+    """A starved batched schedule (one checkpoint at 3 iterations, no polish rounds) leaves most
+    hard instances UNSOLVED: each executes its clipped action and is flagged, so the layer's
+    ``infeasible`` and the runs' ``infeasible_step_rate`` count every fallback."""
+    import dataclasses
+
+    from safe_torchrl.safety.solvers import batched
+
+    starved = dataclasses.replace(batched.OPTIONS, few_rows_rounds=1, checkpoints_few_rows=((3,), (3,)),
+                                  checkpoints_many_rows=((3,), (3,)), float32_checkpoints_many_rows=((), ()),
+                                  checkpoint_pdas_rounds=0, final_pdas_rounds=0)
+    monkeypatch.setattr(batched, "OPTIONS", starved)
+    gen = torch.Generator().manual_seed(0)
+    a0 = torch.rand(400, 6, generator=gen, dtype=torch.float64) * 2 - 1
+    G = torch.randn(400, 20, 6, generator=gen, dtype=torch.float64)
+    h = torch.rand(400, 20, generator=gen, dtype=torch.float64) * 0.3 - 0.1
+    out = project(a0, G, h, soft=False, low=-1.0, high=1.0)
+    unsolved = out.status == int(Status.UNSOLVED)
+    assert unsolved.sum() > 100
+    fallback = unsolved | (out.status == int(Status.INFEASIBLE))
+    assert torch.equal(out.infeasible, fallback)
+    torch.testing.assert_close(out.action[unsolved], a0[unsolved].clamp(-1, 1))

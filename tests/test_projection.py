@@ -124,6 +124,19 @@ def test_soft_matches_reference(solver, rho):
     assert not result.infeasible.any()
 
 
+
+@pytest.mark.parametrize("rho", [0.5, 10.0])
+def test_every_backend_takes_projects_rho(solver, rho):
+    """A backend's ``solve`` (solvers/__init__.py: "the contract of project") weighs the slack by
+    the same rho as :func:`project`, against 1/2 ||a - action||^2 (the cvxpy reference's form)."""
+    from safe_torchrl.safety.solvers import get_solver
+
+    action, G, h = random_problems(10, feasible=False, seed=4)
+    box = torch.ones(10, 6, dtype=torch.float64)
+    result = get_solver(solver)(action, G, h, soft=True, rho=rho, low=-box, high=box)
+    check_against_reference(result, action, G, h, soft=True, rho=rho, low=-box[0], high=box[0],
+                            atol=atol_for(solver))
+
 def test_soft_equals_hard_above_the_largest_multiplier(solver):
     action, G, h = random_problems(8, seed=5)
     low, high = -torch.ones(6, dtype=torch.float64), torch.ones(6, dtype=torch.float64)

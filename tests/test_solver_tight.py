@@ -93,7 +93,7 @@ def check(a0, G, h, *, soft: bool, rho: float = 1000.0, options=None, expect_inf
         out = project(*t, soft=soft, rho=rho / 2, low=-1.0, high=1.0)  # project's rho is against 1/2 ||a - a0||^2
     else:
         box = torch.ones_like(t[0])
-        out = batched.solve(*t, soft=soft, rho=rho, low=-box, high=box, options=options)
+        out = batched.solve(*t, soft=soft, rho=rho / 2, low=-box, high=box, options=options)
     flagged, status = out.infeasible.numpy(), out.status.numpy()
     assert not flagged[~ref_infeasible].any(), f"false flags: {np.nonzero(flagged & ~ref_infeasible)[0]}"
     allowed = [Status.SOLVED, Status.APPROXIMATE] if approximate_ok else [Status.SOLVED]

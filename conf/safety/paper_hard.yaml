@@ -1,7 +1,9 @@
 # @package _global_
-# Hard MADDPG as the paper runs it: the paper's rows (Eq. 3: c(x) + g(x)^T a <= C, no drift term,
-# no decay, no robust tightening, no reserve), an infeasible QP executes the clipped raw action,
-# and Algorithm 1's order (the exploration noise is added after the layer) (docs/PAPER.md).
+# Hard MADDPG as the authors' final code runs it (docs/PAPER.md): the paper's rows (Eq. 3:
+# c(x) + g(x)^T a <= C, no drift term, no decay, no robust tightening, no reserve) and the action
+# box [-1, 1] in the QP, an infeasible QP executes the clipped raw action, and the exploration noise
+# is added before the projection (algo.noise's default; Algorithm 1's text adds it after the layer:
+# algo.noise=after_layer).
 safety:
   strategy: hard
   infeasible: raw
@@ -10,5 +12,3 @@ safety:
   error_margin: 0.0
   model:
     drift: false
-algo:
-  noise: after_layer

@@ -123,9 +123,8 @@ def check_replay_settings(cfg) -> None:
 
 
 def check_no_ou_noise(algo, explores_by: str) -> None:
-    """A learner without the OU noise keeps ``algo.noise`` null (it is there so the paper presets,
-    which set it for MADDPG's Algorithm 1, fail with this message, not a missing key)."""
+    """A learner without the OU noise keeps ``algo.noise`` null (the key is there so that setting it
+    fails with this message, not a missing key)."""
     check_value(algo.noise is None, "algo.noise", algo.noise,
                 f"algo={algo.name} explores by {explores_by}; drop algo.noise (it places maddpg's and iddpg's OU "
-                "noise; the safety=paper_* presets set it for MADDPG's Algorithm 1: add algo.noise=null to use "
-                "their rows with this learner)")
+                "noise)")

@@ -73,8 +73,13 @@ class DDPGLearner(Learner):
     def collection_policy(self, layer):
         # algo.noise: ours filters the noise through the layer; the paper's Algorithm 1 adds it to the safe action.
         layers = [layer] if layer is not None else []
-        steps = ([self.actor, *layers, self.exploration] if as_str(self.algo.noise) == "after_layer"
-                 else [self.actor, self.exploration, *layers])
+        after = as_str(self.algo.noise) == "after_layer"
+        if after and layer is not None:
+            log.warning("algo.noise=after_layer (Algorithm 1's text): the exploration noise is added to the safe "
+                        "action, so the env executes unprojected actions; docs/RESULTS.md (issue 18, UI, 2000 "
+                        "episodes, 3 seeds): 3108 new training collisions with soft rows, against 1.7 with the "
+                        "noise before the layer (algo.noise=before_layer, the default)")
+        steps = [self.actor, *layers, self.exploration] if after else [self.actor, self.exploration, *layers]
         return TensorDictSequential(*steps)
 
     def begin(self, iteration: int) -> None:

@@ -58,7 +58,7 @@ def measure(solve, action, G, h, soft: bool, reps: int):
     low, high = -torch.ones(batch, n, dtype=action.dtype), torch.ones(batch, n, dtype=action.dtype)
 
     def call(a, g):
-        return _solve_unsafe_only(_reporting(solve), a, g, h, soft=soft, rho=1000.0, low=low, high=high)
+        return _solve_unsafe_only(_reporting(solve), a, g, h, soft=soft, rho=500.0, low=low, high=high)
 
     def forward():
         with torch.no_grad():
@@ -80,7 +80,8 @@ def main(argv=None) -> None:
     parser.add_argument("--write", action="store_true", help="also write the section into docs/BENCHMARKS.md")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    solvers = {"before": _load_before(args.before).solve, "after": batched.solve}
+    before = _load_before(args.before).solve  # the old module's rho was against ||a - a0||^2: twice project's
+    solvers = {"before": lambda *a, rho, **k: before(*a, rho=2.0 * rho, **k), "after": batched.solve}
     lines = [
         f"Command: `python -m safe_torchrl.bench.solver_before_after{' --write' if args.write else ''}` "
         f"(torch threads=1, least process CPU time of {args.reps} calls; both solvers in one process, alternating on the same "

@@ -47,6 +47,10 @@ class SafetyLayer(TensorDictModuleBase):
             (:func:`~safe_torchrl.safety.projection.project`).
         low, high: the per-dimension action box; ``None`` (default): [-1, 1] as a policy
             module, the env's action-spec bounds under :class:`SafetyTransform`.
+        action_box: keep the box in the QP (default). ``False`` solves the QP without it, as the
+            paper's authors' soft QP does, and clips the answer to the box afterwards (an env that
+            enforces its action range, as VMAS does, would refuse it otherwise); the clip may
+            break a row the unboxed answer met.
         solver: projection backend, see :func:`safe_torchrl.safety.project`.
         decay: the share of the gap to the bound the next step may close, in (0, 1]
             (:meth:`ConstraintModel.linearized_constraints`); 1 is the paper's constraint.
@@ -87,7 +91,7 @@ class SafetyLayer(TensorDictModuleBase):
                  rho: float = 500.0, low: float | None = None, high: float | None = None, solver: str = "batched",
                  decay: float = 1.0, disturbance: float = 0.0, error_margin: float = 0.0,
                  differentiable: bool = False, on_infeasible: str = "raw", state_key=None, static_rows=(),
-                 static_error_margin: float = 0.0,
+                 static_error_margin: float = 0.0, action_box: bool = True,
                  observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
@@ -129,7 +133,7 @@ class SafetyLayer(TensorDictModuleBase):
         self.state_key = state_key
         self.soft, self.rho, self.low, self.high = soft, float(rho), float(low), float(high)
         self.solver, self.differentiable, self.decay = solver, differentiable, float(decay)
-        self.on_infeasible = on_infeasible
+        self.on_infeasible, self.action_box = on_infeasible, bool(action_box)
         self.disturbance, self.error_margin = float(disturbance), float(error_margin)
         if not (math.isfinite(static_error_margin) and static_error_margin >= 0):
             raise ValueError(f"SafetyLayer: static_error_margin={static_error_margin}; it must be a finite value >= 0.")
@@ -205,8 +209,11 @@ class SafetyLayer(TensorDictModuleBase):
             state = None if self.state_key is None else tensordict.get(self.state_key)
             segments = tensordict.get(keys.SEGMENTS, None) if self.static_constraints else None
             G, h = self.linearized_constraints(flat(observation), flat(state), flat(segments))
+        box = (self.low, self.high) if self.action_box else (None, None)
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
-                         low=self.low, high=self.high, solver=self.solver, on_infeasible=self.on_infeasible)
+                         low=box[0], high=box[1], solver=self.solver, on_infeasible=self.on_infeasible)
+        if not self.action_box:
+            result = result._replace(action=result.action.clamp(self.low, self.high))
         if result.status is not None:  # counted on the device: no host sync per step (bincount would sync)
             status = result.status.long().flatten()
             counts = torch.zeros(len(Status), dtype=torch.long, device=status.device).scatter_add_(

@@ -22,9 +22,9 @@ too and returns its clipped action (NaNs read as 0).
 The call never raises for a bad instance. Every backend checks its answer
 (:func:`rows_satisfied`): a result that violates its rows or is not finite is never
 returned as solved. :attr:`Projection.status` (:class:`Status`) tells the cases apart;
-with the batched backend a hard instance is flagged only with a proof of infeasibility,
-and one it could neither solve nor prove infeasible is ``Status.UNSOLVED`` (clipped
-action, not flagged). On the CPU an instance whose clipped action already satisfies every
+a hard instance is ``Status.INFEASIBLE`` only with a proof of infeasibility, and one a backend
+could neither solve nor prove infeasible is ``Status.UNSOLVED``; both get the fallback and are
+flagged in ``infeasible``, which thus means "the QP's answer was not executed". On the CPU an instance whose clipped action already satisfies every
 row strictly is returned as that clip, without reaching the backend.
 """
 from __future__ import annotations
@@ -121,7 +121,9 @@ def project(
     for name, x in (("action", action), ("G", G), ("h", h)):
         if torch.is_tensor(x) and x.device.type == "meta":
             raise ValueError(f"project: `{name}` is a meta tensor (shape only, no values); give real tensors.")
-    result = _project(action, G, h, soft=soft, rho=2.0 * float(rho), low=low, high=high, solver=solver)
+    result = _project(action, G, h, soft=soft, rho=float(rho), low=low, high=high, solver=solver)
+    # An unsolved instance executes the fallback too: flagged like a proved infeasible one.
+    result = result._replace(infeasible=result.infeasible | (result.status == int(Status.UNSOLVED)))
     if not soft and on_infeasible == "least_violation":
         result = _least_violation(result, action, G, h, low=low, high=high, solver=solver)
     return _finite_in_dtype(result, low, high)
@@ -146,7 +148,7 @@ def _finite_in_dtype(result: Projection, low, high) -> Projection:
 
 
 def _project(action, G, h, *, soft, rho, low, high, solver) -> Projection:
-    """:func:`project` with the backends' ``rho`` (against ||a - action||^2, twice the public one)."""
+    """:func:`project`'s checks and masking around the backend (no fallback, no dtype check)."""
     action, G, h = _common_dtype(action, G, h)
     if action.ndim != 2:
         raise ValueError(f"project: `action` must be [B, n], got shape {tuple(action.shape)}.")
@@ -212,7 +214,7 @@ def _least_violation(result: Projection, action, G, h, *, low, high, solver) -> 
         bound = torch.as_tensor(bound)
         return pick(bound) if bound.ndim == 2 else bound
 
-    soft = _project(pick(action), pick(G), pick(h), soft=True, rho=2.0 * LEAST_VIOLATION_RHO,
+    soft = _project(pick(action), pick(G), pick(h), soft=True, rho=LEAST_VIOLATION_RHO,
                     low=pick_bound(low), high=pick_bound(high), solver=solver)
     if on_cpu:
         return result._replace(action=result.action.index_put((idx,), soft.action),

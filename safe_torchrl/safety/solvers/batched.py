@@ -31,13 +31,16 @@ OPTIONS = SolverOptions()  # what solve() uses when given none
 
 def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, high,
           options: SolverOptions | None = None) -> Projection:
-    """The projection of ``action`` (see :func:`safe_torchrl.safety.project`), batched, in float64.
+    """The projection of ``action`` (see :func:`safe_torchrl.safety.project`; ``rho`` as there, against
+    1/2 ||a - action||^2), batched, in float64.
 
     Returns the caller's dtype, with :attr:`Projection.status`; differentiable in ``action``,
-    ``G``, ``h``, ``low``, ``high``. ``infeasible``: hard, proved infeasible; soft, not solved.
+    ``G``, ``h``, ``low``, ``high``. ``infeasible``: proved infeasible (hard only; ``project``
+    also flags the ``UNSOLVED`` instances: a soft one is ``APPROXIMATE`` unless its answer is
+    not finite).
     """
     opt = OPTIONS if options is None else options
     prob = Problem.build(action, G, h, low, high, opt.tight_tol)
-    safe, slack, status = solve_float64(prob, soft=soft, rho=rho, opt=opt)
-    infeasible = status == int(Status.UNSOLVED if soft else Status.INFEASIBLE)
+    safe, slack, status = solve_float64(prob, soft=soft, rho=2.0 * rho, opt=opt)  # the stages' rho: against ||.||^2
+    infeasible = status == int(Status.INFEASIBLE)
     return Projection(safe.to(action.dtype), slack.to(action.dtype), infeasible, status)

@@ -33,7 +33,7 @@ from safe_torchrl.safety.solvers.implicit_backward import ActiveSetProjection
 from safe_torchrl.safety.solvers.interior_point import InteriorPoint
 from safe_torchrl.safety.solvers.options import SolverOptions
 from safe_torchrl.safety.solvers.problem import Problem, mv
-from safe_torchrl.safety.solvers.result import Status, clip_to_box, rows_satisfied
+from safe_torchrl.safety.solvers.result import Status, better_soft_point, clip_to_box, rows_satisfied
 
 _STATUS = torch.int8
 
@@ -216,27 +216,11 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
 
 def _best_soft_point(prob: Problem, safe: Tensor, slack: Tensor, status: Tensor, fallback: Tensor,
                      rho: float) -> tuple[Tensor, Tensor, Tensor]:
-    """A soft problem always has a solution, and every point of the box meets its rows with the
-    slack ``(G a - h)+``: an instance not solved keeps the better (by the soft objective) of the
-    solver's point and the clipped action, with that slack, as ``APPROXIMATE`` (never the raw
-    action by default)."""
+    """An unsolved soft instance keeps the better of the solver's point and the clipped action
+    (:func:`~.result.better_soft_point`), as ``APPROXIMATE`` where that answer is finite (never the
+    raw action by default)."""
     unsolved = status == int(Status.UNSOLVED)
-
-    def with_slack(a):
-        return (mv(prob.G, a) - prob.h).clamp(min=0)
-
-    def objective(a, eps):
-        return ((a - prob.a0) ** 2).sum(-1) + rho * eps.sum(-1)
-
-    with torch.no_grad():
-        own_slack, clip_slack = with_slack(safe), with_slack(fallback)
-        own_ok = torch.isfinite(safe).all(-1) & torch.isfinite(own_slack).all(-1)
-        better = own_ok & (torch.nan_to_num(objective(safe, own_slack), nan=torch.inf)
-                           <= objective(fallback, clip_slack))
-    keep = (unsolved & better).unsqueeze(-1)
-    use_clip = (unsolved & ~better).unsqueeze(-1)
-    slack = torch.where(keep, with_slack(safe), torch.where(use_clip, clip_slack.detach(), slack))
-    safe = torch.where(use_clip, fallback, safe)
+    safe, slack = better_soft_point(prob.a0, prob.G, prob.h, safe, slack, fallback, unsolved, rho)
     finite = torch.isfinite(safe).all(-1) & torch.isfinite(slack).all(-1)
     status = torch.where(unsolved & finite, int(Status.APPROXIMATE), status).to(_STATUS)
     return safe, slack, status

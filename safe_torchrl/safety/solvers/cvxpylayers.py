@@ -34,7 +34,8 @@ from torch import Tensor
 from safe_torchrl.safety.solvers.certificate import farkas_certified
 from safe_torchrl.safety.solvers.options import SolverOptions
 from safe_torchrl.safety.solvers.problem import Problem
-from safe_torchrl.safety.solvers.result import FEASIBILITY_TOL, Projection, Status, clip_to_box, rows_satisfied
+from safe_torchrl.safety.solvers.result import (FEASIBILITY_TOL, Projection, Status, better_soft_point, clip_to_box,
+                                                rows_satisfied)
 
 SOLVER = None  # diffcp, which solves with the method in SOLVER_ARGS
 SOLVER_ARGS = {"solve_method": "Clarabel", "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "tol_ktratio": 1e-8}
@@ -152,6 +153,9 @@ def _solve_layer(layer, params):
 
 
 def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, high) -> Projection:
+    """The projection (the contract of :func:`safe_torchrl.safety.project`, ``rho`` included: against
+    1/2 ||a - action||^2), on cvxpylayers."""
+    rho = 2.0 * rho  # below: against ||a - a0||^2
     batch, n = action.shape
     k = G.shape[1]
     dtype = action.dtype
@@ -200,22 +204,9 @@ def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, 
 
 
 def _soft_answer(a0, G, h, safe, slack, fallback, failed, rho, dtype) -> Projection:
-    """A soft instance without a checked answer keeps the better (by the soft objective) of its
-    point and the clip, with the slack that meets its rows, as ``APPROXIMATE``."""
-    def violation(a):
-        return (torch.einsum("bkn,bn->bk", G, a) - h).clamp_min(0.0)
-
-    def objective(a):
-        return ((a - a0) ** 2).sum(-1) + rho * violation(a).sum(-1)
-
-    with torch.no_grad():
-        own = torch.nan_to_num(safe.detach(), nan=float("inf"))
-        better = torch.isfinite(own).all(-1) & (torch.nan_to_num(objective(own), nan=float("inf"))
-                                                <= objective(fallback.detach()))
-    use_clip = (failed & ~better)[:, None]
-    keep = (failed & better)[:, None]
-    answer = torch.where(use_clip, fallback, safe)
-    slack = torch.where(keep | use_clip, violation(answer).detach(), slack)
+    """A soft instance without a checked answer keeps the better of its point and the clip
+    (:func:`~.result.better_soft_point`), as ``APPROXIMATE``."""
+    answer, slack = better_soft_point(a0, G, h, safe, slack, fallback, failed, rho)
     status = torch.where(failed, int(Status.APPROXIMATE), int(Status.SOLVED)).to(torch.int8)
     return Projection(answer.to(dtype), slack.to(dtype), torch.zeros_like(failed), status)
 

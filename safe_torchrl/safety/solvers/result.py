@@ -25,9 +25,10 @@ class Projection(NamedTuple):
     """Result of :func:`~safe_torchrl.safety.projection.project`.
 
     ``action`` [B, n] the safe action; ``slack`` [B, K] (zeros for hard, except least-violation
-    answers); ``infeasible`` [B]: hard, proved infeasible or a non-finite input; soft, a
-    non-finite input or answer (a soft problem always has a solution: one not solved to
-    optimality comes back ``APPROXIMATE``, its rows met with its slack). ``status`` [B] int8 (:class:`Status`) says which case
+    answers); ``infeasible`` [B]: the instance got the fallback, not a solution of its QP: hard,
+    proved infeasible, unsolved (:func:`~safe_torchrl.safety.projection.project` flags those) or
+    a non-finite input; soft, a non-finite input or answer (a soft problem always has a solution:
+    one not solved to optimality comes back ``APPROXIMATE``, its rows met with its slack). ``status`` [B] int8 (:class:`Status`) says which case
     each instance is, e.g. for a layer to log instances neither solved nor proved infeasible
     (``Status.UNSOLVED``); None where a backend does not report it.
     """
@@ -63,3 +64,29 @@ def clip_to_box(action: Tensor, low: Tensor | None, high: Tensor | None) -> Tens
     if high is not None:
         action = torch.minimum(action, high)
     return action
+
+
+def better_soft_point(a0: Tensor, G: Tensor, h: Tensor, point: Tensor, slack: Tensor, clip: Tensor,
+                      failed: Tensor, rho: float) -> tuple[Tensor, Tensor]:
+    """A soft problem always has a solution, and every point of the box meets its rows with the
+    slack ``(G a - h)+``: each ``failed`` instance [B] keeps the better, by the soft objective
+    ``||a - a0||^2 + rho * sum(slack)`` (the backends' rho, twice the public one), of the solver's
+    ``point`` and the clipped action ``clip``, with that slack; the others keep ``point`` and
+    ``slack``. Returns ``(action, slack)``; the caller marks the failed ones ``APPROXIMATE``."""
+
+    def violation(a):
+        return (torch.bmm(G, a.unsqueeze(-1)).squeeze(-1) - h).clamp(min=0)
+
+    def objective(a, eps):
+        return ((a - a0) ** 2).sum(-1) + rho * eps.sum(-1)
+
+    with torch.no_grad():
+        own = torch.nan_to_num(point.detach(), nan=float("inf"))
+        own_slack, clip_slack = violation(own), violation(clip.detach())
+        own_ok = torch.isfinite(own).all(-1) & torch.isfinite(own_slack).all(-1)
+        better = own_ok & (torch.nan_to_num(objective(own, own_slack), nan=float("inf"))
+                           <= objective(clip.detach(), clip_slack))
+    keep = (failed & better).unsqueeze(-1)
+    use_clip = (failed & ~better).unsqueeze(-1)
+    slack = torch.where(keep, violation(point), torch.where(use_clip, clip_slack, slack))
+    return torch.where(use_clip, clip, point), slack
