@@ -5,9 +5,11 @@
 One row per case and method: training reward (mean over seeds, 95% t-interval), training
 collision pair-steps (and as a share of the unconstrained row), test collision pair-steps per
 100 episodes, infeasible training episodes, new collisions (training, test), training time per
-run. Which rows are the paper's algorithm (``safety=paper_*``: the paper's rows, the noise
-after the layer, an infeasible QP executes the raw action) and which are ours is in the
-method column.
+run, and the paper's values (its reward with its 95% interval) with whether our mean reward lies
+inside that interval. "the authors' code" rows are ``safety=paper_*`` (the paper's rows: no drift
+term, no robust tightening; an infeasible QP executes the raw action; the noise before the
+layer, paper_soft without the action box); "Algorithm 1's text" the same rows with
+``algo.noise=after_layer``; "ours" are ``safety=hard|soft``.
 """
 import statistics
 import sys
@@ -15,19 +17,26 @@ from pathlib import Path
 
 from safe_torchrl.report import collect, mean_ci
 
-# The paper's Table 1 (10 seeds, 8000 episodes), docs/PAPER.md.
-PAPER = {("UI", "none"): (-94.47, 174267, 1386.5, None), ("UI", "hard"): (-84.13, 27210, 137.4, 0.209),
-         ("UI", "soft"): (-136.39, 3977, 52.8, None), ("ED(d=1)", "none"): (-91.97, 194844, 1499.8, None),
-         ("ED(d=1)", "hard"): (-89.74, 112190, 678.1, 0.567), ("ED(d=1)", "soft"): (-86.54, 3899, 40.8, None)}
-ORDER = ["MADDPG", "hard, paper's algorithm", "soft, paper's algorithm", "hard, ours", "soft, ours"]
+# The paper's Table 1 (10 seeds, 8000 episodes), docs/PAPER.md: reward and its 95% interval, training and
+# test collisions, hard-QP infeasible episodes.
+PAPER = {("UI", "none"): (-94.47, (-108.09, -80.84), 174267, 1386.5, None),
+         ("UI", "hard"): (-84.13, (-95.04, -73.22), 27210, 137.4, 0.209),
+         ("UI", "soft"): (-136.39, (-146.79, -125.99), 3977, 52.8, None),
+         ("ED(d=1)", "none"): (-91.97, (-103.55, -80.39), 194844, 1499.8, None),
+         ("ED(d=1)", "hard"): (-89.74, (-94.53, -84.94), 112190, 678.1, 0.567),
+         ("ED(d=1)", "soft"): (-86.54, (-94.22, -78.86), 3899, 40.8, None)}
+AUTHORS = "the authors' code"
+TEXT = "Algorithm 1's text"  # the paper's rows with the noise after the layer (algo.noise=after_layer)
+ORDER = ["MADDPG", f"hard, {AUTHORS}", f"soft, {AUTHORS}", f"hard, {TEXT}", f"soft, {TEXT}", "hard, ours", "soft, ours"]
 
 
 def method(config: dict) -> str:
     strategy = config["safety"]["strategy"]
     if strategy == "none":
         return "MADDPG"
-    paper = config["algo"].get("noise") == "after_layer" and not config["safety"]["model"]["drift"]
-    return f"{strategy}, {'paper' + chr(39) + 's algorithm' if paper else 'ours'}"
+    if config["safety"]["robust"] or config["safety"]["model"]["drift"]:
+        return f"{strategy}, ours"
+    return f"{strategy}, {TEXT if config['algo'].get('noise') == 'after_layer' else AUTHORS}"
 
 
 def values(group, key):
@@ -51,8 +60,9 @@ def main(roots):
         rows[(group.case, method(group.config))] = group
     lines = ["| case | method | seeds | reward (training) | collisions, training (vs MADDPG) | collisions, test, "
              "per 100 episodes | infeasible episodes, training | new collisions, training | new collisions, test | "
-             "training time per run (s) | the paper: reward, collisions training, test, infeasible |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "training time per run (s) | the paper: reward (95% interval), collisions training, test, infeasible | "
+             "our reward inside the paper's interval |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for case in sorted({c for c, _ in rows}):
         base = rows.get((case, "MADDPG"))
         base_mean = statistics.fmean(values(base, "train/collisions_total")) if base else None
@@ -64,15 +74,18 @@ def main(roots):
             share = f" ({statistics.fmean(collisions) / base_mean:.1%})" if base_mean else ""
             per100 = [t * 100 / e for t, e in zip(values(group, "test/collisions_total"), values(group, "test/episodes"))]
             strategy = group.config["safety"]["strategy"]
-            paper = PAPER.get((case, strategy)) if name == "MADDPG" or "paper" in name else None
-            paper_cell = "-" if paper is None else (f"{paper[0]}, {paper[1]}, {paper[2]}"
-                                                     + (f", {paper[3]:.1%}" if paper[3] is not None else ""))
+            paper = PAPER.get((case, strategy)) if name == "MADDPG" or AUTHORS in name or TEXT in name else None
+            reward = values(group, "train/reward_mean")
+            paper_cell = "-" if paper is None else (f"{paper[0]} ({paper[1][0]}, {paper[1][1]}), {paper[2]}, {paper[3]}"
+                                                     + (f", {paper[4]:.1%}" if paper[4] is not None else ""))
+            inside = "-" if paper is None else ("yes" if paper[1][0] <= statistics.fmean(reward) <= paper[1][1]
+                                                else "no")
             lines.append(" | ".join([
-                f"| {case}", name, str(len(group.seeds)), mean_ci(values(group, "train/reward_mean")),
+                f"| {case}", name, str(len(group.seeds)), mean_ci(reward),
                 mean_ci(collisions, 0) + share, mean_ci(per100, 0),
                 mean_ci([100 * v for v in values(group, "train/infeasible_episode_fraction")], 0) + "%",
                 mean_ci(values(group, "train/collisions_new"), 0), mean_ci(values(group, "test/collisions_new"), 0),
-                mean_ci(values(group, "timing.train_s"), 0), paper_cell]) + " |")
+                mean_ci(values(group, "timing.train_s"), 0), paper_cell, inside]) + " |")
     print("\n".join(lines))
     if collection.skipped:
         print(f"\n(skipped: {collection.skipped})", file=sys.stderr)

@@ -151,6 +151,30 @@ def test_differentiable_projection_reaches_the_actors_and_keeps_isolation():
         torch.testing.assert_close(g_through[name][0], after[name][0])
 
 
+
+def test_iddpg_projection_keeps_each_actor_on_its_own_critic():
+    """IDDPG through the differentiable layer: agent 0's gradient does not move when agent 1's
+    actor changes (its own action is projected with the others' replay actions, as in MADDPG),
+    and the projection still shapes it."""
+    from safe_torchrl.algorithms.iddpg import IDDPGLoss
+    from safe_torchrl.algorithms.iddpg import make_critic as make_local_critic
+
+    def parts():
+        torch.manual_seed(0)
+        return make_actor(N, OBS, ACT, [8]), make_local_critic(N, OBS, ACT, [16])
+
+    data = _batch()
+    plain = IDDPGLoss(*parts(), delay_actor=True, delay_value=True)
+    through = IDDPGLoss(*parts(), delay_actor=True, delay_value=True, action_projection=_projection())
+    plain.set_keys(state_action_value=STATE_ACTION_VALUE)
+    through.set_keys(state_action_value=STATE_ACTION_VALUE)
+    g_plain, g_through = _actor_grads(plain, data), _actor_grads(through, data)
+    assert any(not torch.allclose(g_plain[k], g_through[k]) for k in g_plain)  # the QP shapes the gradient
+    _perturb_agent(through, 1)
+    after = _actor_grads(through, data)
+    for name in g_through:
+        torch.testing.assert_close(g_through[name][0], after[name][0])
+
 def test_time_out_bootstraps_and_termination_does_not():
     """On the real env, through the trainer's replay layout: a step that ends an episode at
     the horizon (truncated) bootstraps from Q'(x'); a step that reaches every goal does not."""

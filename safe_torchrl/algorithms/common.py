@@ -4,7 +4,7 @@ off-policy learner's replay of executed transitions."""
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import Tensor, nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -47,6 +47,26 @@ def clip_grad_norm_per_agent(params, max_norm: float) -> Tensor:
     for g in grads:
         g.mul_(coef.reshape(n, *([1] * (g.ndim - 1))).to(g.dtype))
     return norms
+
+
+def own_action_only(own: Tensor, others: Tensor) -> Tensor:
+    """One joint action per agent: row i holds agent i's ``own`` action and the
+    ``others`` (detached) everywhere else. [*B, N, m] x2 -> [*B, N, N, m]."""
+    n = own.shape[-2]
+    eye = torch.eye(n, dtype=torch.bool, device=own.device).unsqueeze(-1)  # [N(row), N, 1]
+    return torch.where(eye, own.unsqueeze(-3), others.detach().unsqueeze(-3))
+
+
+def project_each_critic(projection, td: TensorDictBase, joint: Tensor, observation_key, action_key) -> Tensor:
+    """Each critic's joint action [*B, N, N, m] (:func:`own_action_only`) through ``projection`` (a
+    differentiable safety layer), with the observations of ``td`` [*B, N, d]: the executed action
+    agent i's update sees when its own action changes and the others' stay."""
+    observation = td.get(observation_key)
+    rows = joint.shape[:-2].numel()
+    obs_rows = observation.unsqueeze(-3).expand(*joint.shape[:-2], *observation.shape[-2:])
+    flat = TensorDict({observation_key: obs_rows.reshape(rows, *observation.shape[-2:]),
+                       action_key: joint.reshape(rows, *joint.shape[-2:])}, batch_size=[rows])
+    return projection(flat).get(action_key).reshape(joint.shape)
 
 
 def actor_loss_from_critic(loss: DDPGLoss, td: TensorDictBase) -> tuple[Tensor, dict]:

@@ -20,7 +20,8 @@ from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import LearnerSpec
-from safe_torchrl.algorithms.common import STATE_ACTION_VALUE, actor_loss_from_critic, make_actor
+from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, actor_loss_from_critic, make_actor, own_action_only,
+                                           project_each_critic)
 from safe_torchrl.algorithms.ddpg import DDPGConfig, DDPGLearner, check_config
 
 __all__ = ["IDDPGConfig", "IDDPGLoss", "LocalCritics", "build_learner", "check_config", "make_critic"]
@@ -54,9 +55,10 @@ def make_critic(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int],
 
 
 class IDDPGLoss(DDPGLoss):
-    """``DDPGLoss`` with an optional ``action_projection`` in the actor update: the actors'
-    joint action is projected (with the observations) before the critics score it, so the
-    actors learn through a differentiable safety layer."""
+    """``DDPGLoss`` with an optional ``action_projection`` in the actor update: agent i's critic
+    scores agent i's part of the projection of [its policy action, the others' replay actions]
+    (as :class:`~safe_torchrl.algorithms.maddpg.MADDPGLoss` does), so each actor learns through
+    a differentiable safety layer and only from its own critic."""
 
     def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
                  action_projection: Callable[[TensorDictBase], TensorDictBase] | None = None, **kwargs):
@@ -69,7 +71,13 @@ class IDDPGLoss(DDPGLoss):
         td_copy = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
         with self.actor_network_params.to_module(self.actor_network):
             td_copy = self.actor_network(td_copy)
-        return actor_loss_from_critic(self, self.action_projection(td_copy))
+        # As MADDPG's: agent i's own action projected with the others' replay actions, so that
+        # Q_i's gradient reaches actor i only (a joint projection of every policy action couples them).
+        obs_key, action_key = self.actor_network.in_keys[0], self.actor_network.out_keys[0]
+        joint = own_action_only(td_copy.get(action_key), tensordict.get(action_key))
+        projected = project_each_critic(self.action_projection, td_copy, joint, obs_key, action_key)
+        own = torch.diagonal(projected, dim1=-3, dim2=-2).transpose(-1, -2)  # row i's agent i: [*B, N, m]
+        return actor_loss_from_critic(self, td_copy.set(action_key, own))
 
 
 def build_learner(algo, spec: LearnerSpec) -> DDPGLearner:

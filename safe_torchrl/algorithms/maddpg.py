@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
@@ -17,7 +17,8 @@ from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import LearnerSpec
-from safe_torchrl.algorithms.common import STATE_ACTION_VALUE, actor_loss_from_critic, make_actor
+from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, actor_loss_from_critic, make_actor, own_action_only,
+                                           project_each_critic)
 from safe_torchrl.algorithms.ddpg import DDPGConfig, DDPGLearner, check_config
 
 __all__ = ["CentralizedCritics", "MADDPGConfig", "MADDPGLoss", "build_learner", "check_config", "make_critic",
@@ -66,14 +67,6 @@ def make_critic(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int],
     )
 
 
-def own_action_only(own: Tensor, others: Tensor) -> Tensor:
-    """One joint action per agent: row i holds agent i's ``own`` action and the
-    ``others`` (detached) everywhere else. [*B, N, m] x2 -> [*B, N, N, m]."""
-    n = own.shape[-2]
-    eye = torch.eye(n, dtype=torch.bool, device=own.device).unsqueeze(-1)  # [N(row), N, 1]
-    return torch.where(eye, own.unsqueeze(-3), others.detach().unsqueeze(-3))
-
-
 class MADDPGLoss(DDPGLoss):
     """TorchRL's ``DDPGLoss`` with MADDPG's actor update.
 
@@ -113,19 +106,10 @@ class MADDPGLoss(DDPGLoss):
             td_copy = self.actor_network(td_copy)
         joint = own_action_only(td_copy.get(action_key), tensordict.get(action_key))
         if self.action_projection is not None:
-            joint = self._project_rows(td_copy, joint)
+            joint = project_each_critic(self.action_projection, td_copy, joint, self.actor_network.in_keys[0],
+                                        action_key)
         td_copy.set(action_key, joint)
         return actor_loss_from_critic(self, td_copy)
-
-    def _project_rows(self, td: TensorDictBase, joint: Tensor) -> Tensor:
-        """Pass each critic's joint action [*B, N, N, m] through ``action_projection``."""
-        obs_key = self.actor_network.in_keys[0]
-        observation = td.get(obs_key)  # [*B, N, d]
-        rows = joint.shape[:-2].numel()
-        obs_rows = observation.unsqueeze(-3).expand(*joint.shape[:-2], *observation.shape[-2:])
-        flat = TensorDict({obs_key: obs_rows.reshape(rows, *observation.shape[-2:]),
-                           self.tensor_keys.action: joint.reshape(rows, *joint.shape[-2:])}, batch_size=[rows])
-        return self.action_projection(flat).get(self.tensor_keys.action).reshape(joint.shape)
 
 
 def make_loss(actor: TensorDictModule, critic: TensorDictModule, *, gamma: float,
