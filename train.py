@@ -46,6 +46,10 @@ def main(cfg: DictConfig) -> float:
     except SafeTorchRLError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
+    if metrics.get("save_errors"):  # the metrics are written; some weights or plots are not
+        print(f"error: some outputs could not be saved (save_errors in metrics.json): {metrics['save_errors']}",
+              file=sys.stderr)
+        sys.exit(3)
     return metrics.get("test/reward_mean", float("nan"))
 
 

@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import Transform
 
+from safe_torchrl.atomic import atomic_write
 from safe_torchrl.errors import SafeTorchRLError
 
 
@@ -146,18 +147,7 @@ def save_checkpoint(run_dir: str | Path, payload: dict) -> Path:
     """Write ``run_dir/checkpoint.pt`` atomically: a temporary file in the same directory,
     flushed to disk, then renamed over the old one, so a kill at any moment leaves either
     the previous checkpoint or the new one, never half of one."""
-    path = Path(run_dir) / CHECKPOINT
-    tmp = path.with_name(f"{CHECKPOINT}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save({"format": FORMAT_VERSION, **payload}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # the previous checkpoint stays as it was
-        raise
-    return path
+    return atomic_write(Path(run_dir) / CHECKPOINT, lambda f: torch.save({"format": FORMAT_VERSION, **payload}, f))
 
 
 def load_checkpoint(run_dir: str | Path) -> dict:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 
+from safe_torchrl.atomic import atomic_write
 from safe_torchrl import keys
 from safe_torchrl.builders import build_constraint
 from safe_torchrl.constraints import ordered_pairs, pairwise_distances
@@ -115,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
               + (f"; prediction error near the margin: std {err['std']:.4f}, over-estimate p99 "
                  f"{err['overestimate_p99']:.4f}, max {err['overestimate_max']:.4f}" if err else ""))
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
+        atomic_write(args.json, lambda f: f.write(json.dumps(results, indent=2)), binary=False)
     return 0
 
 

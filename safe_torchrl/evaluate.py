@@ -29,6 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
+from safe_torchrl.atomic import atomic_write
 from safe_torchrl import keys
 from safe_torchrl.builders import build_actor, build_safety_layer, constraint_model
 from safe_torchrl.fitting import static_models
@@ -143,7 +144,7 @@ def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | 
     if video:
         results["video"] = str(write_video(rollout.to("cpu"), cfg, run_dir / f"eval.{video_format}", video_episodes,
                                            stride=video_stride))
-    (run_dir / "eval.json").write_text(json.dumps(results, indent=2))
+    atomic_write(run_dir / "eval.json", lambda f: f.write(json.dumps(results, indent=2)), binary=False)
     return results
 
 

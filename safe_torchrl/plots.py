@@ -9,6 +9,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from safe_torchrl.atomic import atomic_write  # noqa: E402
+
 
 def moving_average(values: list[float], window: int) -> list[float]:
     """Trailing mean over ``window`` points (shorter at the start)."""
@@ -54,5 +56,5 @@ def plot_training(history: list[dict], run_dir: str | Path, title: str = "", win
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        fig.savefig(run_dir / name, dpi=100)
+        atomic_write(run_dir / name, lambda f, fig=fig: fig.savefig(f, format="png", dpi=100))
         plt.close(fig)

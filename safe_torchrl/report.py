@@ -21,6 +21,7 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from safe_torchrl.atomic import atomic_write
 from safe_torchrl.config import flatten
 from safe_torchrl.plots import count_axis, moving_average
 
@@ -358,7 +359,7 @@ def plot_cases(collection: Collection, out_dir: Path, window: int = 3) -> list[P
         fig.tight_layout(rect=(0, 0.22 * rows / (4 + 0.22 * rows) + 0.01, 1, 1))
         slug = case.replace("(", "_").replace(")", "").replace("=", "").replace("+", "_").replace(" ", "_")
         path = out_dir / f"training_{slug}.png"
-        fig.savefig(path, dpi=100)
+        atomic_write(path, lambda f, fig=fig: fig.savefig(f, format="png", dpi=100))
         plt.close(fig)
         written.append(path)
     return written
@@ -377,7 +378,7 @@ def main(argv: list[str] | None = None) -> None:
     text = table(collection)
     print(text)
     if args.out:
-        args.out.write_text(legend(collection) + "\n\n" + text + "\n")
+        atomic_write(args.out, lambda f: f.write(legend(collection) + "\n\n" + text + "\n"), binary=False)
     if args.plots:
         for path in plot_cases(collection, args.plots):
             print(f"wrote {path}", file=sys.stderr)

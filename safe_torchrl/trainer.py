@@ -12,7 +12,6 @@ import contextlib
 import json
 import logging
 import math
-import os
 import subprocess
 import time
 import traceback
@@ -29,6 +28,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from safe_torchrl.atomic import atomic_write
 from safe_torchrl.algorithms import display_name
 from safe_torchrl.builders import build_contact_counter, build_env, build_parts, constraint_model_config
 from safe_torchrl.checkpoint import rng_from_tensors, rng_to_tensors, save_checkpoint
@@ -219,8 +219,9 @@ class Trainer:
 
     # -- outputs ---------------------------------------------------------------
     def save_weights(self) -> None:
-        torch.save(self.learner.actor.state_dict(), self.run_dir / "actor.pt")
-        torch.save(self.learner.critic.state_dict(), self.run_dir / "critic.pt")
+        for name, module in (("actor.pt", self.learner.actor), ("critic.pt", self.learner.critic)):
+            state = module.state_dict()
+            atomic_write(self.run_dir / name, lambda f, state=state: torch.save(state, f))
         layer = self.safety_layer
         if layer is not None and layer.model is not None:
             save_constraint_model(self.run_dir / "constraint_model.pt", layer.model,
@@ -475,13 +476,4 @@ def code_version() -> dict:
 def write_metrics(metrics: dict, run_dir: Path) -> None:
     """metrics.json, atomically: a reader sees the old file or the new one, and a failed write
     (a full disk) leaves no partial file behind."""
-    tmp = run_dir / "metrics.json.tmp"
-    try:
-        with open(tmp, "w") as f:
-            json.dump(metrics, f, indent=2, default=float)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, run_dir / "metrics.json")
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(run_dir / "metrics.json", lambda f: json.dump(metrics, f, indent=2, default=float), binary=False)

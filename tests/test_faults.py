@@ -92,7 +92,7 @@ def test_a_full_disk_at_the_final_write_keeps_the_metrics_readable_and_says_so(t
     run = tmp_path / "run"
     with caplog.at_level("ERROR"), pytest.raises(RunOutputError, match="metrics.json could not be written"):
         trainer_module.train(_cfg("safety=none"), run)
-    assert not (run / "metrics.json.tmp").exists()
+    assert not [p.name for p in run.iterdir() if ".tmp" in p.name]
     assert json.loads((run / "metrics.json").read_text())["status"] == "started"  # the last good write
     assert (run / "actor.pt").stat().st_size > 0
     logged = next(r.getMessage() for r in caplog.records if "the run's metrics" in r.getMessage())
@@ -100,6 +100,7 @@ def test_a_full_disk_at_the_final_write_keeps_the_metrics_readable_and_says_so(t
 
 
 def test_write_metrics_leaves_no_partial_file(tmp_path, monkeypatch):
+    from safe_torchrl import atomic
     from safe_torchrl import trainer as trainer_module
 
     trainer_module.write_metrics({"status": "started"}, tmp_path)
@@ -107,11 +108,35 @@ def test_write_metrics_leaves_no_partial_file(tmp_path, monkeypatch):
     def fail(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(trainer_module.os, "fsync", fail)
+    monkeypatch.setattr(atomic.os, "fsync", fail)
     with pytest.raises(OSError):
         trainer_module.write_metrics({"status": "completed"}, tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json"]
     assert json.loads((tmp_path / "metrics.json").read_text()) == {"status": "started"}
+
+
+def test_a_file_size_limit_leaves_no_truncated_file_and_the_command_says_so(tmp_path):
+    """Under a 10 KiB file-size limit (``ulimit -f 10``) torch.save raises RuntimeError, not
+    OSError, and the PNGs fail half-written: the run still completes, counts the failed
+    checkpoints, records every failed save under ``save_errors``, leaves no truncated or
+    temporary file under the run's names, and the command exits 3."""
+    import resource
+
+    run = tmp_path / "run"
+    limit = 10 * 1024
+    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=smoke", "safety=none", "threads=1",
+                          "progress=false", f"hydra.run.dir={run}"], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=240,
+                         preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)))
+    assert out.returncode == 3, out.stderr[-2000:]
+    assert "critic.pt" in out.stderr and "save_errors" in out.stderr
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["status"] == "completed" and metrics["faults"]["checkpoint_failures"] >= 1
+    assert set(metrics["save_errors"]) == {"weights", "plots"}
+    assert not [p.name for p in run.iterdir() if ".tmp" in p.name]
+    assert not (run / CHECKPOINT).exists() and not (run / "critic.pt").exists() and not (run / "reward.png").exists()
+    assert torch.load(run / "actor.pt", weights_only=True)  # what is there is whole
 
 
 # -- the command line: refused before Hydra writes anything ----------------------------------------

@@ -27,6 +27,7 @@ from typing import Callable
 
 import torch
 
+from safe_torchrl.atomic import atomic_write
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.fit import FitReport
 from safe_torchrl.safety.model import ConstraintModel
@@ -151,13 +152,7 @@ def save_constraint_model(path: str | os.PathLike, model: ConstraintModel, confi
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"model": model.config(), "state_dict": model.state_dict(), "config": config,
                "report": report.as_dict() if report is not None else None, "probe": behaviour_probe(model)}
-    tmp = path.with_suffix(path.suffix + f".tmp-{os.getpid()}")
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)  # atomic: a reader never sees half a file
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda f: torch.save(payload, f))  # a reader never sees half a file
 
 
 def load_constraint_model(path: str | os.PathLike, expected_config: dict | None = None
