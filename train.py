@@ -7,7 +7,8 @@
     python train.py resume=outputs/<date>/<time>_default_soft_seed0 [episodes=4000]
 
 Exit codes: 0 done; 2 refused (a setting, a checkpoint or a cache file; the message names it);
-3 the results could not be written (the message says where the metrics are).
+3 some results could not be written (the message says where the metrics are). A sweep runs
+every job and exits 1 at the end if any failed, listing them (also in <sweep dir>/failed_jobs.txt).
 """
 import logging
 import sys
@@ -33,24 +34,37 @@ def main(cfg: DictConfig) -> float:
             cfg = resume_config(cfg, list(HydraConfig.get().overrides.task))
             validate(cfg)
     except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
+        return fail(2, str(error))
     from safe_torchrl.trainer import train
 
     tag_sweep_job()
     try:
         metrics = train(cfg, cfg.resume or HydraConfig.get().runtime.output_dir, resume=bool(cfg.resume))
     except RunOutputError as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(3)
+        return fail(3, str(error))
     except SafeTorchRLError as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
+        return fail(2, str(error))
+    except Exception as error:  # noqa: BLE001 - in a sweep: recorded, the other jobs run; alone: as Python does
+        if HydraConfig.get().mode != RunMode.MULTIRUN:
+            raise
+        return fail(1, f"{type(error).__name__}: {error} (the traceback is in the job's train.log)")
     if metrics.get("save_errors"):  # the metrics are written; some weights or plots are not
-        print(f"error: some outputs could not be saved (save_errors in metrics.json): {metrics['save_errors']}",
-              file=sys.stderr)
-        sys.exit(3)
+        return fail(3, f"some outputs could not be saved (save_errors in metrics.json): {metrics['save_errors']}")
     return metrics.get("test/reward_mean", float("nan"))
+
+
+def fail(code: int, message: str) -> float:
+    """A single run exits with ``code``. A sweep job records the failure in the sweep directory
+    (``failed_jobs.txt``) and returns, so the other jobs run; the sweep exits non-zero at the end,
+    listing them (``safe_torchrl.callbacks.ValidateOnStart.on_multirun_end``)."""
+    print(f"error: {message}", file=sys.stderr)
+    config = HydraConfig.get()
+    if config.mode != RunMode.MULTIRUN:
+        sys.exit(code)
+    from safe_torchrl.callbacks import record_failed_job
+
+    record_failed_job(config.sweep.dir, config.job.num, config.job.override_dirname or "defaults", code, message)
+    return float("nan")
 
 
 _record_factory = logging.getLogRecordFactory()

@@ -19,10 +19,12 @@ class SaveError(OSError):
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO], object], *, binary: bool = True) -> Path:
-    """Write ``path`` by ``write(file)``, atomically (module doc). Returns the path."""
+    """Write ``path`` by ``write(file)``, atomically (module doc), creating its directory if
+    missing. Returns the path."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb" if binary else "w") as f:
             write(f)
             f.flush()
@@ -37,3 +39,19 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], object], *, bina
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def check_writable(path: str | os.PathLike, *, directory: bool = False) -> None:
+    """Before the work: refuse (:class:`SaveError`) an output that could not be written, a file
+    whose directory is missing or read-only, or a directory (``directory=True``) that cannot be
+    created or written, so that no finished computation is thrown away at its last step."""
+    path = Path(path)
+    folder = path if directory else path.parent
+    existing = next((p for p in (folder, *folder.parents) if p.exists()), None)
+    if directory and path.exists() and not path.is_dir():
+        raise SaveError(f"{path} is a file, not a directory; choose a directory for the output")
+    if not directory and path.is_dir():
+        raise SaveError(f"{path} is a directory; give a file name for the output")
+    if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise SaveError(f"{path} cannot be written ({existing or folder} is not a writable directory); choose "
+                        "another output path")

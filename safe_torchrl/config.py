@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Dict, List, Optional
@@ -122,6 +123,8 @@ class ConstraintModelConfig:
     seed: int = 0  # seed of the data collection and fit (independent of the run's seed: one model serves every seed)
     # where fitted models are cached and shared between runs (SAFE_TORCHRL_CACHE)
     cache_dir: str = "${oc.env:SAFE_TORCHRL_CACHE,'~/.cache/safe_torchrl'}"
+    # how long a run waits for another process fitting the same model before it gives up with the holder's pid
+    lock_timeout_s: float = 3600.0
 
 
 @dataclass
@@ -201,7 +204,7 @@ class ConfigSchema:
     checkpoint_every: int = 1  # iterations between checkpoints (checkpoint.pt in the run dir); 0: none
     resume: Optional[str] = None  # a run directory to continue from its checkpoint (train.py resume=<dir>)
     test_episodes_periodic: int = 20  # episodes of each periodic test
-    seed: int = 0  # seeds every stream (torch, numpy, random, VMAS); the test phase uses seed + 10000
+    seed: int = 0  # seeds every stream (torch, numpy, random, VMAS); the test phase uses (seed + 10000) mod 2**32
     device: str = "cpu"  # where the env, networks and layer run: cpu or cuda[:i]
     threads: int = 1  # torch threads (0 = torch's default); 1 measured fastest here, see docs/BENCHMARKS.md
     logger: LoggerName = LoggerName.csv  # where per-iteration scalars go (run dir/log), besides metrics.json
@@ -272,6 +275,8 @@ def per_pair_fit_bytes(n_agents: int, model) -> int:
     is position, velocity, goal offset and the others' offsets: 6 + 2 (N - 1) values per agent."""
     k, state, action = n_agents * (n_agents - 1), n_agents * (6 + 2 * (n_agents - 1)), 2 * n_agents
     params = k * (state * model.hidden + model.hidden + (model.hidden + 1) * (action + 1))
+    from safe_torchrl.safety.data import validation_size
+
     transitions = model.episodes * model.steps_per_episode
     data = transitions * (2 * state + action + 2 * k)
     activations = model.batch_size * k * (model.hidden + action + 1) * 3
@@ -394,6 +399,8 @@ def _check_task_constraints(cfg) -> int:
     from safe_torchrl.envs.tasks import MARGIN_KEYS, constraint_margins, contact_distance, probe_task
 
     env, safety = cfg.env, cfg.safety
+    _check(re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*", str(cfg.experiment)) is not None, "experiment",
+           cfg.experiment, "it names the run directory: use letters, digits and _ . + - (no '/', no leading '.')")
     geometry, _, action_size = probe_task(env)
     strategy = as_str(safety.strategy)
     kinds = [as_str(k) for k in safety.constraints]
@@ -416,6 +423,87 @@ def _check_task_constraints(cfg) -> int:
                f"it is below the contact distance {contact:.4g} of {kind} (the agents' radii); set "
                f"{MARGIN_KEYS[kind]} >= {contact:.4g}, or null for contact plus one step's reach")
     return geometry.n_agents
+
+
+def _check_safety(cfg: DictConfig, n_agents: int, navigation: bool) -> None:
+    """The safety group's rules (the layer, its rows and its model; the Lagrangian's keys)."""
+    env, safety = cfg.env, cfg.safety
+    _check(safety.rho > 0, "safety.rho", safety.rho,
+           "the soft penalty weight must be > 0 (against 1/2 ||a - a0||^2; the authors' code uses 1000)")
+    if navigation:
+        _check(safety.margin is not None and safety.margin >= 2 * env.agent_radius, "safety.margin", safety.margin,
+               f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
+               f"set safety.margin >= {2 * env.agent_radius}")
+    from safe_torchrl.envs.tasks import constraint_margins
+
+    least = min(constraint_margins(cfg).values())
+    _check(0 <= safety.error_margin < least, "safety.error_margin", safety.error_margin,
+           f"the reserve for model error must be >= 0 and below the smallest margin {least:.4g}")
+    _check(safety.static_error_margin >= 0, "safety.static_error_margin", safety.static_error_margin,
+           "the reserve must be >= 0 (0: trust the static rows' model)")
+    _check(safety.obstacle_k >= 1, "safety.obstacle_k", safety.obstacle_k, "use >= 1 rows per agent")
+    _check(0 < safety.decay <= 1, "safety.decay", safety.decay,
+           "the barrier decay must be in (0, 1] (1 is the paper's one-step constraint)")
+    neighbours = safety.neighbours
+    _check(neighbours.k is None or 1 <= neighbours.k <= n_agents - 1, "safety.neighbours.k", neighbours.k,
+           f"with {n_agents} agents use 1..{n_agents - 1} nearest agents, or null for every pair")
+    _check(neighbours.radius is None or safety.margin is None or neighbours.radius > safety.margin,
+           "safety.neighbours.radius",
+           neighbours.radius, f"it must exceed safety.margin={safety.margin} (a pair needs its row before it "
+           "reaches the margin), or be null for no radius")
+    model = safety.model
+    kind = as_str(model.kind)
+    _check(model.fit_agents is None or model.fit_agents >= 2, "safety.model.fit_agents", model.fit_agents,
+           "the fit needs at least 2 agents (or null: env.n_agents)")
+    _check(model.fit_agents in (None, n_agents) or kind == "pairwise", "safety.model.fit_agents",
+           model.fit_agents, f"a per-pair model serves only the team it was fitted on ({n_agents} agents); "
+           "set safety.model.kind=pairwise to fit on another team size, or fit_agents=null")
+    for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "pairwise_hidden", "batch_size", "epochs"):
+        _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
+    _check(model.lr > 0, "safety.model.lr", model.lr, "a learning rate must be > 0 (the paper uses 5e-4)")
+    _check(str(model.cache_dir).strip() != "", "safety.model.cache_dir", model.cache_dir,
+           "an empty cache directory would put the models in the working directory; set safety.model.cache_dir "
+           "(or SAFE_TORCHRL_CACHE, if it is set but empty) to a directory, or unset it for ~/.cache/safe_torchrl")
+    _check(model.lock_timeout_s > 0, "safety.model.lock_timeout_s", model.lock_timeout_s,
+           "use a wait > 0 seconds for another run's fit of the same model")
+    _check(0 <= model.seed <= 2**32 - 1, "safety.model.seed", model.seed, "use a seed in 0..2**32 - 1 (4294967295)")
+    if kind == "per_pair":
+        need, have = per_pair_fit_bytes(n_agents, model), physical_memory_bytes()
+        _check(need <= 0.8 * have, "env.n_agents", n_agents,
+               f"the per-pair constraint model's fit needs about {need / 2**30:.1f} GiB here (its "
+               f"{n_agents * (n_agents - 1)} networks each read the joint state), this machine has "
+               f"{have / 2**30:.1f} GiB; set safety.model.kind=pairwise (one network for every pair, any "
+               "team size), or use fewer agents")
+    _check(0 <= model.val_fraction < 1, "safety.model.val_fraction", model.val_fraction, "it must be in [0, 1)")
+    from safe_torchrl.safety.data import validation_size
+
+    transitions = model.episodes * model.steps_per_episode
+    _check(validation_size(transitions, model.val_fraction) < transitions, "safety.model.val_fraction",
+           model.val_fraction, f"it holds out all {transitions} transitions of the fit's data (safety.model.episodes x "
+           "steps_per_episode), leaving none to train on; lower it or collect more episodes")
+    _check(model.patience is None or model.patience >= 1, "safety.model.patience", model.patience,
+           "use >= 1 epochs, or null for no early stopping")
+    _check(model.patience is None or model.val_fraction > 0, "safety.model.patience", model.patience,
+           "early stopping needs a validation share: set safety.model.val_fraction > 0, or patience=null")
+    _check(safety.cost_budget >= 0, "safety.cost_budget", safety.cost_budget,
+           "the expected cost per episode cannot be negative; use a budget >= 0 (0: no margin violations)")
+    _check(safety.lambda_init >= 0, "safety.lambda_init", safety.lambda_init, "the multiplier starts at >= 0")
+    _check(safety.lambda_lr >= 0, "safety.lambda_lr", safety.lambda_lr, "use a dual step >= 0 (0: a fixed lambda)")
+
+
+def ignored_safety_keys(cfg: DictConfig) -> dict[str, Any]:
+    """Under safety=none: the safety keys set away from the schema's defaults (none of them is
+    used; the trainer says so once in the log)."""
+    if as_str(cfg.safety.strategy) != "none":
+        return {}
+    default = flatten(OmegaConf.to_container(OmegaConf.structured(SafetyConfig), resolve=True, enum_to_str=True))
+    now = flatten(OmegaConf.to_container(cfg.safety, resolve=True, enum_to_str=True))
+    operational = {"strategy", "model.cache_dir", "model.lock_timeout_s"}
+    return {f"safety.{k}": v for k, v in now.items() if k not in operational and default.get(k) != v}
+
+
+FLOAT32_SAFE = 1.8e19  # ~ sqrt(3.4e38): a product of two settings stays finite in float32
+MAX_THREADS = 256  # threads=100000 made torch's thread pool segfault; a cluster node may have more cores
 
 
 def validate(cfg: DictConfig | ConfigSchema) -> None:
@@ -444,6 +532,10 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     for key, value in _leaves(plain):
         _check(not (isinstance(value, float) and not math.isfinite(value)), key, value,
                "every number must be finite")
+        _check(isinstance(value, bool) or not isinstance(value, (int, float)) or abs(value) <= FLOAT32_SAFE, key,
+               value, f"the run computes in float32, where the env and the layer multiply settings together: every "
+               f"number must stay within +-{FLOAT32_SAFE:.3g} (the square root of float32's largest value), or "
+               "products overflow to inf and NaN (e.g. env.u_multiplier=1e30 froze the agents)")
     env, safety = cfg.env, cfg.safety
     _check(0 <= cfg.seed <= 2**32 - 1, "seed", cfg.seed, "use a seed in 0..2**32 - 1 (4294967295), as numpy and "
            "VMAS require")
@@ -455,58 +547,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     else:
         _check_vmas_task(env)
     n_agents = _check_task_constraints(cfg)
-    _check(safety.rho > 0, "safety.rho", safety.rho,
-           "the soft penalty weight must be > 0 (against 1/2 ||a - a0||^2; the authors' code uses 1000)")
-    if navigation:
-        _check(as_str(safety.strategy) == "none" or safety.margin is not None and safety.margin >= 2 * env.agent_radius,
-               "safety.margin", safety.margin,
-               f"it is below the collision distance 2 * env.agent_radius = {2 * env.agent_radius}; "
-               f"set safety.margin >= {2 * env.agent_radius}")
-    if as_str(safety.strategy) not in ("none",):
-        from safe_torchrl.envs.tasks import constraint_margins
-
-        least = min(constraint_margins(cfg).values())
-        _check(0 <= safety.error_margin < least, "safety.error_margin", safety.error_margin,
-               f"the reserve for model error must be >= 0 and below the smallest margin {least:.4g}")
-    _check(safety.static_error_margin >= 0, "safety.static_error_margin", safety.static_error_margin,
-           "the reserve must be >= 0 (0: trust the static rows' model)")
-    _check(safety.obstacle_k >= 1, "safety.obstacle_k", safety.obstacle_k, "use >= 1 rows per agent")
-    _check(0 < safety.decay <= 1, "safety.decay", safety.decay,
-           "the barrier decay must be in (0, 1] (1 is the paper's one-step constraint)")
-    neighbours = safety.neighbours
-    _check(neighbours.k is None or 1 <= neighbours.k <= n_agents - 1, "safety.neighbours.k", neighbours.k,
-           f"with {n_agents} agents use 1..{n_agents - 1} nearest agents, or null for every pair")
-    _check(neighbours.radius is None or safety.margin is None or neighbours.radius > safety.margin,
-           "safety.neighbours.radius",
-           neighbours.radius, f"it must exceed safety.margin={safety.margin} (a pair needs its row before it "
-           "reaches the margin), or be null for no radius")
-    model = safety.model
-    kind = as_str(model.kind)
-    _check(model.fit_agents is None or model.fit_agents >= 2, "safety.model.fit_agents", model.fit_agents,
-           "the fit needs at least 2 agents (or null: env.n_agents)")
-    _check(model.fit_agents in (None, n_agents) or kind == "pairwise", "safety.model.fit_agents",
-           model.fit_agents, f"a per-pair model serves only the team it was fitted on ({n_agents} agents); "
-           "set safety.model.kind=pairwise to fit on another team size, or fit_agents=null")
-    for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "pairwise_hidden", "batch_size", "epochs"):
-        _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
-    _check(model.lr > 0, "safety.model.lr", model.lr, "a learning rate must be > 0 (the paper uses 5e-4)")
-    _check(model.seed >= 0, "safety.model.seed", model.seed, "use a seed >= 0")
-    if as_str(safety.strategy) != "none" and kind == "per_pair":
-        need, have = per_pair_fit_bytes(n_agents, model), physical_memory_bytes()
-        _check(need <= 0.8 * have, "env.n_agents", n_agents,
-               f"the per-pair constraint model's fit needs about {need / 2**30:.1f} GiB here (its "
-               f"{n_agents * (n_agents - 1)} networks each read the joint state), this machine has "
-               f"{have / 2**30:.1f} GiB; set safety.model.kind=pairwise (one network for every pair, any "
-               "team size), or use fewer agents")
-    _check(0 <= model.val_fraction < 1, "safety.model.val_fraction", model.val_fraction, "it must be in [0, 1)")
-    _check(model.patience is None or model.patience >= 1, "safety.model.patience", model.patience,
-           "use >= 1 epochs, or null for no early stopping")
-    _check(model.patience is None or model.val_fraction > 0, "safety.model.patience", model.patience,
-           "early stopping needs a validation share: set safety.model.val_fraction > 0, or patience=null")
-    _check(safety.cost_budget >= 0, "safety.cost_budget", safety.cost_budget,
-           "the expected cost per episode cannot be negative; use a budget >= 0 (0: no margin violations)")
-    _check(safety.lambda_init >= 0, "safety.lambda_init", safety.lambda_init, "the multiplier starts at >= 0")
-    _check(safety.lambda_lr >= 0, "safety.lambda_lr", safety.lambda_lr, "use a dual step >= 0 (0: a fixed lambda)")
+    if as_str(safety.strategy) != "none":  # under safety=none every safety key is ignored (logged by the trainer)
+        _check_safety(cfg, n_agents, navigation)
     check_config(cfg)  # the algorithm's own keys (its module's check_config)
     _check(cfg.episodes >= 1, "episodes", cfg.episodes, "train for at least 1 episode")
     _check(cfg.test_episodes >= 0, "test_episodes", cfg.test_episodes, "it must be >= 0")
@@ -515,7 +557,10 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     _check(cfg.checkpoint_every >= 0, "checkpoint_every", cfg.checkpoint_every,
            "use a number of iterations >= 0 (0 = no checkpoints)")
     _check(cfg.test_episodes_periodic >= 1, "test_episodes_periodic", cfg.test_episodes_periodic, "it must be >= 1")
-    _check(cfg.threads >= 0, "threads", cfg.threads, "use 0 (torch default) or a positive thread count")
+    most = max(MAX_THREADS, os.cpu_count() or 1)
+    _check(0 <= cfg.threads <= most, "threads", cfg.threads,
+           f"use 0 (torch's default) or 1..{most} (more threads than that make torch's pool fail; this machine has "
+           f"{os.cpu_count()} cores)")
     logger = as_str(cfg.logger)
     package = LOGGER_PACKAGES.get(logger)
     _check(package is None or importlib.util.find_spec(package) is not None, "logger", logger,

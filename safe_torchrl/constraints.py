@@ -14,6 +14,7 @@ Collisions are always counted over all pairs (:func:`count_collisions`).
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple, Protocol
 
 import torch
@@ -122,6 +123,13 @@ class CollisionAvoidance:
                  neighbours_radius: float | None = None, unordered: bool = False):
         if n_agents < 2:
             raise ValueError(f"CollisionAvoidance: n_agents={n_agents}; at least 2 agents are needed.")
+        try:
+            usable = math.isfinite(float(margin)) and float(margin) >= 0
+        except (TypeError, ValueError):
+            usable = False
+        if not usable:
+            raise ValueError(f"CollisionAvoidance: margin={margin!r}; it must be a finite distance >= 0 (a negative or "
+                             "NaN margin turns every row off).")
         if agent_radius is not None and margin < 2 * agent_radius:
             raise ValueError(
                 f"CollisionAvoidance: margin={margin} is below the collision distance 2 * radius = "

@@ -27,13 +27,13 @@ from pathlib import Path
 
 import torch
 
-from safe_torchrl.atomic import atomic_write
+from safe_torchrl.atomic import atomic_write, check_writable
 from safe_torchrl import keys
 from safe_torchrl.builders import build_constraint
 from safe_torchrl.constraints import ordered_pairs, pairwise_distances
 from safe_torchrl.envs.tasks import task_geometry
 from safe_torchrl.errors import SafeTorchRLError
-from safe_torchrl.evaluate import load_run
+from safe_torchrl.evaluate import NotARun, load_run
 from safe_torchrl.metrics import first_episode_mask
 from safe_torchrl.trainer import evaluation_rollout
 
@@ -104,11 +104,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write the results to this file")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    try:
-        results = [diagnose(run) for run in args.runs]
-    except (SafeTorchRLError, ValueError) as error:  # a damaged, unfinished or missing run: one line
+    missing = [str(run) for run in args.runs if not (run / "metrics.json").is_file()]
+    try:  # before any rollout: every input is a run, the output can be written
+        if missing:
+            raise NotARun(f"not a run directory (no metrics.json): {', '.join(missing)}")
+        if args.json:
+            check_writable(args.json)
+    except (SafeTorchRLError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    results, failures = [], []
+    for run in args.runs:  # a damaged or unfinished run: one line, and the others are still diagnosed
+        try:
+            results.append(diagnose(run))
+        except (SafeTorchRLError, ValueError) as error:
+            failures.append(f"error: {error}")
     for r in results:
         err = r.get("prediction_error_near_margin", {})
         print(f"{r['run']}: {r['test_collisions_total']} collision pair-steps, {r['new_contacts']} new contacts: "
@@ -117,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
                  f"{err['overestimate_p99']:.4f}, max {err['overestimate_max']:.4f}" if err else ""))
     if args.json:
         atomic_write(args.json, lambda f: f.write(json.dumps(results, indent=2)), binary=False)
-    return 0
+    for line in failures:
+        print(line, file=sys.stderr)
+    return 2 if failures else 0
 
 
 if __name__ == "__main__":

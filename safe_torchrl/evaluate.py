@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from safe_torchrl.atomic import atomic_write
+from safe_torchrl.atomic import atomic_write, check_writable
 from safe_torchrl import keys
 from safe_torchrl.builders import build_actor, build_safety_layer, constraint_model
 from safe_torchrl.fitting import static_models
@@ -39,6 +39,7 @@ from safe_torchrl.collisions import ContactCounter
 from safe_torchrl.envs.tasks import task_geometry, task_label
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.store import load_constraint_model
+from safe_torchrl.seeding import test_seed
 from safe_torchrl.trainer import evaluation_metrics, evaluation_rollout
 
 log = logging.getLogger(__name__)
@@ -140,7 +141,7 @@ def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | 
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
     rollout = evaluation_rollout(cfg, actor, layer, episodes)
     results = {"run": str(run_dir), "episodes": episodes, "safety": as_str(cfg.safety.strategy),
-               "device": cfg.device, "seed": cfg.seed + 10_000, **evaluation_metrics(cfg, rollout)}
+               "device": cfg.device, "seed": test_seed(cfg.seed), **evaluation_metrics(cfg, rollout)}
     if video:
         results["video"] = str(write_video(rollout.to("cpu"), cfg, run_dir / f"eval.{video_format}", video_episodes,
                                            stride=video_stride))
@@ -288,10 +289,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(1)
     try:
+        if args.run.is_dir():  # eval.json (and the video) go into the run's directory: writable before the rollout
+            check_writable(args.run / "eval.json")
         results = evaluate(args.run, episodes=args.episodes, safety=args.safety, device=args.device,
                            video=args.video, video_episodes=args.video_episodes, video_stride=args.video_stride,
                            video_format=args.video_format, allow_incomplete=args.allow_incomplete)
-    except (SafeTorchRLError, ValueError) as error:
+    except (SafeTorchRLError, ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(json.dumps(results, indent=2))

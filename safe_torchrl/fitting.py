@@ -58,6 +58,7 @@ def constraint_model_config(cfg: DictConfig, kind: str = "agent_agent") -> dict:
     """Everything the fitted model of ``kind``'s rows depends on: the cache key."""
     model = OmegaConf.to_container(cfg.safety.model, resolve=True, enum_to_str=True)
     model.pop("cache_dir")
+    model.pop("lock_timeout_s", None)  # where and how long to wait: not what the model is
     if kind == "agent_agent":
         return {"constraint": "pairwise_distance", "env": _task_key(cfg), "model": model}
     static = {k: model[k] for k in ("episodes", "steps_per_episode", "num_envs", "pairwise_hidden", "drift", "lr",
@@ -111,7 +112,8 @@ def static_models(cfg: DictConfig, data=None) -> list[FittedModel]:
                                         seed=m.seed, threads=None, patience=m.get("patience"),
                                         progress=bool(cfg.progress))
 
-        out.append(FittedModel(*cached_constraint_model(constraint_model_config(cfg, kind), m.cache_dir, fit)))
+        out.append(FittedModel(*cached_constraint_model(constraint_model_config(cfg, kind), m.cache_dir, fit,
+                                                        lock_timeout_s=lock_timeout(cfg))))
     return out
 
 
@@ -132,4 +134,12 @@ def constraint_model(cfg: DictConfig, data=None) -> FittedModel:
                                     seed=m.seed, threads=None, patience=m.get("patience"),
                                     progress=bool(cfg.progress))  # the run's own thread setting
 
-    return FittedModel(*cached_constraint_model(constraint_model_config(cfg), m.cache_dir, fit))
+    return FittedModel(*cached_constraint_model(constraint_model_config(cfg), m.cache_dir, fit,
+                                                lock_timeout_s=lock_timeout(cfg)))
+
+
+def lock_timeout(cfg: DictConfig) -> float:
+    """safety.model.lock_timeout_s (a config from before the key: the default)."""
+    from safe_torchrl.safety.store import LOCK_TIMEOUT_S
+
+    return float(cfg.safety.model.get("lock_timeout_s", LOCK_TIMEOUT_S))

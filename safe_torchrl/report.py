@@ -21,7 +21,7 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from safe_torchrl.atomic import atomic_write
+from safe_torchrl.atomic import atomic_write, check_writable
 from safe_torchrl.config import flatten
 from safe_torchrl.plots import count_axis, moving_average
 
@@ -53,8 +53,8 @@ RATIOS = [("train/collisions_total", "collisions, training, vs unconstrained"),
           ("train/collisions_new", "new collisions, training, vs unconstrained"),
           ("test/collisions_new", "new collisions, test, vs unconstrained")]
 # Settings that do not change what a run computes; every other one separates groups.
-OPERATIONAL = {"seed", "progress", "logger", "threads", "safety.model.cache_dir", "resume", "checkpoint_every",
-               "test_every", "test_episodes_periodic"}
+OPERATIONAL = {"seed", "progress", "logger", "threads", "safety.model.cache_dir", "safety.model.lock_timeout_s",
+               "resume", "checkpoint_every", "test_every", "test_episodes_periodic"}
 
 
 def case_study(config: dict) -> str:
@@ -158,7 +158,12 @@ def collect(roots: list[Path] | Path) -> Collection:
             if metrics.get("status") != "completed":
                 skipped.append(f"{path}: status {metrics.get('status')!r} ({metrics.get('error', 'no error recorded')})")
                 continue
-            s = settings(metrics)
+            try:
+                s = settings(metrics)
+                case_study(metrics["config"])  # reads config.env: a malformed one is skipped here, not mid-report
+            except (KeyError, TypeError, ValueError, AttributeError) as error:
+                skipped.append(f"{path}: malformed config ({type(error).__name__}: {error})")
+                continue
             group = by_key.setdefault(tuple(sorted(s.items())), Group(s))
             group.runs.append(metrics)
             group.paths.append(path.parent)
@@ -177,6 +182,14 @@ def unusable(metrics) -> str | None:
     config = metrics.get("config")
     if not isinstance(config, dict) or not isinstance(config.get("safety"), dict) or "strategy" not in config["safety"]:
         return "no config with safety.strategy: not a run's metrics"
+    if not isinstance(config.get("env"), dict):
+        return "no config.env: not a run's metrics"
+    seed = config.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        return f"config.seed={seed!r} is not an integer"
+    history = metrics.get("iterations")
+    if not isinstance(history, list) or not all(isinstance(row, dict) for row in history):
+        return "no per-iteration record (iterations): not a complete run's metrics"
     for key in ["train/episodes", *(k for k, _ in COLUMNS)]:
         value = metrics.get(key, 0)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -371,6 +384,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, help="also write the table to this markdown file")
     parser.add_argument("--plots", type=Path, help="also write per-case training plots into this folder")
     args = parser.parse_args(argv)
+    try:  # before reading any run: the outputs can be written
+        if args.out:
+            check_writable(args.out)
+        if args.plots:
+            check_writable(args.plots, directory=True)
+    except OSError as error:
+        raise SystemExit(f"error: {error}") from None
     collection = collect(args.roots)
     print(describe(collection), file=sys.stderr)
     if not collection.groups:

@@ -23,6 +23,16 @@ import torch
 from vmas.simulator.environment.environment import Environment
 
 
+SEED_RANGE = 2**32  # numpy and VMAS take seeds in 0..2**32 - 1
+TEST_SEED_OFFSET = 10_000
+
+
+def test_seed(seed: int) -> int:
+    """The test phase's seed: ``seed + 10000``, wrapped into the seed range, so that every
+    valid run seed has a valid test seed (4294967295 + 10000 does not)."""
+    return (seed + TEST_SEED_OFFSET) % SEED_RANGE
+
+
 def _vmas_state() -> list:
     return Environment.vmas_random_state
 

@@ -15,6 +15,7 @@ import math
 import subprocess
 import time
 import traceback
+import uuid
 from dataclasses import asdict
 from pathlib import Path
 
@@ -31,15 +32,16 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 from safe_torchrl.atomic import atomic_write
 from safe_torchrl.algorithms import display_name
 from safe_torchrl.builders import build_contact_counter, build_env, build_parts, constraint_model_config
-from safe_torchrl.checkpoint import rng_from_tensors, rng_to_tensors, save_checkpoint
-from safe_torchrl.config import as_str, flatten, validate
+from safe_torchrl.rundir import LOCK, RunClaim
+from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError, rng_from_tensors, rng_to_tensors, save_checkpoint
+from safe_torchrl.config import as_str, flatten, ignored_safety_keys, validate
 from safe_torchrl.errors import RunOutputError
 from safe_torchrl.obstacles import STATIC_KINDS
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
 from safe_torchrl.plots import plot_training
 from safe_torchrl.resume import check_resumable, load_resumable
 from safe_torchrl.safety.store import save_constraint_model
-from safe_torchrl.seeding import get_rng_state, rng_preserved, seed_everything, set_rng_state
+from safe_torchrl.seeding import get_rng_state, rng_preserved, seed_everything, set_rng_state, test_seed
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +53,7 @@ class Trainer:
         validate(cfg)
         self.cfg = cfg
         self.run_dir = Path(run_dir)
+        self.run_id: str | None = None  # which run this is: in metrics.json and every checkpoint (safe_torchrl.rundir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
@@ -161,7 +164,7 @@ class Trainer:
         """Everything the rest of the run depends on, at an iteration boundary (safe_torchrl.checkpoint)."""
         start = time.time()
         payload = {
-            "iterations_done": iterations_done,
+            "iterations_done": iterations_done, "run_id": self.run_id,
             "config": OmegaConf.to_container(self.cfg, resolve=True, enum_to_str=True),
             **self.learner.state_dict(),  # modules, optimizers, buffer
             "rng": rng_to_tensors(get_rng_state()),
@@ -299,7 +302,8 @@ def summary_lines(metrics: dict, run_dir: Path) -> list[str]:
 
     timing = metrics.get("timing", {})
     split = ", ".join(f"{k.removesuffix('_s')} {v:.1f}s" for k, v in timing.items())
-    files = sorted(p.name + ("/" if p.is_dir() else "") for p in run_dir.iterdir() if not p.name.startswith("."))
+    files = sorted(p.name + ("/" if p.is_dir() else "") for p in run_dir.iterdir()
+                   if not p.name.startswith(".") and p.name != LOCK)
     faults = {k: v for k, v in metrics.get("faults", {}).items() if v}
     lines = [f"done in {metrics['wall_time_s']:.1f}s ({split})", phase("training"), phase("test")]
     if faults:
@@ -321,13 +325,13 @@ def evaluation_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: 
     for ``env.max_steps`` steps, no exploration noise, the safety layer (if any) after the actor;
     :func:`evaluation_metrics` counts each env's first episode.
 
-    Runs on its own streams (seed + 10000) under rng_preserved(): the test phase neither
+    Runs on its own streams (:func:`~safe_torchrl.seeding.test_seed`: seed + 10000) under rng_preserved(): the test phase neither
     depends on nor changes the training streams, and a saved run's test phase can be
     replayed from its config and weights alone."""
     with rng_preserved():
-        seed_everything(cfg.seed + 10_000)
+        seed_everything(test_seed(cfg.seed))
         num_envs = cfg.test_episodes if num_episodes is None else num_episodes
-        env = build_env(cfg, num_envs=num_envs, seed=cfg.seed + 10_000, device=cfg.device)
+        env = build_env(cfg, num_envs=num_envs, seed=test_seed(cfg.seed), device=cfg.device)
         policy = TensorDictSequential(actor, *([safety_layer] if safety_layer else []))
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
@@ -364,14 +368,27 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     start = time.time()
     run_dir = Path(run_dir)
     log.info("run directory: %s", run_dir.resolve())
+    if ignored := ignored_safety_keys(cfg):
+        log.info("safety=none: no layer, so these safety keys are ignored: %s",
+                 ", ".join(f"{k}={v}" for k, v in ignored.items()))
     checkpoint = None
     if resume:  # refused before anything in run_dir is touched
         checkpoint = load_resumable(run_dir)
         check_resumable(checkpoint["config"], OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
-                        checkpoint["iterations_done"], cfg.env.num_envs)
+                        checkpoint["iterations_done"], cfg.env.num_envs, run_dir=run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    metrics: dict = {"status": "started", "config": OmegaConf.to_container(cfg, resolve=True),
-                     "code": code_version()}
+    claim = RunClaim(run_dir, resume=resume)  # refused here, before anything is written, if another run owns it
+    try:
+        return _train_claimed(cfg, run_dir, checkpoint, start)
+    finally:
+        claim.release()
+
+
+def _train_claimed(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, start: float) -> dict:
+    """:func:`train`'s work, in a run directory this process holds."""
+    run_id = checkpoint.get("run_id") if checkpoint is not None else None
+    metrics: dict = {"status": "started", "run_id": run_id or uuid.uuid4().hex,
+                     "config": OmegaConf.to_container(cfg, resolve=True), "code": code_version()}
     trainer = None
     timing: dict[str, float] = {}
     # Whether run_dir's results are this command's to write: a resume that fails before the
@@ -383,8 +400,13 @@ def train(cfg: DictConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         write_metrics(metrics, run_dir)  # status "started" with the config, until the run ends one way or another
     try:
         trainer = Trainer(cfg, run_dir)
+        trainer.run_id = metrics["run_id"]
         if checkpoint is not None:
-            trainer.restore(checkpoint)
+            try:
+                trainer.restore(checkpoint)
+            except (KeyError, IndexError, RuntimeError, TypeError, ValueError) as error:
+                raise CheckpointError(f"{run_dir / CHECKPOINT} could not be restored ({type(error).__name__}: "
+                                      f"{error}); it is damaged; it was not resumed from") from None
             owned = True
             write_metrics(metrics, run_dir)
             log.info("resumed %s after iteration %d", run_dir, checkpoint["iterations_done"])

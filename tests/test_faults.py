@@ -5,6 +5,7 @@ import errno
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ import torch
 from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError
 from safe_torchrl.config import validate
 from safe_torchrl.errors import RunOutputError
+from safe_torchrl.trainer import train
 from test_train import ROOT, _cfg
 
 
@@ -41,7 +43,8 @@ def _copy(finished_run, tmp_path) -> Path:
 # -- results lost or overwritten -------------------------------------------------------------------
 
 @pytest.mark.parametrize("damage", ["no modules", "no buffer", "format only", "iterations -5", "iterations 99",
-                                    "nan actor", "history short"])
+                                    "nan actor", "history short", "nan loss target", "nan adam moment",
+                                    "tracker for 3 envs", "episodes lengths", "buffer storage"])
 def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_as_it_was(damage, finished_run,
                                                                                           tmp_path):
     from safe_torchrl.trainer import train
@@ -62,16 +65,100 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
     elif damage == "nan actor":
         name = next(iter(payload["modules"]["actor"]))
         payload["modules"]["actor"][name] = torch.full_like(payload["modules"]["actor"][name], float("nan"))
+    elif damage == "nan loss target":  # the actor and critic fine, the loss's target networks not
+        loss = payload["modules"]["loss"]
+        name = next(k for k in loss if k.startswith("target_"))
+        loss[name] = torch.full_like(loss[name], float("nan"))
+    elif damage == "nan adam moment":
+        payload["optimizers"]["critic"]["state"][0]["exp_avg_sq"].fill_(float("nan"))
+    elif damage == "tracker for 3 envs":
+        payload["tracker"]["reward"] = payload["tracker"]["reward"][:3]
+    elif damage == "episodes lengths":
+        payload["episodes"]["collisions"] = payload["episodes"]["collisions"][:-1]
+    elif damage == "buffer storage":
+        del payload["buffer"]["_storage"]["_storage"]
     else:
         payload["history"] = payload["history"][:-1]
     torch.save(payload, path)
     before = _files(run)
     expected = {"no modules": "lacks modules", "no buffer": "lacks buffer", "format only": "lacks iterations_done",
                 "iterations -5": "iterations_done=-5", "iterations 99": "iterations_done=99",
-                "nan actor": "non-finite actor", "history short": "history rows"}[damage]
+                "nan actor": "non-finite values in modules.actor", "history short": "history rows",
+                "nan loss target": "non-finite values in modules.loss.target_",
+                "nan adam moment": "non-finite values in optimizers.critic.state.0.exp_avg_sq",
+                "tracker for 3 envs": "episode tracker", "episodes lengths": "episode record",
+                "buffer storage": "could not be restored"}[damage]
     with pytest.raises(CheckpointError, match=expected):
-        train(_cfg("safety=soft", cache=finished_run[1]), run, resume=True)
+        train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
     assert _files(run) == before  # metrics.json, actor.pt, critic.pt: byte for byte
+
+
+def test_two_runs_started_together_get_two_directories(tmp_path):
+    """Same experiment, safety and seed, started in the same second: they used to share one
+    directory (both exit 0, one's results lost). Each now gets its own, created atomically."""
+    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)}
+    jobs = [subprocess.Popen([sys.executable, str(ROOT / "train.py"), "experiment=smoke", "safety=none", "threads=1",
+                              "progress=false", f"algo={algo}"], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True) for algo in ("maddpg", "iddpg")]
+    for job in jobs:
+        assert job.wait(timeout=240) == 0, job.stderr.read()[-2000:]
+    runs = sorted((tmp_path / "outputs").glob("*/*/metrics.json"))
+    algos = sorted(json.loads(m.read_text())["config"]["algo"]["name"] for m in runs)
+    assert algos == ["iddpg", "maddpg"]
+
+
+def test_a_taken_default_run_directory_name_gets_a_number(tmp_path):
+    """The collision itself, without depending on two processes landing in one second."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from safe_torchrl.rundir import unique_run_dir
+
+    name = tmp_path / "outputs" / "day" / "12-00-00_smoke_none_seed0"
+    with ThreadPoolExecutor(4) as pool:
+        got = sorted(p.name for p in pool.map(lambda _: unique_run_dir(name), range(4)))
+    assert got == [name.name, f"{name.name}_2", f"{name.name}_3", f"{name.name}_4"]
+
+
+def test_a_directory_that_holds_a_run_is_refused_before_hydra_writes_into_it(finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    before = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    out = _cli("experiment=smoke", "safety=hard", f"hydra.run.dir={run}", cwd=tmp_path, cache=finished_run[1])
+    assert out.returncode == 2 and "already holds a run (metrics.json)" in out.stderr and "resume=" in out.stderr
+    assert {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
+
+def test_a_run_directory_another_live_process_writes_is_refused_and_a_dead_ones_lock_is_taken_over(
+        finished_run, tmp_path):
+    from safe_torchrl.rundir import LOCK, RunClaim, RunDirError
+
+    run = _copy(finished_run, tmp_path)
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (run / LOCK).write_text(f"pid {live.pid} on {socket.gethostname()} since now\n")
+        before = _files(run)
+        with pytest.raises(RunDirError, match=f"being written by pid {live.pid}"):
+            train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
+        assert _files(run) == before
+    finally:
+        live.kill()
+        live.wait()
+    claim = RunClaim(run, resume=True)  # that pid is gone now: its lock is stale
+    assert (run / LOCK).read_text().startswith(f"pid {os.getpid()} ")
+    claim.release()
+    assert not (run / LOCK).exists()
+
+
+def test_a_checkpoint_from_another_run_and_a_finished_run_are_not_resumed(finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    with pytest.raises(CheckpointError, match="finished run .*raise episodes above 8"):
+        train(_cfg("safety=soft", cache=finished_run[1]), run, resume=True)
+    metrics = json.loads((run / "metrics.json").read_text())
+    metrics["run_id"] = "0" * 32  # another run's metrics beside this checkpoint
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    before = _files(run)
+    with pytest.raises(CheckpointError, match="belongs to run"):
+        train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
+    assert _files(run) == before
 
 
 def test_a_full_disk_at_the_final_write_keeps_the_metrics_readable_and_says_so(tmp_path, monkeypatch, caplog):
@@ -147,6 +234,40 @@ def _cli(*args, cwd, cache):
                           text=True, timeout=240)
 
 
+@pytest.mark.parametrize("args, message", [
+    (["experiment={elsewhere}/x"], "an option of the experiment group"),  # a preset from outside conf/
+    (["hydra.run.dir="], "hydra.run.dir=''"),  # the run written into the working directory
+    (["-m", "hydra.sweep.dir=", "seed=1,2"], "hydra.sweep.dir=''"),
+    (["safety.model.cache_dir="], "safety.model.cache_dir=''"),  # the cache in the working directory
+])
+def test_paths_that_escape_or_are_empty_are_refused_before_anything_is_written(args, message, tmp_path):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "x.yaml").write_text("# @package _global_\nexperiment: x\nepisodes: 8\n")
+    work = tmp_path / "work"
+    work.mkdir()
+    args = [a.replace("{elsewhere}", os.path.relpath(elsewhere, ROOT / "conf" / "experiment")) for a in args]
+    out = _cli(*args, "experiment=smoke" if not args[0].startswith("experiment") else "threads=1", cwd=work,
+               cache=tmp_path / "cache")
+    assert out.returncode == 2 and out.stderr.startswith("error: ") and message in out.stderr, out.stderr[-800:]
+    assert sorted(p.name for p in work.iterdir()) == [] and sorted(p.name for p in elsewhere.iterdir()) == ["x.yaml"]
+
+
+def test_a_failing_sweep_job_is_recorded_and_the_others_run(tmp_path):
+    """A cache directory that is a file fails job 0 at run time (it passes validation: the path is
+    a string); the sweep used to end there. Job 1 runs; the sweep exits 1 and lists job 0."""
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    sweep = tmp_path / "sweep"
+    out = _cli("-m", "experiment=smoke", "safety=soft", f"safety.model.cache_dir={not_a_dir},{tmp_path / 'cache'}",
+               f"hydra.sweep.dir={sweep}", cwd=tmp_path, cache=tmp_path / "cache")
+    assert out.returncode == 1, out.stderr[-2000:]
+    assert "1 sweep job(s) failed" in out.stderr and "job 0 (" in out.stderr and "cannot be used" in out.stderr
+    assert (sweep / "failed_jobs.txt").read_text().count("\n") == 1
+    statuses = sorted(json.loads(m.read_text())["status"] for m in sweep.glob("*/metrics.json"))
+    assert statuses == ["completed", "failed"]
+
+
 def test_a_refused_resume_creates_nothing(finished_run, tmp_path):
     run = _copy(finished_run, tmp_path)
     missing = tmp_path / "no_such_run"
@@ -180,6 +301,77 @@ def test_fewer_episodes_than_the_run_has_are_refused(finished_run, tmp_path):
 def test_settings_that_would_hang_or_exhaust_memory_are_refused_at_start_up(overrides, key):
     with pytest.raises(ValueError, match=key):
         validate(_cfg(*overrides))
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (["threads=100000"], "threads=100000"),  # segfaulted in torch's pool, metrics.json left at "started"
+    (["safety.model.seed=4294967296"], "safety.model.seed"),
+    (["safety.model.val_fraction=0.999", "safety.model.episodes=1", "safety.model.steps_per_episode=100"],
+     "safety.model.val_fraction"),  # every transition held out: a reshape traceback in the fit
+    (["safety.model.lock_timeout_s=0"], "safety.model.lock_timeout_s"),
+    (["env.u_multiplier=1e30"], "env.u_multiplier"),  # the agents never moved: VMAS's speed clamp overflowed
+    (["env.collision_penalty=1e39"], "env.collision_penalty"),  # NaN rewards, a "completed" run
+    (["env.disturbance=1e39"], "env.disturbance"),
+])
+def test_values_that_failed_late_are_refused_at_start_up(overrides, key):
+    with pytest.raises(ValueError, match=key):
+        validate(_cfg(*overrides))
+
+
+@pytest.mark.parametrize("override", ["safety.rho=-1", "safety.decay=5", "safety.error_margin=9",
+                                      "safety.neighbours.k=99", "safety.model.lr=-1", "safety.solver=cvxpylayers",
+                                      "safety.infeasible=least_violation", "safety.model.kind=pairwise"])
+def test_under_safety_none_every_safety_key_is_ignored_by_one_rule(override):
+    """Some were refused (rho, decay, error_margin, neighbours.k, model.lr), some silently ignored."""
+    validate(_cfg("safety=none", override))
+
+
+def test_safety_none_says_once_which_safety_keys_it_ignores(tmp_path, caplog):
+    cfg = _cfg("safety=none", "safety.rho=-1", "safety.decay=5", "env.agent_radius=0.2", cache=tmp_path / "cache")
+    with caplog.at_level("INFO"):
+        metrics = train(cfg, tmp_path / "run")
+    said = [r.getMessage() for r in caplog.records if "safety keys are ignored" in r.getMessage()]
+    assert metrics["status"] == "completed" and len(said) == 1
+    assert "safety.rho=-1" in said[0] and "safety.decay=5" in said[0] and "env." not in said[0]
+
+
+def test_the_largest_seed_runs_its_test_phase():
+    """seed + 10000 overflowed numpy's seed range after training; the test seed wraps instead."""
+    from safe_torchrl.seeding import test_seed
+    from safe_torchrl.trainer import evaluation_rollout
+    from safe_torchrl.builders import build_actor
+
+    cfg = _cfg("safety=none", "seed=4294967295")
+    validate(cfg)
+    assert test_seed(4294967295) == 9999 and test_seed(3) == 10003
+    rollout = evaluation_rollout(cfg, build_actor(cfg), num_episodes=2)
+    assert rollout.batch_size[0] == 2
+
+
+def test_a_diverging_fit_is_refused_with_the_learning_rate_to_lower(tmp_path):
+    """A learning rate that diverges: the first validation loss is NaN; the fit used to die with a
+    TypeError (no best epoch). It names the epoch, the loss and the key. (safety.model.lr=1e30
+    itself is now refused at start-up by the float32 rule.)"""
+    from safe_torchrl.builders import constraint_model
+    from safe_torchrl.safety.fit import FitDiverged
+
+    cfg = _cfg("safety=soft", "safety.model.lr=1e15", "safety.model.patience=2", cache=tmp_path / "cache")
+    validate(cfg)
+    with pytest.raises(FitDiverged, match=r"diverged at epoch \d+: .*safety\.model\.lr"):
+        constraint_model(cfg)
+    assert not list((tmp_path / "cache").glob("*.pt"))  # nothing stored
+
+
+def test_the_fit_refuses_non_finite_data():
+    from safe_torchrl.constraints import CollisionAvoidance
+    from safe_torchrl.safety.data import Transitions
+    from safe_torchrl.safety.fit import fit_constraint_model
+
+    state = torch.rand(50, 12)
+    state[3, 0] = float("nan")
+    data = Transitions(state, torch.rand(50, 6), torch.rand(50, 12), 3, state.view(50, 3, 4), state.view(50, 3, 4))
+    with pytest.raises(ValueError, match="data.state has 1 non-finite"):
+        fit_constraint_model(data, CollisionAvoidance(3, 0.3), progress=False)
 
 
 def test_the_placement_check_lets_the_paper_and_our_scales_through():
@@ -244,10 +436,33 @@ def test_a_cache_whose_lock_cannot_be_taken_is_read_when_it_holds_the_model(tmp_
         constraint_model(cfg)
 
 
+def test_a_cache_lock_held_by_a_stopped_process_is_given_up_with_its_holder(tmp_path):
+    """A fitting process stopped with SIGSTOP used to block the next run in flock forever. The wait
+    is bounded (safety.model.lock_timeout_s), says who holds the lock, and fits nothing."""
+    from safe_torchrl.safety.store import CacheLockTimeout, cached_constraint_model, cache_entry, config_key
+
+    config = {"constraint": "pairwise_distance", "env": {"task": "x"}, "model": {"kind": "per_pair"}}
+    lock_path = tmp_path / f"constraint_model-{config_key(cache_entry(config))}.lock"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, sys, time\n"
+        f"f = open({str(lock_path)!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+        "f.write(f'pid {os.getpid()} (the test holder)'); f.flush(); print('held', flush=True); time.sleep(60)")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        fits = []
+        with pytest.raises(CacheLockTimeout, match=rf"waited 1 s .*held by pid {holder.pid} .*lock_timeout_s"):
+            cached_constraint_model(config, tmp_path, lambda: fits.append(1), lock_timeout_s=1.0)
+        assert fits == []
+    finally:
+        holder.kill()
+        holder.wait()
+
+
 # -- report and evaluate ----------------------------------------------------------------------------
 
 def test_report_skips_each_bad_metrics_file_with_its_reason(finished_run, tmp_path):
-    from safe_torchrl.report import collect
+    from safe_torchrl.report import collect, plot_cases, table
 
     good = tmp_path / "runs" / "good"
     good.mkdir(parents=True)
@@ -256,7 +471,11 @@ def test_report_skips_each_bad_metrics_file_with_its_reason(finished_run, tmp_pa
     metrics = json.loads(text)
     bad = {"nan": {**metrics, "train/reward_mean": float("nan")}, "string": {**metrics, "test/collisions_total": "12"},
            "list": [1, 2], "no config": {k: v for k, v in metrics.items() if k != "config"},
-           "no strategy": {**metrics, "config": {**metrics["config"], "safety": {}}}}
+           "no strategy": {**metrics, "config": {**metrics["config"], "safety": {}}},
+           "no env": {**metrics, "config": {k: v for k, v in metrics["config"].items() if k != "env"}},
+           "env without init": {**metrics, "config": {**metrics["config"], "env": {"task": "navigation"}}},
+           "seed string": {**metrics, "config": {**metrics["config"], "seed": "3"}},
+           "no iterations": {k: v for k, v in metrics.items() if k != "iterations"}}
     for name, content in bad.items():
         (tmp_path / "runs" / name).mkdir()
         (tmp_path / "runs" / name / "metrics.json").write_text(json.dumps(content))
@@ -264,10 +483,12 @@ def test_report_skips_each_bad_metrics_file_with_its_reason(finished_run, tmp_pa
     (tmp_path / "runs" / "bytes" / "metrics.json").write_bytes(b"\xff\xfe{not utf-8")
     collection = collect(tmp_path / "runs")
     assert sum(len(g.runs) for g in collection.groups) == 1
-    assert len(collection.skipped) == 6
+    assert len(collection.skipped) == 10
     reasons = "\n".join(collection.skipped)
-    for fragment in ("reward_mean=nan", "test/collisions_total='12'", "a JSON list", "no config", "UnicodeDecodeError"):
+    for fragment in ("reward_mean=nan", "test/collisions_total='12'", "a JSON list", "no config", "UnicodeDecodeError",
+                     "no config.env", "malformed config (KeyError: 'init')", "config.seed='3'", "(iterations)"):
         assert fragment in reasons
+    assert "soft MADDPG" in table(collection) and plot_cases(collection, tmp_path / "plots")  # the report goes on
 
 
 @pytest.mark.parametrize("damage, message", [
@@ -307,6 +528,28 @@ def test_evaluate_refuses_zero_video_episodes_before_the_rollout(finished_run):
     assert not (finished_run[0] / "eval.json").exists()
 
 
+def test_outputs_and_inputs_are_checked_before_the_work(finished_run, tmp_path, capsys):
+    """diagnose A B with B missing used to throw A's finished diagnosis away; an output that cannot
+    be written used to fail after the work. (Run as root here, so "cannot be written" is a path
+    under a file, which no user can create.)"""
+    from safe_torchrl import diagnose, evaluate, report
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    run = _copy(finished_run, tmp_path)
+    assert diagnose.main([str(run), str(tmp_path / "missing")]) == 2
+    assert "not a run directory (no metrics.json)" in capsys.readouterr().err
+    assert diagnose.main([str(run), "--json", str(a_file / "d.json")]) == 2
+    with pytest.raises(SystemExit, match="cannot be written"):
+        report.main([str(run), "--out", str(a_file / "t.md")])
+    with pytest.raises(SystemExit, match="is a file, not a directory"):
+        report.main([str(run), "--plots", str(a_file)])
+    assert report.main([str(run), "--out", str(tmp_path / "new" / "dir" / "t.md")]) is None  # missing dirs: made
+    assert (tmp_path / "new" / "dir" / "t.md").is_file()
+    (run / "eval.json").mkdir()  # eval.json cannot be written: refused before the rollout
+    assert evaluate.main([str(run)]) == 2 and "is a directory" in capsys.readouterr().err
+
+
 # -- the library ------------------------------------------------------------------------------------
 
 def test_project_refuses_what_it_cannot_project_by_name():
@@ -334,6 +577,31 @@ def test_a_float32_answer_that_overflows_is_flagged_not_finite():
     assert out.status.item() == int(Status.NOT_FINITE) and out.infeasible.all()
     wide = project(a.double(), G.double(), h.double(), soft=True, rho=1e-3)  # float64 holds it
     assert wide.status.item() == int(Status.SOLVED) and wide.slack.item() == pytest.approx(6e38, rel=1e-6)
+
+
+@pytest.mark.parametrize("soft", [True, False])
+@pytest.mark.parametrize("batch", [[0], [0, 4]])
+def test_the_layer_passes_an_empty_batch_through(soft, batch, constraint):
+    """An empty batch (a filtered replay sample, a finished env set) used to crash in a reshape."""
+    from tensordict import TensorDict
+
+    from safe_torchrl import keys
+    from safe_torchrl.safety.layer import SafetyLayer
+    from safe_torchrl.safety.model import ConstraintModel
+
+    layer = SafetyLayer(ConstraintModel(30, 6, 6, drift=True), constraint, soft=soft)
+    action = torch.rand(*batch, 3, 2)
+    out = layer(TensorDict({keys.OBSERVATION: torch.randn(*batch, 3, 10), keys.ACTION: action}, batch))
+    assert out.get(keys.ACTION).shape == action.shape and out.get(("safety", "slack")).shape == (*batch, 6)
+    assert out.get(("safety", "infeasible")).dtype == torch.bool
+
+
+@pytest.mark.parametrize("margin", [-0.1, float("nan"), float("inf")])
+def test_a_constraint_without_a_radius_refuses_a_margin_that_turns_its_rows_off(margin):
+    from safe_torchrl.constraints import CollisionAvoidance
+
+    with pytest.raises(ValueError, match=f"margin={margin}"):
+        CollisionAvoidance(3, margin)
 
 
 def test_the_layer_takes_float64_observations_and_actions(constraint):

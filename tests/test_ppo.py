@@ -176,12 +176,20 @@ def test_ppo_evaluates_and_reports_as_its_own_method(tmp_path):
     (["algo=ippo", "safety.differentiable=true"], r"safety.differentiable=True is invalid: .*sampled action"),
     (["algo=mappo", "algo.minibatch_size=0"], r"algo.minibatch_size=0 is invalid"),
     (["algo=mappo", "algo.lmbda=1.5"], r"algo.lmbda=1.5 is invalid"),
-    (["algo=mappo", "safety=paper_soft"], r"algo.noise='after_layer' is invalid: .*add algo.noise=null"),
-    (["algo=masac", "safety=paper_hard"], r"algo.noise='after_layer' is invalid: algo=masac explores by sampling"),
 ])
 def test_bad_learner_settings_are_refused_at_start_up(overrides, match):
     with pytest.raises(ValueError, match=match):
         validate(_cfg(*overrides))
+
+
+@pytest.mark.parametrize("algo", ["mappo", "ippo", "masac"])
+@pytest.mark.parametrize("preset", ["paper_hard", "paper_soft"])
+def test_the_paper_presets_set_no_learner_key(algo, preset):
+    """The presets are the paper's rows only (the noise order is the learner's default): they
+    combine with a learner that has no OU noise, which the old after_layer presets refused."""
+    cfg = _cfg(f"algo={algo}", f"safety={preset}")
+    validate(cfg)
+    assert cfg.algo.get("noise") is None
 
 
 def test_a_schema_default_config_validates_as_its_learner():

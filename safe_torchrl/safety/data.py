@@ -37,10 +37,14 @@ class Transitions:
     def __len__(self) -> int:
         return self.state.shape[0]
 
+    def validation_size(self, val_fraction: float) -> int:
+        """How many transitions :meth:`split` holds out: at least 1 for any ``val_fraction > 0``."""
+        return validation_size(len(self), val_fraction)
+
     def split(self, val_fraction: float, generator: torch.Generator) -> tuple["Transitions", "Transitions"]:
         """A random (train, validation) split."""
         perm = torch.randperm(len(self), generator=generator)
-        n_val = max(1, int(round(val_fraction * len(self)))) if val_fraction > 0 else 0
+        n_val = self.validation_size(val_fraction)
         return self.subset(perm[n_val:]), self.subset(perm[:n_val])
 
     def subset(self, index: Tensor) -> "Transitions":
@@ -53,6 +57,11 @@ class Transitions:
     def agent_view(self, joint: Tensor) -> Tensor:
         """[M, N * d] -> [M, N, d]."""
         return joint.reshape(joint.shape[0], self.n_agents, -1)
+
+
+def validation_size(n: int, val_fraction: float) -> int:
+    """The held-out share of ``n`` transitions: round(val_fraction * n), at least 1 if val_fraction > 0."""
+    return max(1, int(round(val_fraction * n))) if val_fraction > 0 else 0
 
 
 def joint(per_agent: Tensor) -> Tensor:

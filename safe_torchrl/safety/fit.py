@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -9,6 +10,7 @@ from tqdm import tqdm
 from torch import Tensor
 
 from safe_torchrl.constraints import CollisionAvoidance
+from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.data import Transitions
 from safe_torchrl.safety.model import ConstraintModel
 from safe_torchrl.obstacles import StaticConstraint
@@ -17,6 +19,10 @@ from safe_torchrl.safety.static_model import StaticConstraintModel, StaticFrames
 from safe_torchrl.seeding import rng_preserved
 
 log = logging.getLogger(__name__)
+
+
+class FitDiverged(SafeTorchRLError, ValueError):
+    """The fit's loss became non-finite: the learning rate is too large or the data is extreme."""
 
 
 @dataclass
@@ -164,6 +170,17 @@ def fit_constraint_model(
                          "stopping needs patience >= 1 and a validation share (val_fraction > 0), or patience=None.")
     if threads is not None and threads < 1:
         raise ValueError(f"fit_constraint_model: threads={threads}; use >= 1, or None for torch's setting.")
+    for name in ("state", "action", "next_state", "agent_state", "next_agent_state"):
+        if getattr(data, name) is None:
+            continue
+        bad = (~torch.isfinite(getattr(data, name))).sum().item()
+        if bad:
+            raise ValueError(f"fit_constraint_model: data.{name} has {bad} non-finite values; the fit needs finite "
+                             "transitions (check the env settings that produced them, e.g. env.u_multiplier).")
+    n_val = data.validation_size(val_fraction)
+    if n_val >= len(data):
+        raise ValueError(f"fit_constraint_model: val_fraction={val_fraction} of {len(data)} transitions leaves none "
+                         "to train on; lower val_fraction or collect more data.")
     before = torch.get_num_threads()
     try:
         if threads is not None:
@@ -175,6 +192,13 @@ def fit_constraint_model(
                         progress=progress, patience=patience)
     finally:
         torch.set_num_threads(before)
+
+
+def _check_loss(which: str, loss: float, epoch: int, lr: float) -> None:
+    if not math.isfinite(loss):
+        raise FitDiverged(f"the constraint model's fit diverged at epoch {epoch}: {which} loss {loss}. Lower the "
+                          f"learning rate (lr={lr:g}, safety.model.lr; the paper's is 5e-4) or check the data's "
+                          "env settings (e.g. env.u_multiplier).")
 
 
 def _val_loss(model, val: Transitions, constraint, batch_size: int = 65536) -> float:
@@ -218,10 +242,12 @@ def _fit(data, constraint, *, kind, hidden, drift, lr, batch_size, epochs, val_f
             total += loss.detach() * len(idx)  # no host read per batch
         run = epoch + 1
         train_loss = total.item() / len(train)
+        _check_loss("training", train_loss, run, lr)
         postfix = {"train_loss": f"{train_loss:.3e}"}
         stop = False
         if patience is not None:
             val_loss = _val_loss(model, val, constraint)
+            _check_loss("validation", val_loss, run, lr)
             postfix["val_loss"] = f"{val_loss:.3e}"
             if val_loss < best:
                 best, best_epoch = val_loss, run

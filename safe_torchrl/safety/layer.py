@@ -200,6 +200,9 @@ class SafetyLayer(TensorDictModuleBase):
         raw = tensordict.get(self.action_key)
         self.check_shapes(observation.shape, raw.shape)
         batch_shape, agent_shape = raw.shape[:-2], raw.shape[-2:]
+        if batch_shape.numel() == 0:  # an empty batch: nothing to project, every output empty
+            empty = raw.new_zeros(batch_shape)
+            return self._write(tensordict, raw, raw, raw.new_zeros(*batch_shape, self.num_rows), empty.bool(), empty)
         action = raw.reshape(-1, agent_shape.numel())
         if not self.differentiable:
             action = action.detach()
@@ -219,13 +222,16 @@ class SafetyLayer(TensorDictModuleBase):
             counts = torch.zeros(len(Status), dtype=torch.long, device=status.device).scatter_add_(
                 0, status, torch.ones_like(status))
             self._status_counts = counts if self._status_counts is None else self._status_counts + counts
-        safe = result.action.reshape(raw.shape)
+        intervention = torch.linalg.vector_norm((result.action - action).detach(), dim=-1)
+        return self._write(tensordict, result.action.reshape(raw.shape), raw, result.slack.reshape(*batch_shape, -1),
+                           result.infeasible.reshape(batch_shape), intervention.reshape(batch_shape))
+
+    def _write(self, tensordict, safe, raw, slack, infeasible, intervention) -> TensorDictBase:
         tensordict.set(self.action_key, safe)
         tensordict.set(self.raw_action_key, raw)
-        tensordict.set(self.slack_key, result.slack.reshape(*batch_shape, -1))
-        tensordict.set(self.infeasible_key, result.infeasible.reshape(batch_shape))
-        intervention = torch.linalg.vector_norm((result.action - action).detach(), dim=-1)
-        tensordict.set(self.intervention_key, intervention.reshape(batch_shape))
+        tensordict.set(self.slack_key, slack)
+        tensordict.set(self.infeasible_key, infeasible)
+        tensordict.set(self.intervention_key, intervention)
         return tensordict
 
     @property

@@ -7,7 +7,8 @@ plus a file-format version and the versions of the code the fit depends on
 source), so a run with the same env and
 model config on the same code reuses the file and anything else refits; the
 stored key is compared again on load. A file lock lets the parallel jobs of a
-sweep share one fit. A cached file that cannot be read (truncated, garbage,
+sweep share one fit; a job that waits for it says who holds it and gives up after
+``lock_timeout_s`` (a fitting process that was stopped or hung never blocks the next run forever). A cached file that cannot be read (truncated, garbage,
 empty) or holds non-finite numbers is logged with its path, moved aside and
 refitted under the lock; a fit that gives non-finite numbers is refused.
 """
@@ -20,6 +21,7 @@ import json
 import logging
 import math
 import os
+import socket
 import time
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -49,6 +51,48 @@ class DamagedModelFile(SafeTorchRLError, ValueError):
 
 class CacheDirError(SafeTorchRLError, ValueError):
     """A constraint-model cache directory that cannot be used (not a directory, not creatable...)."""
+
+
+class CacheLockTimeout(SafeTorchRLError, TimeoutError):
+    """Another process held a cache entry's lock for longer than the wait allowed."""
+
+
+LOCK_TIMEOUT_S = 3600.0  # safety.model.lock_timeout_s: the slowest paper-scale fit here takes minutes
+LOCK_POLL_S = 0.2
+
+
+def take_lock(lock, lock_path: Path, timeout_s: float) -> None:
+    """``flock`` ``lock`` exclusively, waiting at most ``timeout_s``; then record this process
+    as the holder (pid, host, time) in the lock file, for the next waiter's message."""
+    deadline = time.monotonic() + timeout_s
+    waited = False
+    while True:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            holder = _lock_holder(lock_path)
+            if not waited:
+                log.info("waiting for the constraint-model cache lock %s (held by %s, which is fitting this model); "
+                         "giving up after %g s (safety.model.lock_timeout_s)", lock_path, holder, timeout_s)
+                waited = True
+            if time.monotonic() >= deadline:
+                raise CacheLockTimeout(
+                    f"waited {timeout_s:g} s for the constraint-model cache lock {lock_path}, held by {holder}. If "
+                    "that process is stopped or hung, end it; or let it finish and rerun; or set "
+                    "safety.model.cache_dir to another directory, or raise safety.model.lock_timeout_s") from None
+            time.sleep(LOCK_POLL_S)
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    lock.flush()
+
+
+def _lock_holder(lock_path: Path) -> str:
+    try:
+        return lock_path.read_text().strip() or "another process"
+    except OSError:
+        return "another process"
 
 
 @torch.no_grad()
@@ -187,9 +231,11 @@ def load_constraint_model(path: str | os.PathLike, expected_config: dict | None 
 
 
 def cached_constraint_model(config: dict, cache_dir: str | os.PathLike,
-                            fit: Callable[[], tuple[ConstraintModel, FitReport]]
+                            fit: Callable[[], tuple[ConstraintModel, FitReport]], *,
+                            lock_timeout_s: float = LOCK_TIMEOUT_S
                             ) -> tuple[ConstraintModel, FitReport | None, Path, bool]:
-    """The model for ``config`` from ``cache_dir``, fitting (and storing) it first if absent.
+    """The model for ``config`` from ``cache_dir``, fitting (and storing) it first if absent,
+    under the entry's lock (:func:`take_lock`, at most ``lock_timeout_s`` of waiting).
 
     Returns (model, report, path, reused). A damaged cached file is moved aside
     (``<name>.damaged-<time>``) and refitted; a non-finite fit raises.
@@ -200,7 +246,7 @@ def cached_constraint_model(config: dict, cache_dir: str | os.PathLike,
     lock_path = path.with_suffix(".lock")
     try:
         cache_dir.mkdir(parents=True, exist_ok=True)
-        lock = open(lock_path, "a")
+        lock = open(lock_path, "a+")
     except OSError as error:
         if path.is_file():  # a read-only model store (no lock can be taken there): read it, never refit
             model, _, report = load_constraint_model(path, expected_config=entry)
@@ -211,7 +257,7 @@ def cached_constraint_model(config: dict, cache_dir: str | os.PathLike,
             f"{'' if error.filename is None else ', ' + str(error.filename)}); set safety.model.cache_dir (or "
             "SAFE_TORCHRL_CACHE) to a directory this user can write") from None
     with lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # a second job of a sweep waits here, then reuses
+        take_lock(lock, lock_path, lock_timeout_s)  # a second job of a sweep waits here, then reuses
         if path.exists():
             try:
                 model, _, report = load_constraint_model(path, expected_config=entry)
