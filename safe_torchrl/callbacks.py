@@ -82,7 +82,8 @@ def check_paths(config: DictConfig, output_key: str) -> None:
                              f"(no '/', no leading '.'); put your preset in conf/{group}/, or add its directory to "
                              "hydra.searchpath")
     parent, _, leaf = output_key.rpartition(".")
-    output = OmegaConf.to_container(OmegaConf.select(config, parent), resolve=False).get(leaf)  # Hydra resolves it later
+    # unresolved: Hydra resolves the directory's name later (it reads the runtime choices)
+    output = OmegaConf.to_container(OmegaConf.select(config, parent), resolve=False).get(leaf)
     if output is None or not str(output).strip():
         raise ValueError(f"{output_key}={output!r}: an empty output directory would put the run's files in the "
                          f"working directory; give {output_key} a directory, or leave it at its default")

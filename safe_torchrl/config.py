@@ -275,8 +275,6 @@ def per_pair_fit_bytes(n_agents: int, model) -> int:
     is position, velocity, goal offset and the others' offsets: 6 + 2 (N - 1) values per agent."""
     k, state, action = n_agents * (n_agents - 1), n_agents * (6 + 2 * (n_agents - 1)), 2 * n_agents
     params = k * (state * model.hidden + model.hidden + (model.hidden + 1) * (action + 1))
-    from safe_torchrl.safety.data import validation_size
-
     transitions = model.episodes * model.steps_per_episode
     data = transitions * (2 * state + action + 2 * k)
     activations = model.batch_size * k * (model.hidden + action + 1) * 3
@@ -399,8 +397,6 @@ def _check_task_constraints(cfg) -> int:
     from safe_torchrl.envs.tasks import MARGIN_KEYS, constraint_margins, contact_distance, probe_task
 
     env, safety = cfg.env, cfg.safety
-    _check(re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*", str(cfg.experiment)) is not None, "experiment",
-           cfg.experiment, "it names the run directory: use letters, digits and _ . + - (no '/', no leading '.')")
     geometry, _, action_size = probe_task(env)
     strategy = as_str(safety.strategy)
     kinds = [as_str(k) for k in safety.constraints]
@@ -537,6 +533,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
                f"number must stay within +-{FLOAT32_SAFE:.3g} (the square root of float32's largest value), or "
                "products overflow to inf and NaN (e.g. env.u_multiplier=1e30 froze the agents)")
     env, safety = cfg.env, cfg.safety
+    _check(re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*", str(cfg.experiment)) is not None, "experiment",
+           cfg.experiment, "it names the run directory: use letters, digits and _ . + - (no '/', no leading '.')")
     _check(0 <= cfg.seed <= 2**32 - 1, "seed", cfg.seed, "use a seed in 0..2**32 - 1 (4294967295), as numpy and "
            "VMAS require")
     _check(env.max_steps >= 1, "env.max_steps", env.max_steps, "episodes need at least 1 step")

@@ -325,9 +325,9 @@ def evaluation_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: 
     for ``env.max_steps`` steps, no exploration noise, the safety layer (if any) after the actor;
     :func:`evaluation_metrics` counts each env's first episode.
 
-    Runs on its own streams (:func:`~safe_torchrl.seeding.test_seed`: seed + 10000) under rng_preserved(): the test phase neither
-    depends on nor changes the training streams, and a saved run's test phase can be
-    replayed from its config and weights alone."""
+    Runs on its own streams (seed + 10000, :func:`~safe_torchrl.seeding.test_seed`) under
+    rng_preserved(): the test phase neither depends on nor changes the training streams, and a
+    saved run's test phase can be replayed from its config and weights alone."""
     with rng_preserved():
         seed_everything(test_seed(cfg.seed))
         num_envs = cfg.test_episodes if num_episodes is None else num_episodes

@@ -335,6 +335,15 @@ def test_safety_none_says_once_which_safety_keys_it_ignores(tmp_path, caplog):
     assert "safety.rho=-1" in said[0] and "safety.decay=5" in said[0] and "env." not in said[0]
 
 
+@pytest.mark.parametrize("name", ["../../elsewhere", "a/b", ".hidden", ""])
+def test_an_experiment_name_that_would_place_the_run_elsewhere_is_refused(name):
+    """A preset's own ``experiment:`` value names the run directory."""
+    cfg = _cfg()
+    cfg.experiment = name
+    with pytest.raises(ValueError, match="experiment="):
+        validate(cfg)
+
+
 def test_the_largest_seed_runs_its_test_phase():
     """seed + 10000 overflowed numpy's seed range after training; the test seed wraps instead."""
     from safe_torchrl.seeding import test_seed
