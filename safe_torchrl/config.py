@@ -281,6 +281,31 @@ def per_pair_fit_bytes(n_agents: int, model) -> int:
     return 4 * (4 * params + data + activations)
 
 
+def _mlp_parameters(inputs: int, hidden: list[int], outputs: int) -> int:
+    widths = [inputs, *hidden, outputs]
+    return sum((a + 1) * b for a, b in zip(widths, widths[1:]))
+
+
+def run_memory_bytes(cfg, n_agents: int, obs_size: int, action_size: int) -> dict[str, int]:
+    """About how much memory a run's learner takes, by the key that sizes each part (float32):
+    the replay buffer (``algo.buffer_size`` transitions of every agent's observation, next
+    observation, four action-sized entries and a few flags), one collected batch
+    (``env.num_envs`` x ``env.max_steps`` such steps), and the networks (per agent: an actor, and
+    two critics on the joint observation and action, the upper bound of every learner here) with
+    their targets, gradients and Adam's two moments. An over-estimate on purpose: it refuses
+    settings that cannot fit, not settings that barely do."""
+    algo = cfg.algo
+    step = 4 * n_agents * (2 * obs_size + 4 * action_size + 16)
+    actor = _mlp_parameters(obs_size, list(algo.actor_hidden), 2 * action_size)
+    critic = _mlp_parameters(n_agents * (obs_size + action_size), list(algo.critic_hidden), 1)
+    widest = max([*algo.actor_hidden, *algo.critic_hidden])
+    batch = int(algo.get("batch_size", None) or algo.get("minibatch_size", None) or 1)
+    return {"algo.buffer_size": step * int(algo.get("buffer_size", None) or 0),
+            "env.num_envs": step * int(cfg.env.num_envs) * int(cfg.env.max_steps),
+            "algo.actor_hidden": 4 * 5 * n_agents * actor + 4 * 3 * batch * n_agents * widest,
+            "algo.critic_hidden": 4 * 5 * n_agents * 2 * critic}
+
+
 def check_value(ok: bool, key: str, value: Any, rule: str) -> None:
     """Refuse ``key=value`` unless ``ok``, saying the rule (and so the fix): every config check's form."""
     if not ok:
@@ -548,6 +573,15 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     if as_str(safety.strategy) != "none":  # under safety=none every safety key is ignored (logged by the trainer)
         _check_safety(cfg, n_agents, navigation)
     check_config(cfg)  # the algorithm's own keys (its module's check_config)
+    from safe_torchrl.envs.tasks import probe_task
+
+    _, obs_size, action_size = probe_task(env)
+    parts, have = run_memory_bytes(cfg, n_agents, obs_size, action_size), physical_memory_bytes()
+    if sum(parts.values()) > 0.8 * have:
+        key = max(parts, key=parts.get)
+        _check(False, key, OmegaConf.select(cfg, key), f"the run would need about {sum(parts.values()) / 2**30:.1f} GiB "
+               f"({', '.join(f'{k}: {v / 2**30:.1f}' for k, v in parts.items())} GiB; "
+               f"safe_torchrl.config.run_memory_bytes), this machine has {have / 2**30:.1f} GiB; lower {key}")
     _check(cfg.episodes >= 1, "episodes", cfg.episodes, "train for at least 1 episode")
     _check(cfg.test_episodes >= 0, "test_episodes", cfg.test_episodes, "it must be >= 0")
     _check(cfg.test_every is None or cfg.test_every >= 0, "test_every", cfg.test_every,

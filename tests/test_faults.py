@@ -312,6 +312,9 @@ def test_settings_that_would_hang_or_exhaust_memory_are_refused_at_start_up(over
     (["env.u_multiplier=1e30"], "env.u_multiplier"),  # the agents never moved: VMAS's speed clamp overflowed
     (["env.collision_penalty=1e39"], "env.collision_penalty"),  # NaN rewards, a "completed" run
     (["env.disturbance=1e39"], "env.disturbance"),
+    (["algo.buffer_size=1000000000000"], "algo.buffer_size=1000000000000 is invalid: the run would need"),
+    (["algo.actor_hidden=[1000000,1000000]"], r"algo.actor_hidden=\[1000000, 1000000\] is invalid: the run"),
+    (["algo=mappo", "env.num_envs=100000000"], "env.num_envs=100000000 is invalid: the run would need"),
 ])
 def test_values_that_failed_late_are_refused_at_start_up(overrides, key):
     with pytest.raises(ValueError, match=key):
