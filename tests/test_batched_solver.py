@@ -26,6 +26,7 @@ import torch
 
 from safe_torchrl.safety import project
 from safe_torchrl.safety.solvers import batched
+from safe_torchrl.safety.solvers.result import Status
 
 RHO = 1000.0
 MARGIN = 1e-3
@@ -344,3 +345,32 @@ def test_badly_infeasible_soft_problems_match_clarabel(n, k, batch, solver_path)
             assert (slack > 0).any()
 
 
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_the_no_sync_answer_does_not_depend_on_autograd(soft):
+    """The CUDA schedule (``cascade_devices=()``), forced here on the CPU and starved (two early
+    checkpoints, no polish rounds), so that many instances end APPROXIMATE or UNSOLVED: with a
+    gradient wanted, the answer used to come from re-solving each instance's last classification,
+    which drops the interior point's iterate kept at the last checkpoint (issue 27: 198
+    APPROXIMATE and 132 UNSOLVED without grad, 32 and 298 with it, 166 actions differing). The
+    forward must be the same either way; the gradient flows where the classification reproduces
+    the answer."""
+    starved = dataclasses.replace(batched.OPTIONS, cascade_devices=(), checkpoints_no_sync=((2, 4), (2, 4)),
+                                  checkpoint_pdas_rounds=0, final_pdas_rounds=0, few_rows=0)
+    gen = torch.Generator().manual_seed(0)
+    a0 = torch.rand(400, 6, generator=gen, dtype=torch.float64) * 2 - 1
+    G = torch.randn(400, 20, 6, generator=gen, dtype=torch.float64)
+    h = torch.rand(400, 20, generator=gen, dtype=torch.float64) * 0.3 - 0.1
+    box = torch.tensor(1.0, dtype=torch.float64)
+    plain = batched.solve(a0, G, h, soft=soft, rho=RHO / 2, low=-box, high=box, options=starved)
+    leaf = a0.clone().requires_grad_(True)
+    graded = batched.solve(leaf, G, h, soft=soft, rho=RHO / 2, low=-box, high=box, options=starved)
+    assert (plain.status != int(Status.SOLVED)).sum() > 50  # the starved schedule leaves many unfinished
+    assert torch.equal(graded.status, plain.status)
+    assert torch.equal(graded.action.detach(), plain.action)
+    graded.action.sum().backward()
+    assert torch.isfinite(leaf.grad).all()
+    solved = plain.status == int(Status.SOLVED)
+    if not soft:  # (this starved soft schedule solves none)
+        assert solved.sum() >= 5 and leaf.grad[solved].abs().sum() > 0  # the solved ones carry their gradient

@@ -114,6 +114,22 @@ def make_replay_buffer(algo, device) -> TensorDictReplayBuffer:
 
 
 
+class LossSums:
+    """An update's per-step diagnostics, summed on the device and read once an iteration: no host
+    sync per gradient step for them. float64 sums of the float32 values, in step order: the same
+    additions, to the bit, as summing their ``.item()`` in Python."""
+
+    def __init__(self, names, device):
+        self.sums = {name: torch.zeros((), dtype=torch.float64, device=device) for name in names}
+
+    def add(self, values: dict[str, Tensor]) -> None:
+        for name in self.sums:
+            self.sums[name] += values[name].detach().double()
+
+    def means(self, steps: int) -> dict[str, float]:
+        return {name: float(total) / max(steps, 1) for name, total in self.sums.items()}
+
+
 def check_network_settings(algo, learning_rates=("actor_lr", "critic_lr")) -> None:
     """The rules every learner here shares: the discount, its learning rates, hidden widths and
     gradient-norm cap."""

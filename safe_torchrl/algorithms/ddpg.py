@@ -13,8 +13,8 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.objectives import DDPGLoss, SoftUpdate
 
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import (check_network_settings, check_replay_settings, clip_grad_norm_per_agent,
-                                            executed_transitions, make_replay_buffer)
+from safe_torchrl.algorithms.common import (LossSums, check_network_settings, check_replay_settings,
+                                            clip_grad_norm_per_agent, executed_transitions, make_replay_buffer)
 from safe_torchrl.config import AlgoConfig, NoisePlacement, as_str, check_value
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 
@@ -90,7 +90,7 @@ class DDPGLearner(Learner):
         gradients clipped alone, ``algo.max_grad_norm``); a non-finite loss skips its step."""
         self.buffer.extend(executed_transitions(batch))
         algo, loss = self.algo, self.loss
-        sums = {"loss_actor": 0.0, "loss_value": 0.0}
+        sums = LossSums(("loss_actor", "loss_value"), self.device)
         done = skipped = 0
         for _ in range(algo.updates_per_iteration):
             sample = self.buffer.sample().to(self.device)
@@ -110,12 +110,11 @@ class DDPGLearner(Learner):
                     clip_grad_norm_per_agent(params.flatten_keys().values(), algo.max_grad_norm)
                 optim.step()
             self.target_update.step()
-            sums["loss_actor"] += loss_actor.item()
-            sums["loss_value"] += loss_value.item()
+            sums.add({"loss_actor": loss_actor, "loss_value": loss_value})
             done += 1
         sigma = self.exploration.sigma
         self.exploration.anneal(iteration + 1)  # sigma for the next batch
-        return Update({"exploration_sigma": sigma, **{k: v / max(done, 1) for k, v in sums.items()}}, skipped)
+        return Update({"exploration_sigma": sigma, **sums.means(done)}, skipped)
 
     def state_dict(self) -> dict:
         return {"modules": {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),

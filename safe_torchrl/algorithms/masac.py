@@ -19,7 +19,7 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, check_network_settings, check_no_ou_noise,
+from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, LossSums, check_network_settings, check_no_ou_noise,
                                             check_replay_settings, clip_grad_norm_per_agent, executed_transitions,
                                             make_policy, make_replay_buffer)
 from safe_torchrl.algorithms.maddpg import make_critic
@@ -96,7 +96,7 @@ class MASACLearner(Learner):
     def update(self, batch: TensorDictBase, iteration: int) -> Update:
         self.buffer.extend(executed_transitions(batch))
         algo = self.algo
-        sums = {"loss_actor": 0.0, "loss_qvalue": 0.0, "loss_alpha": 0.0, "alpha": 0.0}
+        sums = LossSums(("loss_actor", "loss_qvalue", "loss_alpha", "alpha"), self.device)
         done = skipped = 0
         for _ in range(algo.updates_per_iteration):
             out = self.loss(self.buffer.sample().to(self.device))
@@ -115,10 +115,9 @@ class MASACLearner(Learner):
             for optim in optims:
                 optim.step()
             self.target_update.step()
-            for name in sums:
-                sums[name] += float(out[name].detach())
+            sums.add(out)
             done += 1
-        return Update({k: v / max(done, 1) for k, v in sums.items()}, skipped)
+        return Update(sums.means(done), skipped)
 
     def state_dict(self) -> dict:
         return {"modules": {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),

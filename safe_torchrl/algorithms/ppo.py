@@ -31,7 +31,7 @@ from torchrl.objectives.value import GAE
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import check_network_settings, check_no_ou_noise, make_policy
+from safe_torchrl.algorithms.common import LossSums, check_network_settings, check_no_ou_noise, make_policy
 from safe_torchrl.config import AlgoConfig, as_str, check_value
 from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.safety.layer import APPLIED_ACTION
@@ -208,8 +208,7 @@ class PPOLearner(Learner):
             if self.cost_critic is not None:
                 logs.update(self._lagrangian(batch))
         flat = batch.reshape(-1)
-        sums = {"loss_objective": 0.0, "loss_critic": 0.0, "loss_entropy": 0.0, "clip_fraction": 0.0,
-                "kl_approx": 0.0}
+        sums = LossSums(("loss_objective", "loss_critic", "loss_entropy", "clip_fraction", "kl_approx"), flat.device)
         done = skipped = 0
         with torch.no_grad():  # the ratio before any step: 1 (log 0) when the batch holds the sampled actions
             first = flat[: algo.minibatch_size]
@@ -239,10 +238,9 @@ class PPOLearner(Learner):
                         torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
                 self.actor_optim.step()
                 self.critic_optim.step()
-                for name in sums:
-                    sums[name] += float(out[name].detach().mean())
+                sums.add({name: out[name].detach().mean() for name in sums.sums})
                 done += 1
-        logs.update({k: v / max(done, 1) for k, v in sums.items()})
+        logs.update(sums.means(done))
         return Update(logs, skipped)
 
     def _lagrangian(self, batch: TensorDictBase) -> dict[str, float]:

@@ -192,7 +192,8 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
         a = board.a
     else:  # one differentiable solve of the merged classifications: one autograd node, not one per checkpoint
         _no_sync(prob, board, soft=soft, rho=rho_eff, opt=opt)
-        a = _differentiable(rho_eff, opt, False)(prob, board.st, board.lam)[0] if grad else board.a
+        a = _with_gradient(board, _differentiable(rho_eff, opt, False)(prob, board.st, board.lam)[0]) if grad \
+            else board.a
     safe = clip_to_box(a, lo, hi)
     if soft:
         slack = torch.where(board.st.penalized, (mv(prob.G, safe) - prob.h).clamp(min=0), 0.0)
@@ -212,6 +213,18 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
     use_fallback = (status == int(Status.UNSOLVED)) | (status == int(Status.INFEASIBLE))
     safe = torch.where(use_fallback.unsqueeze(-1), fallback, safe)
     return safe, slack, status
+
+
+def _with_gradient(board: _Board, a_solve: Tensor) -> Tensor:
+    """``board.a`` exactly (the answer without autograd), with the gradient of ``a_solve``, the
+    re-solve of each instance's classification, where that reproduces the answer: an instance that
+    kept the interior point's iterate at the last checkpoint (or whose classification failed)
+    keeps its point, without a gradient, as on the cascade."""
+    same = ((a_solve.detach() - board.a).abs() <= REPRODUCES_TOL * (1 + board.a.abs())).all(-1, keepdim=True)
+    return board.a + torch.where(same, a_solve - a_solve.detach(), torch.zeros_like(a_solve))
+
+
+REPRODUCES_TOL = 1e-9  # two equality solves of one classification agree to rounding (float64)
 
 
 def _best_soft_point(prob: Problem, safe: Tensor, slack: Tensor, status: Tensor, fallback: Tensor,
