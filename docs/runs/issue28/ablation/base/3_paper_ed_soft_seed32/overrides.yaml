@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- experiment=paper_ed
+- seed=32
+- safety=soft
