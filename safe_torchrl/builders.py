@@ -148,9 +148,9 @@ def build_lagrangian_cost(cfg: DictConfig):
             distance = distance + torch.eye(distance.shape[-1], device=distance.device) * 1e9
             inside |= distance.min(-1).values < margin
         segments = batch.get(("next", *keys.SEGMENTS), None)
+        flat = state.reshape(-1, *state.shape[-2:])
+        flat_segments = None if segments is None else segments.reshape(-1, *segments.shape[-2:])
         for rows in static:
-            flat = state.reshape(-1, *state.shape[-2:])
-            flat_segments = None if segments is None else segments.reshape(-1, *segments.shape[-2:])
             clearance = rows.clearances(flat, flat_segments)[0].min(-1).values
             inside |= (clearance < rows.margin).reshape(inside.shape)
         return inside.to(positions.dtype).unsqueeze(-1)

@@ -570,9 +570,13 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     else:
         _check_vmas_task(env)
     n_agents = _check_task_constraints(cfg)
-    if as_str(safety.strategy) != "none":  # under safety=none every safety key is ignored (logged by the trainer)
+    # Under safety=none every safety key is ignored (the trainer logs the ones set): the learner's
+    # rules see the safety group's defaults.
+    if as_str(safety.strategy) != "none":
         _check_safety(cfg, n_agents, navigation)
-    check_config(cfg)  # the algorithm's own keys (its module's check_config)
+        check_config(cfg)  # the algorithm's own keys (its module's check_config)
+    else:
+        check_config(OmegaConf.merge(cfg, {"safety": OmegaConf.structured(SafetyConfig(strategy=Strategy.none))}))
     from safe_torchrl.envs.tasks import probe_task
 
     _, obs_size, action_size = probe_task(env)

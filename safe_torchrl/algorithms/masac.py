@@ -23,7 +23,7 @@ from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, LossSums, check_
                                             check_replay_settings, clip_grad_norm_per_agent, executed_transitions,
                                             make_policy, make_replay_buffer)
 from safe_torchrl.algorithms.maddpg import make_critic
-from safe_torchrl.config import AlgoConfig, as_str, check_value
+from safe_torchrl.config import AlgoConfig, check_value
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +54,7 @@ def check_config(cfg) -> None:
     check_replay_settings(cfg)
     check_network_settings(algo, ("actor_lr", "critic_lr", "alpha_lr"))
     check_no_ou_noise(algo, "sampling its own policy")
-    check(not cfg.safety.differentiable or as_str(cfg.safety.strategy) == "none", "safety.differentiable",
-          cfg.safety.differentiable,
+    check(not cfg.safety.differentiable, "safety.differentiable", cfg.safety.differentiable,
           "SAC's actor loss scores the sampled action with its log-probability, and a projected action has no "
           "density under the policy; set safety.differentiable=false (maddpg and iddpg support it)")
     check(algo.alpha_init > 0, "algo.alpha_init", algo.alpha_init, "the temperature must start > 0")

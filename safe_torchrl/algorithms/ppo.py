@@ -32,7 +32,7 @@ from torchrl.objectives.value import GAE
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
 from safe_torchrl.algorithms.common import LossSums, check_network_settings, check_no_ou_noise, make_policy
-from safe_torchrl.config import AlgoConfig, as_str, check_value
+from safe_torchrl.config import AlgoConfig, check_value
 from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.safety.layer import APPLIED_ACTION
 
@@ -88,8 +88,7 @@ def check_config(cfg) -> None:
     """An on-policy learner's rules (``cfg`` is the whole run's config)."""
     algo, check = cfg.algo, check_value
     check_no_ou_noise(algo, "sampling its Gaussian policy, and the layer is part of the env")
-    check(not cfg.safety.differentiable or as_str(cfg.safety.strategy) == "none", "safety.differentiable",
-          cfg.safety.differentiable,
+    check(not cfg.safety.differentiable, "safety.differentiable", cfg.safety.differentiable,
           f"algo={algo.name} has no actor loss through the layer: the layer is part of the env and PPO's ratio "
           "uses the sampled action; set safety.differentiable=false")
     check_network_settings(algo)

@@ -192,11 +192,9 @@ def model_from_config(config: dict):
 
 def save_constraint_model(path: str | os.PathLike, model: ConstraintModel, config: dict,
                           report: FitReport | None = None) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"model": model.config(), "state_dict": model.state_dict(), "config": config,
                "report": report.as_dict() if report is not None else None, "probe": behaviour_probe(model)}
-    atomic_write(path, lambda f: torch.save(payload, f))  # a reader never sees half a file
+    atomic_write(path, lambda f: torch.save(payload, f))  # makes the directory; a reader never sees half a file
 
 
 def load_constraint_model(path: str | os.PathLike, expected_config: dict | None = None

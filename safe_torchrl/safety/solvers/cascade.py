@@ -215,6 +215,9 @@ def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) 
     return safe, slack, status
 
 
+REPRODUCES_TOL = 1e-9  # two equality solves of one classification agree to rounding (float64)
+
+
 def _with_gradient(board: _Board, a_solve: Tensor) -> Tensor:
     """``board.a`` exactly (the answer without autograd), with the gradient of ``a_solve``, the
     re-solve of each instance's classification, where that reproduces the answer: an instance that
@@ -222,9 +225,6 @@ def _with_gradient(board: _Board, a_solve: Tensor) -> Tensor:
     keeps its point, without a gradient, as on the cascade."""
     same = ((a_solve.detach() - board.a).abs() <= REPRODUCES_TOL * (1 + board.a.abs())).all(-1, keepdim=True)
     return board.a + torch.where(same, a_solve - a_solve.detach(), torch.zeros_like(a_solve))
-
-
-REPRODUCES_TOL = 1e-9  # two equality solves of one classification agree to rounding (float64)
 
 
 def _best_soft_point(prob: Problem, safe: Tensor, slack: Tensor, status: Tensor, fallback: Tensor,
