@@ -21,7 +21,7 @@ from safe_torchrl.checkpoint import EnvSnapshot
 from safe_torchrl.collisions import ContactCounter
 from safe_torchrl.config import as_str
 from safe_torchrl.constraints import CollisionAvoidance
-from safe_torchrl.envs.tasks import build_task_env, constraint_margins, task_geometry, team_size
+from safe_torchrl.envs.tasks import build_task_env, constraint_margins, static_rows_decay, task_geometry, team_size
 from safe_torchrl.fitting import (FittedModel, constraint_model, constraint_model_config, fit_agents,
                                   shared_fit_data, static_models)
 from safe_torchrl.obstacles import STATIC_KINDS, StaticConstraint
@@ -85,6 +85,7 @@ def build_safety_layer(cfg: DictConfig, model, *, differentiable: bool = False, 
                        disturbance=float(cfg.env.disturbance) if s.robust else 0.0, error_margin=s.error_margin,
                        differentiable=differentiable, on_infeasible=as_str(s.infeasible), state_key=keys.AGENT_STATE,
                        static_error_margin=s.static_error_margin, action_box=s.action_box,
+                       action_norm=task_geometry(cfg.env).action_norm, static_decay=static_rows_decay(cfg),
                        static_rows=list(zip(build_static_constraints(cfg), static)))
 
 

@@ -169,6 +169,10 @@ class SafetyConfig:
     # the same reserve for the obstacle and arena rows (their shared model's error is ~1e-4); a reserve on
     # both walls of a corridor narrower than 2 (margin + reserve / decay) makes their rows contradict
     static_error_margin: float = 0.0
+    # the obstacle and arena rows' decay; null: the smaller of safety.decay and the share of its top speed an
+    # agent sheds in one step of full braking (safe_torchrl.envs.world.braking_share; give_way 0.11), so
+    # that no agent reaches a wall's margin faster than it can stop there
+    static_decay: Optional[float] = None
     differentiable: bool = False  # also project inside the actor loss
     # safety=lagrangian: the expected constraint cost per episode and agent the multiplier holds
     # the policy to (a step costs 1 when the agent ends inside a margin of safety.constraints)
@@ -460,6 +464,8 @@ def _check_safety(cfg: DictConfig, n_agents: int, navigation: bool) -> None:
     least = min(constraint_margins(cfg).values())
     _check(0 <= safety.error_margin < least, "safety.error_margin", safety.error_margin,
            f"the reserve for model error must be >= 0 and below the smallest margin {least:.4g}")
+    _check(safety.static_decay is None or 0 < safety.static_decay <= 1, "safety.static_decay", safety.static_decay,
+           "use a share in (0, 1], or null for the task's braking share")
     _check(safety.static_error_margin >= 0, "safety.static_error_margin", safety.static_error_margin,
            "the reserve must be >= 0 (0: trust the static rows' model)")
     _check(safety.obstacle_k >= 1, "safety.obstacle_k", safety.obstacle_k, "use >= 1 rows per agent")

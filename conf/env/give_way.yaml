@@ -7,6 +7,14 @@
 #   agent_obstacle contact 0.16 + 0.025 = 0.185: in the corridor (walls at y = +-0.2) the
 #                  centre keeps within 0.015 of the middle line (the static rows keep no reserve,
 #                  safety.static_error_margin = 0: one on both walls would close the corridor).
+# What keeps agents off the walls while they explore (docs/NOTES.md, "give_way's wall contacts"):
+#   - the scenario clamps each agent's desired velocity to a disc of radius v_range; the layer finds
+#     it (WorldGeometry.action_norm) and keeps actions in the octagon inscribed in it;
+#   - the static rows' decay is the braking share 0.11 (the controller's force 1.1, dt 0.05, top
+#     speed 0.5: one step of full braking sheds 11% of the top speed), not soft's 0.5;
+#   - obstacle_k 4: in the corridor both walls are the two nearest segments, and the wall ahead
+#     would get its row only within 0.21 of the agent, too late to stop from full speed;
+#   - rho 5000: at 500 the soft QP still pays slack on the corridor's two wall rows.
 env:
   task: vmas
   scenario: give_way
@@ -23,3 +31,5 @@ safety:
   constraints: [agent_agent, agent_obstacle]
   margin: null
   obstacle_margin: null
+  obstacle_k: 4
+  rho: 5000.0

@@ -2,7 +2,8 @@
 # Our rows (docs/RESULTS.md, issue 9): drift term, barrier decay 0.5, robust to env.disturbance,
 # 0.02 reserve for model error. The paper's rows: safety=paper_soft.
 strategy: soft
-rho: 500.0  # against 1/2 ||a - a0||^2 (1000 in the earlier ||a - a0||^2 form)
+# rho: the schema's 500 (against 1/2 ||a - a0||^2; 1000 in the earlier ||a - a0||^2 form), not set here
+# so that a task preset (conf/env/*.yaml) can set its own.
 decay: 0.5
 robust: true
 error_margin: 0.02

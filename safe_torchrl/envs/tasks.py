@@ -15,6 +15,7 @@ never a termination (a plain ``VmasEnv(max_steps=...)`` reports its time-out as
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 import json
@@ -25,7 +26,7 @@ from torchrl.envs import ActionScaling, StepCounter, TransformedEnv
 from torchrl.envs.libs.vmas import VmasEnv
 
 from safe_torchrl import keys
-from safe_torchrl.envs.world import WorldGeometry, WorldState, vmas_environment, world_geometry
+from safe_torchrl.envs.world import WorldGeometry, WorldState, action_norm_limit, vmas_environment, world_geometry
 
 TASKS = ("navigation", "vmas")
 
@@ -105,6 +106,9 @@ def _probe(key: str) -> tuple[WorldGeometry, int, int]:
         geometry = world_geometry(vmas_environment(env).world)
         observation = env.observation_spec[keys.OBSERVATION].shape[-1]
         action = env.full_action_spec[keys.ACTION].shape[-1]
+        if env_cfg.get("task", "navigation") == "vmas":  # navigation's action set is the box
+            with rng_preserved():
+                geometry = dataclasses.replace(geometry, action_norm=action_norm_limit(env))
     finally:
         env.close()
     return geometry, observation, action
@@ -184,7 +188,17 @@ def constraint_margins(cfg) -> dict[str, float]:
     return margins
 
 
+def static_rows_decay(cfg) -> float:
+    """The obstacle and arena rows' decay: ``safety.static_decay``, or where null the smaller of
+    ``safety.decay`` and the task's :func:`~safe_torchrl.envs.world.braking_share`."""
+    from safe_torchrl.envs.world import braking_share
+
+    if cfg.safety.get("static_decay") is not None:
+        return float(cfg.safety.static_decay)
+    return min(float(cfg.safety.decay), braking_share(task_geometry(cfg.env)))
+
+
 MARGIN_KEYS = {"agent_agent": "safety.margin", "agent_obstacle": "safety.obstacle_margin", "arena": "safety.arena_margin"}
 
 __all__ = ["MARGIN_KEYS", "TASKS", "build_task_env", "constraint_margins", "contact_distance", "load_scenario", "task_label",
-           "make_vmas_env", "probe_task", "task_geometry", "team_size", "vmas_task_kwargs"]
+           "make_vmas_env", "probe_task", "static_rows_decay", "task_geometry", "team_size", "vmas_task_kwargs"]

@@ -66,7 +66,12 @@ class WorldGeometry:
     ``entity_names`` and the distance from the segment to the entity's boundary (a sphere's
     radius, else 0). ``arena``: the half widths (x, y) VMAS clamps positions to, or None.
     ``dt``, ``substeps`` and per agent ``mass``, ``drag`` (the agent's, else the world's),
-    ``u_multiplier``, ``u_range``, ``max_speed``, ``v_range``: what :func:`one_step_reach` reads.
+    ``u_multiplier``, ``u_range``, ``max_speed``, ``v_range``: what :func:`one_step_reach` reads;
+    ``f_range`` (the force clamp, or None) and ``velocity_control`` (a VMAS controller turns the
+    action, a desired velocity, into a force) also :func:`braking_share`.
+    ``action_norm``: where the scenario clamps each agent's action to a disc (VMAS's give_way clamps
+    the square of desired velocities to a circle), its radius in units of the action range, else
+    None (the action set is the box); found by :func:`action_norm_limit`, not read from the world.
     """
 
     radii: tuple[float, ...]
@@ -81,6 +86,9 @@ class WorldGeometry:
     u_range: tuple[float, ...]
     max_speed: tuple[float | None, ...]
     v_range: tuple[float | None, ...]
+    f_range: tuple[float | None, ...] = ()
+    velocity_control: tuple[bool, ...] = ()
+    action_norm: float | None = None
 
     @property
     def n_agents(self) -> int:
@@ -118,20 +126,69 @@ def world_geometry(world) -> WorldGeometry:
         drag=tuple(float(a.drag if a.drag is not None else world._drag) for a in agents),
         u_multiplier=tuple(float(a.u_multiplier) for a in agents), u_range=tuple(float(a.u_range) for a in agents),
         max_speed=tuple(scalar(a.max_speed) for a in agents), v_range=tuple(scalar(a.v_range) for a in agents),
+        f_range=tuple(scalar(a.f_range) for a in agents),
+        velocity_control=tuple(getattr(a, "controller", None) is not None for a in agents),
     )
+
+
+def action_norm_limit(env: EnvBase) -> float | None:
+    """The radius of the disc a scenario clamps each agent's 2-D action to, or None for the box.
+
+    Executes the box's corner (1, 1) once for every agent and reads the executed action
+    (:class:`WorldState`): a clamp to a disc of radius R < sqrt(2) returns the corner scaled
+    to norm R, along the same direction. Anything else (the corner itself, a delay queue's
+    zeros, a random disturbance) is read as the box. Steps ``env`` (build a probe env for it)."""
+    spec = env.full_action_spec[keys.ACTION]
+    if spec.shape[-1] != 2:
+        return None
+    tensordict = env.reset()
+    tensordict.set(keys.ACTION, torch.ones(spec.shape, dtype=spec.dtype, device=spec.device))
+    executed = env.step(tensordict).get(("next", *keys.EXECUTED_ACTION), None)
+    if executed is None:
+        return None
+    norm = torch.linalg.vector_norm(executed, dim=-1)
+    along = executed.sum(-1) / (math.sqrt(2) * norm.clamp(min=1e-12))  # cosine to the corner's direction
+    if bool((along > 1 - 1e-6).all() and (norm > 0.1).all() and (norm < math.sqrt(2) * (1 - 1e-4)).all()):
+        return float(norm.min())
+    return None
+
+
+def _top_speeds(geometry: WorldGeometry, i: int) -> list[float]:
+    """Agent i's speed caps: ``max_speed``, ``v_range`` and, with drag, the terminal speed of full
+    control force, u_range * u_multiplier / mass * dt / drag (VMAS's integrator v <- (1 - drag) v + F / m dt)."""
+    caps = [v for v in (geometry.max_speed[i], geometry.v_range[i]) if v is not None]
+    if geometry.drag[i] > 0:
+        force = geometry.u_range[i] * geometry.u_multiplier[i]
+        caps.append(force / geometry.mass[i] * geometry.dt / geometry.drag[i])
+    return caps
+
+
+def braking_share(geometry: WorldGeometry) -> float:
+    """The least share of its top speed an agent sheds in one step of full braking: drag plus
+    F / m * dt / v_top, where F is the force clamp ``f_range`` for an agent a velocity controller
+    drives (its action is a velocity) and the control force u_range * u_multiplier (at most
+    ``f_range``) otherwise; 1 where nothing bounds it. A barrier that lets a row's gap close by
+    more than this share per step can bring an agent to the margin faster than it can stop there
+    (VMAS give_way: 1.1 / 1 * 0.05 / 0.5 = 0.11; passage and simple_spread: 0.25 + 0.25 = 0.5)."""
+    share = 1.0
+    for i in range(geometry.n_agents):
+        caps = _top_speeds(geometry, i)
+        f_range = geometry.f_range[i] if geometry.f_range else None
+        control = None if geometry.velocity_control and geometry.velocity_control[i] \
+            else geometry.u_range[i] * geometry.u_multiplier[i]
+        forces = [f for f in (control, f_range) if f is not None]
+        if caps and forces:
+            share = min(share, geometry.drag[i] + min(forces) / geometry.mass[i] * geometry.dt / min(caps))
+    return share
 
 
 def one_step_reach(geometry: WorldGeometry) -> float:
     """The farthest any agent can move in one step, from the world's constants: dt times its top
-    speed, the least of its speed cap (``max_speed``, ``v_range``) and, with drag, the terminal
-    speed of full control force, u_range * u_multiplier / mass * dt / drag (VMAS's integrator
-    v <- (1 - drag) v + F / m dt). A task with neither a cap nor drag has no bound: refused."""
+    speed, the least of its speed caps (:func:`_top_speeds`). A task with neither a cap nor drag
+    has no bound: refused."""
     reach = 0.0
     for i in range(geometry.n_agents):
-        caps = [v for v in (geometry.max_speed[i], geometry.v_range[i]) if v is not None]
-        if geometry.drag[i] > 0:
-            force = geometry.u_range[i] * geometry.u_multiplier[i]
-            caps.append(force / geometry.mass[i] * geometry.dt / geometry.drag[i])
+        caps = _top_speeds(geometry, i)
         if not caps:
             raise ValueError("one_step_reach: an agent has no speed cap and the world no drag, so one step's reach "
                              "is unbounded; set the margins explicitly (safety.margin, safety.obstacle_margin, "

@@ -21,6 +21,7 @@ import math
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import Transform
 
@@ -70,6 +71,14 @@ class SafetyLayer(TensorDictModuleBase):
             pairs (agents against obstacles or the arena, :mod:`safe_torchrl.obstacles`), read
             from ``state_key`` and the step's ``("world", "segments")``. With them,
             ``model`` and ``constraint`` may be None (no agent-agent rows).
+        action_norm: the radius of the disc the env clamps each agent's 2-D action to (units of
+            the box; a task's ``WorldGeometry.action_norm``), or None (default) when the env
+            executes the whole box. The QP then keeps each agent's action in the regular octagon
+            inscribed in that disc (the box narrowed to ``action_norm * cos(pi / 8)`` and four
+            diagonal rows per agent, never slackened in effect: their multiplier is far below
+            ``rho``), where the env's clamp leaves the action as the QP chose it; in the box's
+            corners the clamp would shorten the move the rows asked for. With the box only.
+        static_decay: ``decay`` for the static rows (None, default: ``decay``).
         static_error_margin: ``error_margin`` for the static rows (default 0: their shared model's
             error is ~1e-4, and a reserve on both walls of a narrow corridor makes the two rows
             contradict each other).
@@ -91,7 +100,7 @@ class SafetyLayer(TensorDictModuleBase):
                  rho: float = 500.0, low: float | None = None, high: float | None = None, solver: str = "batched",
                  decay: float = 1.0, disturbance: float = 0.0, error_margin: float = 0.0,
                  differentiable: bool = False, on_infeasible: str = "raw", state_key=None, static_rows=(),
-                 static_error_margin: float = 0.0, action_box: bool = True,
+                 static_error_margin: float = 0.0, static_decay: float | None = None, action_box: bool = True, action_norm: float | None = None,
                  observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
@@ -138,6 +147,13 @@ class SafetyLayer(TensorDictModuleBase):
         if not (math.isfinite(static_error_margin) and static_error_margin >= 0):
             raise ValueError(f"SafetyLayer: static_error_margin={static_error_margin}; it must be a finite value >= 0.")
         self.static_error_margin = float(static_error_margin)
+        if static_decay is not None and not 0 < static_decay <= 1:
+            raise ValueError(f"SafetyLayer: static_decay={static_decay}; it must be in (0, 1] (None: decay).")
+        self.static_decay = self.decay if static_decay is None else float(static_decay)
+        if action_norm is not None and not (math.isfinite(action_norm) and action_norm > 0):
+            raise ValueError(f"SafetyLayer: action_norm={action_norm!r}; the disc's radius must be a finite value > 0 "
+                             "(None: the env executes the whole box).")
+        self.action_norm = None if action_norm is None else float(action_norm)
         self.observation_key, self.action_key = observation_key, action_key
         self.raw_action_key, self.slack_key = raw_action_key, slack_key
         self.infeasible_key, self.intervention_key = infeasible_key, intervention_key
@@ -213,8 +229,13 @@ class SafetyLayer(TensorDictModuleBase):
             segments = tensordict.get(keys.SEGMENTS, None) if self.static_constraints else None
             G, h = self.linearized_constraints(flat(observation), flat(state), flat(segments))
         box = (self.low, self.high) if self.action_box else (None, None)
+        if self.action_box and self.action_norm is not None:
+            box = (max(self.low, -self.action_norm * OCTAGON), min(self.high, self.action_norm * OCTAGON))
+            G, h = octagon_rows(G, h, agent_shape[0], self.action_norm)
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=box[0], high=box[1], solver=self.solver, on_infeasible=self.on_infeasible)
+        if result.slack.shape[-1] != self.num_rows:  # the octagon's rows are the action set, not constraints
+            result = result._replace(slack=result.slack[..., : self.num_rows])
         if not self.action_box:
             result = result._replace(action=result.action.clamp(self.low, self.high))
         if result.status is not None:  # counted on the device: no host sync per step (bincount would sync)
@@ -259,11 +280,27 @@ class SafetyLayer(TensorDictModuleBase):
                 h = torch.where(rows.active, h, torch.ones_like(h))
             blocks.append((G, h))
         for static, model in zip(self.static_constraints, self.static_models):
-            blocks.append(model.linearized_constraints(static, state, segments, self.decay, self.disturbance,
+            blocks.append(model.linearized_constraints(static, state, segments, self.static_decay, self.disturbance,
                                                        self.static_error_margin))
         if len(blocks) == 1:
             return blocks[0]
         return torch.cat([G for G, _ in blocks], 1), torch.cat([h for _, h in blocks], 1)
+
+
+OCTAGON = math.cos(math.pi / 8)  # the inscribed regular octagon's inradius, per unit of the disc's radius
+
+
+def octagon_rows(G: Tensor, h: Tensor, n_agents: int, radius: float) -> tuple[Tensor, Tensor]:
+    """(G, h) with four rows per agent appended, n . a_i <= radius cos(pi/8) for n = (+-1, +-1)/sqrt(2):
+    with the box narrowed to radius cos(pi/8), the regular octagon inscribed in the disc |a_i| <= radius."""
+    if G.shape[-1] != 2 * n_agents:
+        raise ValueError(f"SafetyLayer: action_norm needs 2-D actions per agent; the joint action has {G.shape[-1]} "
+                         f"values for {n_agents} agents (set action_norm=None).")
+    normals = G.new_tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]) / math.sqrt(2.0)
+    rows = torch.block_diag(*[normals] * n_agents)  # [4N, 2N]
+    batch = G.shape[0]
+    bound = h.new_full((batch, rows.shape[0]), radius * OCTAGON)
+    return torch.cat([G, rows.expand(batch, -1, -1)], 1), torch.cat([h, bound], 1)
 
 
 class SafetyTransform(Transform):
