@@ -154,8 +154,12 @@ class SafetyConfig:
     # radius plus one step's reach
     obstacle_margin: Optional[float] = None
     arena_margin: Optional[float] = None  # arena: the distance kept from the centre to the bounds; null: as above
-    obstacle_k: int = 2  # agent_obstacle: rows per agent, for its nearest obstacle segments
-    rho: float = 500.0  # against 1/2 ||safe - raw||^2: the authors' code's 1000 is safety=paper_soft's
+    # agent_obstacle: rows per agent, for its nearest obstacle segments; 4, not 2: where boxes or walls meet,
+    # up to 4 segments are within reach, and with 2 rows the one ahead gets its row too late to stop for it
+    obstacle_k: int = 4
+    # against 1/2 ||safe - raw||^2: the authors' code's 1000 is safety=paper_soft's; a task preset may set
+    # its own (conf/env/give_way.yaml: 5000), which safety=soft keeps
+    rho: float = 500.0
     # keep the action box [-1, 1] in the QP; false (safety=paper_soft: the authors' soft QP has none): the QP
     # is solved without it and its answer clipped to the env's action range, which VMAS enforces
     action_box: bool = True

@@ -464,3 +464,51 @@ def test_a_layer_without_the_action_box_clips_the_unboxed_projection():
     assert beyond.any()  # the unboxed answer leaves the box on some instance ...
     with_box = flat(boxed(td.clone()).get(keys.ACTION)).double()
     assert not torch.allclose(safe[beyond], with_box[beyond], atol=1e-3)  # ... where the box changes the answer
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_with_an_action_disc_the_layer_solves_the_qp_over_the_inscribed_octagon(soft):
+    """The answer of a layer told that the env clamps actions to a disc is cvxpy's over that
+    disc's inscribed regular octagon (built here from its 8 vertices on the circle), and lies in
+    the disc, where the env's clamp leaves it as the QP chose it."""
+    import cvxpy as cp
+
+    g = known_g()
+    layer = SafetyLayer(constant_model(g), CollisionAvoidance(N_AGENTS, MARGIN), soft=soft, rho=50.0,
+                        on_infeasible="least_violation", action_norm=1.0)
+    env = make_env(6, max_steps=5, seed=3, init="unsafe")
+    td = env.reset()
+    raw = torch.randn(6, N_AGENTS, 2, generator=torch.Generator().manual_seed(1)) * 2
+    td.set(keys.ACTION, raw.clamp(-1, 1))
+    out = layer(td.clone())
+    safe = out[keys.ACTION]
+    assert (torch.linalg.vector_norm(safe, dim=-1) <= 1 + 1e-6).all()
+    assert (torch.linalg.vector_norm(raw.clamp(-1, 1), dim=-1) > 1.2).any()  # some raw actions leave the disc
+    assert out[keys.SLACK].shape[-1] == K  # the octagon's rows are not constraint rows
+    G, h = expected_G_h(td[keys.OBSERVATION], g)
+    angles = torch.pi / 8 + torch.arange(8) * torch.pi / 4
+    vertices = torch.stack([angles.cos(), angles.sin()], -1).double()  # on the unit circle
+    edges = [(vertices[k], vertices[(k + 1) % 8]) for k in range(8)]
+    compared = 0
+    for b in range(6):
+        a, s = cp.Variable(2 * N_AGENTS), cp.Variable(K, nonneg=True)
+        rows = [G[b].double().numpy() @ a <= h[b].double().numpy() + (s if soft else 0)]
+        for i in range(N_AGENTS):  # each edge's outward normal: the vertex pair's midpoint direction
+            for p, q in edges:
+                n = ((p + q) / 2).numpy()
+                rows.append(n @ a[2 * i:2 * i + 2] <= float(n @ p.numpy()))
+        target = raw[b].clamp(-1, 1).reshape(-1).double().numpy()
+        objective = 0.5 * cp.sum_squares(a - target) + (50.0 * cp.sum(s) if soft else 0)
+        problem = cp.Problem(cp.Minimize(objective), rows)
+        problem.solve(solver=cp.CLARABEL)
+        if problem.status != "optimal":
+            assert not soft and bool(out[keys.INFEASIBLE][b])
+            continue
+        compared += 1
+        torch.testing.assert_close(safe[b].reshape(-1).double(), torch.from_numpy(a.value), atol=2e-4, rtol=0)
+    assert compared >= 3
+
+
+def test_a_bad_action_norm_is_refused_by_value():
+    with pytest.raises(ValueError, match="action_norm=-1.0"):
+        SafetyLayer(constant_model(known_g()), CollisionAvoidance(N_AGENTS, MARGIN), action_norm=-1.0)

@@ -193,3 +193,48 @@ def test_navigation_overrides_reach_the_fit_and_a_vmas_task_keeps_its_own_settin
     assert env.full_action_spec[keys.ACTION].shape == (2, 4, 2)
     assert env.observation_spec[keys.OBSERVATION].shape[-1] == 4 + 2 * 4 + 2 * 3  # VMAS's own observation
     env.close()
+
+
+def test_the_probe_finds_give_way_s_action_disc_and_only_there():
+    assert task_geometry(_cfg("env=give_way").env).action_norm == pytest.approx(1.0)
+    for task in ("passage", "simple_spread"):
+        assert task_geometry(_cfg(f"env={task}").env).action_norm is None
+    assert task_geometry(_cfg(*OWN_TASK).env).action_norm is None
+    assert task_geometry(_cfg().env).action_norm is None  # navigation: the box
+
+
+def test_on_give_way_the_env_executes_the_layer_s_action_unchanged(tmp_path):
+    """give_way clamps each desired velocity to a disc: behind the layer the executed action
+    (read from the simulator) is the layer's, also where the noisy raw action left the disc."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from safe_torchrl.builders import build_parts
+
+    parts = build_parts(_cfg("env=give_way", "safety=soft", "env.num_envs=8", cache=tmp_path / "cache"))
+    with set_exploration_type(ExplorationType.RANDOM):
+        rollout = parts.env.rollout(30, parts.policy, break_when_any_done=False)
+    assert (torch.linalg.vector_norm(rollout[keys.RAW_ACTION], dim=-1) > 1.05).any()
+    torch.testing.assert_close(rollout["next", *keys.EXECUTED_ACTION], rollout[keys.ACTION], atol=1e-5, rtol=0)
+
+
+def test_the_static_rows_decay_is_capped_by_the_task_s_braking_share():
+    from safe_torchrl.envs.tasks import static_rows_decay
+    from safe_torchrl.envs.world import braking_share
+
+    give_way = _cfg("env=give_way", "safety=soft")
+    # the velocity controller's force clamp 1.1 (mass 1) sheds 1.1 * 0.05 of the top speed 0.5 per step
+    assert braking_share(task_geometry(give_way.env)) == pytest.approx(1.1 * 0.05 / 0.5)
+    assert static_rows_decay(give_way) == pytest.approx(0.11)
+    assert static_rows_decay(_cfg("env=give_way", "safety=soft", "safety.static_decay=0.3")) == 0.3
+    # drag 0.25 and the terminal speed of full force: 0.25 + 0.25; soft's decay 0.5 is kept
+    assert braking_share(task_geometry(_cfg("env=passage").env)) == pytest.approx(0.5)
+    assert static_rows_decay(_cfg("env=passage", "safety=hard")) == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="safety.static_decay"):
+        validate(_cfg("env=give_way", "safety.static_decay=0"))
+
+
+def test_a_task_preset_sets_rho_and_a_safety_preset_that_names_rho_wins():
+    assert _cfg("env=give_way", "safety=soft").safety.rho == 5000.0
+    assert _cfg("env=give_way", "safety=paper_soft").safety.rho == 1000.0
+    assert _cfg("safety=soft").safety.rho == 500.0
+    assert _cfg("env=give_way", "safety=soft", "safety.rho=700").safety.rho == 700.0

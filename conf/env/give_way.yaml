@@ -12,8 +12,8 @@
 #     it (WorldGeometry.action_norm) and keeps actions in the octagon inscribed in it;
 #   - the static rows' decay is the braking share 0.11 (the controller's force 1.1, dt 0.05, top
 #     speed 0.5: one step of full braking sheds 11% of the top speed), not soft's 0.5;
-#   - obstacle_k 4: in the corridor both walls are the two nearest segments, and the wall ahead
-#     would get its row only within 0.21 of the agent, too late to stop from full speed;
+#   - 4 wall rows per agent (safety.obstacle_k's default): with 2, in the corridor both walls are the
+#     two nearest segments, and the wall ahead gets its row only within 0.21, too late to stop;
 #   - rho 5000: at 500 the soft QP still pays slack on the corridor's two wall rows.
 env:
   task: vmas
@@ -31,5 +31,4 @@ safety:
   constraints: [agent_agent, agent_obstacle]
   margin: null
   obstacle_margin: null
-  obstacle_k: 4
   rho: 5000.0
