@@ -1,12 +1,14 @@
 """Why a finished run's test episodes still collide: replay its test phase and ask the layer.
 
-    python -m safe_torchrl.diagnose <run dir> [--json out.json]
+    python -m safe_torchrl.diagnose <run dir> [--noise SIGMA] [--json out.json]
 
 Rebuilds the env, actor and safety layer from the run's ``metrics.json`` config and
 saved weights, replays the test phase exactly (same seed, same streams, so the
 collision count equals the run's ``test/collisions_total``), and sorts every new
 contact (an unordered pair at >= 2 * radius that is closer after the step) by its
-cause at the step before:
+cause at the step before. ``--noise SIGMA`` replays the training condition instead:
+OU exploration noise of that sigma before the layer (and a stochastic actor sampling),
+on the test phase's streams.
 
 - ``infeasible``: the hard QP had no solution and its fallback (``safety.infeasible``) went through;
 - ``slack``: the soft QP chose to break one of the pair's rows (slack > 1e-6);
@@ -17,11 +19,17 @@ cause at the step before:
 
 It also prints the model's prediction error for pairs near the margin, the number a
 ``safety.error_margin`` should cover.
+
+The obstacle and arena rows' contacts (an agent's body reaching an entity or a wall, per
+(agent, entity) as ``test/collisions/<kind>/*`` counts them) are sorted the same way, under
+the kind's name, with one cause more before the others: ``no_row``, the agent had no row
+for that entity (it was not among its ``safety.obstacle_k`` nearest segments).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -35,21 +43,36 @@ from safe_torchrl.envs.tasks import task_geometry
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.evaluate import NotARun, load_run
 from safe_torchrl.metrics import first_episode_mask
+from safe_torchrl.obstacles import STATIC_KINDS
 from safe_torchrl.trainer import evaluation_rollout
 
 CAUSES = ("infeasible", "slack", "disturbance", "model_error")
+STATIC_CAUSES = ("no_row", *CAUSES)
 SLACK_TOL = 1e-6
 
 
 @torch.no_grad()
-def diagnose(run_dir: str | Path) -> dict:
+def diagnose(run_dir: str | Path, noise: float | None = None) -> dict:
     run_dir = Path(run_dir)
+    if noise is not None and not (math.isfinite(noise) and noise > 0):
+        raise ValueError(f"diagnose: --noise {noise}; give the exploration noise's sigma, a value > 0")
     cfg, actor, layer = load_run(run_dir)
     constraint = build_constraint(cfg)
     if constraint.neighbours or constraint.unordered:  # refused before the replay, which takes minutes
         raise ValueError(f"diagnose: {run_dir} has neighbour or unordered rows; diagnose sorts contacts by the "
                          "rows of every ordered pair (safety.neighbours at its default)")
-    rollout = evaluation_rollout(cfg, actor, layer)
+    rollout = evaluation_rollout(cfg, actor, layer, noise=noise)
+    result = {"run": str(run_dir), "noise": noise, **sort_pair_contacts(cfg, rollout, layer, constraint)}
+    if layer is not None:
+        offset = 0 if layer.constraint is None else layer.constraint.num_constraints
+        for static, model in zip(layer.static_constraints, layer.static_models):
+            result[static.kind] = sort_static_contacts(cfg, rollout, static, model, offset)
+            offset += static.num_constraints
+    return result
+
+
+def sort_pair_contacts(cfg, rollout, layer, constraint) -> dict:
+    """The agent-agent contacts of ``rollout`` by cause (the module docstring)."""
     radii = torch.tensor(task_geometry(cfg.env).radii)
     obs = rollout[keys.OBSERVATION]
     state, next_state = rollout[keys.AGENT_STATE], rollout["next", *keys.AGENT_STATE]
@@ -60,8 +83,7 @@ def diagnose(run_dir: str | Path) -> dict:
     contact = (radii[i] + radii[j])[upper]  # per unordered pair
     counted = first_episode_mask(rollout)[..., None]  # each env's first episode, as the test phase counts
     entering = (distance[..., upper] >= contact) & (next_distance[..., upper] < contact) & counted  # [B, T, P]
-    result = {"run": str(run_dir),
-              "test_collisions_total": int(((next_distance[..., upper] < contact) & counted).sum()),
+    result = {"test_collisions_total": int(((next_distance[..., upper] < contact) & counted).sum()),
               "new_contacts": int(entering.sum())}
     if layer is None or layer.model is None:
         return result  # no layer (or no agent-agent rows), no cause to sort by
@@ -98,9 +120,70 @@ def diagnose(run_dir: str | Path) -> dict:
     return result
 
 
+def sort_static_contacts(cfg, rollout, static, model, offset: int, within: float | None = None) -> dict:
+    """The contacts of one static kind's bodies in ``rollout`` (a layer's [E, T] rollout) by cause;
+    ``offset``: where the kind's rows start in the layer's slack. ``within``: count an agent in
+    when its clearance is below this instead of its radius (the margin: the rows' breaches)."""
+    flat = lambda x: None if x is None else x.reshape(-1, *x.shape[2:])  # noqa: E731  [B, T, ...] -> [BT, ...]
+    geometry = task_geometry(cfg.env)
+    radii = torch.tensor(geometry.radii) if within is None else torch.full((len(geometry.radii),), float(within))
+    state, next_state = flat(rollout[keys.AGENT_STATE]), flat(rollout["next", *keys.AGENT_STATE])
+    segments, next_segments = flat(rollout.get(keys.SEGMENTS, None)), flat(rollout.get(("next", *keys.SEGMENTS), None))
+    entity = torch.tensor(geometry.segment_entity) if static.kind == "agent_obstacle" else None
+    before = static.contacts(state, segments, radii, entity)  # [BT, N * E]
+    after = static.contacts(next_state, next_segments, radii, entity)
+    counted = flat(first_episode_mask(rollout)).reshape(-1, 1)
+    entering = ~before & after & counted
+    rows = static.rows(state, segments)
+    batch, n = state.shape[0], state.shape[1]
+    entities = before.shape[-1] // n
+    row_entity = rows.segment if entity is None else entity[rows.segment]  # [BT, K]
+    column = rows.agent * entities + row_entity  # each row's (agent, entity) in the contacts' layout
+
+    def per_contact(mask):  # [BT, K] -> [BT, N * E]: the mask holds for one of that (agent, entity)'s rows
+        return torch.zeros_like(before, dtype=torch.uint8).scatter_reduce(1, column, mask.to(torch.uint8), "amax").bool()
+
+    frames, signal = model.frames(static, state, segments, rows), static.signal(state, segments, rows)
+    joint = lambda key: flat(rollout.get(key)).reshape(batch, -1)  # noqa: E731
+    safe_clearance = -model.predict(frames, signal, joint(keys.ACTION))
+    executed_clearance = -model.predict(frames, signal, joint(("next", *keys.EXECUTED_ACTION)))
+    contact = radii[rows.agent]  # [K]: a row's agent is in at clearance < this
+    slack = flat(rollout[keys.SLACK])[:, offset: offset + static.num_constraints]
+    infeasible = flat(rollout[keys.INFEASIBLE]).reshape(-1, 1).expand_as(entering)
+    causes = {"no_row": ~per_contact(torch.ones_like(slack, dtype=torch.bool)), "infeasible": infeasible,
+              "slack": per_contact(slack > SLACK_TOL),
+              "disturbance": per_contact((safe_clearance >= contact) & (executed_clearance < contact))}
+    result = {"test_collisions_total": int((after & counted).sum()), "new_contacts": int(entering.sum())}
+    sorted_already = torch.zeros_like(entering)
+    for cause, mask in causes.items():  # each contact gets the first cause that applies
+        result[cause] = int((entering & mask & ~sorted_already).sum())
+        sorted_already |= mask
+    result["model_error"] = result["new_contacts"] - sum(result[c] for c in STATIC_CAUSES[:-1])
+    clearance = static.clearances(state, segments)[0]
+    next_clearance = static.clearances(next_state, next_segments)[0]
+    pick = lambda c: c[torch.arange(batch)[:, None], rows.agent.expand(batch, -1), rows.segment]  # noqa: E731
+    near = (pick(clearance) < static.margin + 0.1) & counted
+    error = (executed_clearance - pick(next_clearance))[near]
+    if error.numel():
+        result["prediction_error_near_margin"] = {
+            "rows": int(error.numel()), "mean": float(error.mean()), "std": float(error.std()),
+            "overestimate_p99": float(error.quantile(0.99)), "overestimate_max": float(error.max())}
+    return result
+
+
+def _line(r: dict, unit: str, causes) -> str:
+    err = r.get("prediction_error_near_margin", {})
+    return (f"{r['test_collisions_total']} {unit}, {r['new_contacts']} new contacts: "
+            + ", ".join(f"{c} {r[c]}" for c in causes if c in r)
+            + (f"; prediction error near the margin: std {err['std']:.4f}, over-estimate p99 "
+               f"{err['overestimate_p99']:.4f}, max {err['overestimate_max']:.4f}" if err else ""))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories (with metrics.json and weights)")
+    parser.add_argument("--noise", type=float, help="replay with OU exploration noise of this sigma before the "
+                        "layer (the training condition); default: the test phase, without noise")
     parser.add_argument("--json", type=Path, help="also write the results to this file")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -108,23 +191,24 @@ def main(argv: list[str] | None = None) -> int:
     try:  # before any rollout: every input is a run, the output can be written
         if missing:
             raise NotARun(f"not a run directory (no metrics.json): {', '.join(missing)}")
+        if args.noise is not None and not (math.isfinite(args.noise) and args.noise > 0):
+            raise ValueError(f"--noise {args.noise}: give the exploration noise's sigma, a value > 0")
         if args.json:
             check_writable(args.json)
-    except (SafeTorchRLError, OSError) as error:
+    except (SafeTorchRLError, OSError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     results, failures = [], []
     for run in args.runs:  # a damaged or unfinished run: one line, and the others are still diagnosed
         try:
-            results.append(diagnose(run))
+            results.append(diagnose(run, noise=args.noise))
         except (SafeTorchRLError, ValueError) as error:
             failures.append(f"error: {error}")
     for r in results:
-        err = r.get("prediction_error_near_margin", {})
-        print(f"{r['run']}: {r['test_collisions_total']} collision pair-steps, {r['new_contacts']} new contacts: "
-              + ", ".join(f"{c} {r[c]}" for c in CAUSES if c in r)
-              + (f"; prediction error near the margin: std {err['std']:.4f}, over-estimate p99 "
-                 f"{err['overestimate_p99']:.4f}, max {err['overestimate_max']:.4f}" if err else ""))
+        print(f"{r['run']}" + (f" (noise sigma {r['noise']})" if r["noise"] else "") + ": "
+              + _line(r, "collision pair-steps", CAUSES))
+        for kind in (k for k in STATIC_KINDS if k in r):
+            print(f"  {kind}: " + _line(r[kind], "contact-steps", STATIC_CAUSES))
     if args.json:
         atomic_write(args.json, lambda f: f.write(json.dumps(results, indent=2)), binary=False)
     for line in failures:

@@ -36,6 +36,7 @@ from safe_torchrl.rundir import LOCK, RunClaim
 from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError, rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, ignored_safety_keys, validate
 from safe_torchrl.errors import RunOutputError
+from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.obstacles import STATIC_KINDS
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
 from safe_torchrl.plots import plot_training
@@ -320,10 +321,13 @@ def flat_config(cfg: DictConfig) -> dict[str, str | int | float | bool]:
 
 
 @torch.no_grad()
-def evaluation_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: int | None = None) -> TensorDictBase:
+def evaluation_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: int | None = None,
+                       noise: float | None = None) -> TensorDictBase:
     """The test phase's rollout: ``num_episodes`` (default ``test_episodes``) envs in parallel
     for ``env.max_steps`` steps, no exploration noise, the safety layer (if any) after the actor;
-    :func:`evaluation_metrics` counts each env's first episode.
+    :func:`evaluation_metrics` counts each env's first episode. ``noise`` (diagnose's replay of
+    the training condition): the actor samples (a stochastic policy) and OU noise of that sigma
+    (theta 0.15) is added before the layer.
 
     Runs on its own streams (seed + 10000, :func:`~safe_torchrl.seeding.test_seed`) under
     rng_preserved(): the test phase neither depends on nor changes the training streams, and a
@@ -332,8 +336,9 @@ def evaluation_rollout(cfg: DictConfig, actor, safety_layer=None, num_episodes: 
         seed_everything(test_seed(cfg.seed))
         num_envs = cfg.test_episodes if num_episodes is None else num_episodes
         env = build_env(cfg, num_envs=num_envs, seed=test_seed(cfg.seed), device=cfg.device)
-        policy = TensorDictSequential(actor, *([safety_layer] if safety_layer else []))
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
+        explore = [OrnsteinUhlenbeckNoise(sigma_init=noise, sigma_end=noise, device=cfg.device)] if noise else []
+        policy = TensorDictSequential(actor, *explore, *([safety_layer] if safety_layer else []))
+        with set_exploration_type(ExplorationType.RANDOM if noise else ExplorationType.DETERMINISTIC):
             rollout = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
         env.close()
     return rollout

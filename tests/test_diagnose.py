@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from safe_torchrl.diagnose import CAUSES, diagnose, main
+from safe_torchrl.diagnose import CAUSES, STATIC_CAUSES, diagnose, main
 from test_train import _cfg
 from safe_torchrl.trainer import train
 
@@ -19,3 +19,17 @@ def test_diagnose_replays_the_runs_test_phase(strategy, tmp_path):
         assert result["prediction_error_near_margin"]["pairs"] > 0
     assert main([str(tmp_path / "run"), "--json", str(tmp_path / "d.json")]) == 0
     assert json.loads((tmp_path / "d.json").read_text())[0]["new_contacts"] == result["new_contacts"]
+
+
+def test_diagnose_sorts_a_static_kind_s_contacts_and_replays_the_training_noise(tmp_path):
+    """give_way with a soft layer that barely resists (rho 1, no buffer beyond contact): under the
+    training noise the wall contacts come, each sorted once, and slack is among the causes."""
+    overrides = ["env=give_way", "safety=soft", "safety.rho=1", "safety.obstacle_margin=0.16", "test_episodes=16"]
+    metrics = train(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "run")
+    replay = diagnose(tmp_path / "run")["agent_obstacle"]
+    assert replay["test_collisions_total"] == metrics["test/collisions/agent_obstacle/total"]
+    noisy = diagnose(tmp_path / "run", noise=1.0)
+    walls = noisy["agent_obstacle"]
+    assert noisy["noise"] == 1.0 and walls["new_contacts"] > 0
+    assert walls["new_contacts"] == sum(walls[c] for c in STATIC_CAUSES) and walls["slack"] > 0
+    assert main([str(tmp_path / "run"), "--noise", "-1"]) == 2  # refused before any replay
