@@ -24,6 +24,11 @@ class Init(str, Enum):
     unsafe = "unsafe"
 
 
+class Observation(str, Enum):
+    paper = "paper"
+    nearest = "nearest"
+
+
 class TaskName(str, Enum):
     navigation = "navigation"
     vmas = "vmas"
@@ -97,6 +102,11 @@ class EnvConfig:
     # Half width of the square agents and goals are placed in; null: 1.0 * sqrt(n_agents / 3), the
     # paper's density at any team size (3 agents: the paper's [-1, 1]).
     spawn_half_width: Optional[float] = None
+    # paper: position, velocity, goal and the others' positions (4 + 2 + 2(N-1) values, one team size);
+    # nearest: velocity, goal and the env.observe_k nearest agents' relative position and velocity with a
+    # mask (4 + 5k values for any team size: a policy that deploys at another one)
+    observation: Observation = Observation.paper
+    observe_k: int = 4  # observation=nearest: neighbours each agent sees (padded and masked when fewer exist)
 
 
 @dataclass
@@ -399,11 +409,12 @@ def _check_navigation(env, safety) -> None:
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
     _check(env.spawn_half_width is None or env.spawn_half_width > 0, "env.spawn_half_width", env.spawn_half_width,
            "use a half width > 0, or null for the paper's density")
+    _check(env.observe_k >= 1, "env.observe_k", env.observe_k, "each agent must see at least 1 neighbour")
     _check_placement(env, safety)
 
 
 NAVIGATION_KEYS = ("init", "disturbance", "agent_radius", "u_multiplier", "max_speed", "collision_penalty",
-                   "goal_tolerance", "safe_separation", "spawn_half_width")
+                   "goal_tolerance", "safe_separation", "spawn_half_width", "observation", "observe_k")
 
 
 def _check_vmas_task(env) -> None:

@@ -1,7 +1,7 @@
 """Evaluate a saved run: its actor, under its own safety layer or another, with an optional video.
 
     python -m safe_torchrl.evaluate <run dir> [--episodes N] [--safety none|hard|soft]
-                                    [--device cpu|cuda] [--video] [--video-episodes 3]
+                                    [--device cpu|cuda] [--video] [--video-episodes 3] [--n-agents N]
 
 Rebuilds the env, the actor and the safety layer from the run's own ``metrics.json``
 config and saved weights, runs ``--episodes`` test episodes without exploration noise
@@ -11,7 +11,9 @@ beside them with the same ``test/*`` keys. ``--safety`` puts the same actor unde
 layer, with the run's constraint model (for a run trained without a layer, the model its
 config would fit, from the cache). ``--video`` writes ``eval.gif``: agents, goals, their
 collision radius, the layer's change to an action (grey: the policy's action, colour:
-the executed one) and every collision, marked where they happen.
+the executed one) and every collision, marked where they happen. ``--n-agents N`` deploys the
+run at another team size (:mod:`safe_torchrl.deploy`): eval.json then also holds
+``test/safety_rate``, ``test/reach_rate`` and ``test/step_s``, the wall time of one env step.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import math
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -36,7 +39,8 @@ from safe_torchrl.fitting import static_models
 from safe_torchrl.config import Strategy, as_str, run_schema, validate
 from safe_torchrl.builders import constraint_margins_or_default
 from safe_torchrl.collisions import ContactCounter
-from safe_torchrl.envs.tasks import task_geometry, task_label
+from safe_torchrl.deploy import TiledActor, deployment_config, deployment_rates
+from safe_torchrl.envs.tasks import task_geometry, task_label, team_size
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.store import load_constraint_model
 from safe_torchrl.seeding import test_seed
@@ -122,10 +126,13 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
 
 def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | None = None,
              device: str | None = None, video: bool = False, video_episodes: int = 3,
-             video_stride: int | None = None, video_format: str = "gif", allow_incomplete: bool = False) -> dict:
+             video_stride: int | None = None, video_format: str = "gif", allow_incomplete: bool = False,
+             n_agents: int | None = None) -> dict:
     """Run the evaluation, write ``eval.json`` (and ``eval.gif``) into the run directory, return the results."""
     if episodes is not None and episodes < 1:
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
+    if n_agents is not None and n_agents < 2:
+        raise ValueError(f"evaluate: --n-agents {n_agents}; deploy at least 2 agents")
     if video and video_episodes < 1:
         raise ValueError(f"evaluate: video_episodes={video_episodes}; draw at least 1 episode, or drop --video")
     if video and video_stride is not None and video_stride < 1:
@@ -139,9 +146,24 @@ def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | 
     episodes = cfg.test_episodes if episodes is None else episodes
     if episodes < 1:
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
+    deployed = {}
+    if n_agents is not None:
+        trained = team_size(cfg.env)
+        cfg = deployment_config(cfg, n_agents, episodes)
+        validate(cfg)
+        actor = TiledActor(actor, trained)
+        if layer is not None:
+            layer = build_safety_layer(cfg, layer.model, static=list(layer.static_models))
+        deployed = {"n_agents": n_agents, "trained_n_agents": trained, "spawn_half_width": cfg.env.spawn_half_width,
+                    "neighbours_k": cfg.safety.neighbours.k}
+    start = time.perf_counter()
     rollout = evaluation_rollout(cfg, actor, layer, episodes)
+    seconds = time.perf_counter() - start
     results = {"run": str(run_dir), "episodes": episodes, "safety": as_str(cfg.safety.strategy),
-               "device": cfg.device, "seed": test_seed(cfg.seed), **evaluation_metrics(cfg, rollout)}
+               "device": cfg.device, "seed": test_seed(cfg.seed), **deployed, **evaluation_metrics(cfg, rollout)}
+    if n_agents is not None:
+        results.update(deployment_rates(cfg, rollout))
+        results["test/step_s"] = seconds / int(cfg.env.max_steps)
     if video:
         results["video"] = str(write_video(rollout.to("cpu"), cfg, run_dir / f"eval.{video_format}", video_episodes,
                                            stride=video_stride))
@@ -283,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--video-episodes", type=int, default=3, help="episodes in the video (default 3)")
     parser.add_argument("--video-stride", type=int, help=f"draw every n-th step (default: at most {MAX_FRAMES} frames)")
     parser.add_argument("--video-format", choices=["gif", "mp4"], default="gif", help="mp4 needs ffmpeg")
+    parser.add_argument("--n-agents", type=int, help="deploy at this team size (a run trained with "
+                        "env.observation=nearest and a pairwise model): the arena at the training density")
     parser.add_argument("--allow-incomplete", action="store_true",
                         help="evaluate a run whose status is not 'completed' (failed, or still running)")
     args = parser.parse_args(argv)
@@ -293,7 +317,8 @@ def main(argv: list[str] | None = None) -> int:
             check_writable(args.run / "eval.json")
         results = evaluate(args.run, episodes=args.episodes, safety=args.safety, device=args.device,
                            video=args.video, video_episodes=args.video_episodes, video_stride=args.video_stride,
-                           video_format=args.video_format, allow_incomplete=args.allow_incomplete)
+                           video_format=args.video_format, allow_incomplete=args.allow_incomplete,
+                           n_agents=args.n_agents)
     except (SafeTorchRLError, ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -44,3 +44,81 @@ def test_evaluate_refuses_what_is_not_a_run_or_a_missing_device(soft_run, tmp_pa
         evaluate(tmp_path)
     with pytest.raises(ValueError, match="device"):
         evaluate(soft_run[0], device="cuda:7")
+
+
+def test_the_nearest_observation_has_one_size_for_every_team_and_sees_the_nearest_first():
+    import torch
+
+    from safe_torchrl import keys
+    from safe_torchrl.envs.navigation import make_env
+
+    for n in (2, 3, 9):
+        env = make_env(3, n_agents=n, observation="nearest", observe_k=4, seed=n)
+        td = env.rand_step(env.reset())["next"]
+        obs, state = td[keys.OBSERVATION], td[keys.AGENT_STATE]
+        assert obs.shape == (3, n, 4 + 5 * 4) == env.observation_spec[keys.OBSERVATION].shape
+        rel = state[..., None, :, :] - state[..., :, None, :]  # [E, N (agent), N (other), 4]
+        distance = torch.linalg.vector_norm(rel[..., :2], dim=-1) + torch.eye(n) * 1e9
+        order = distance.argsort(-1)[..., : min(4, n - 1)]
+        expected = torch.cat([rel.gather(2, order[..., None].expand(-1, -1, -1, 4)),
+                              torch.ones(*order.shape, 1)], -1).flatten(2)
+        torch.testing.assert_close(obs[..., :2], state[..., 2:4])  # the own velocity, no position
+        torch.testing.assert_close(obs[..., 4: 4 + expected.shape[-1]], expected)
+        assert (obs[..., 4 + expected.shape[-1]:] == 0).all()  # padding, mask 0, where fewer than 4 exist
+        env.close()
+
+
+@pytest.fixture(scope="module")
+def deployable_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("deploy")
+    train(_cfg("safety=soft", "env.observation=nearest", "safety.model.kind=pairwise", cache=tmp / "cache"),
+          tmp / "run")
+    return tmp / "run"
+
+
+def test_a_nearest_observation_run_deploys_at_another_team_size(deployable_run):
+    results = evaluate(deployable_run, n_agents=8, episodes=3)
+    stored = json.loads((deployable_run / "eval.json").read_text())
+    assert stored["n_agents"] == 8 and stored["trained_n_agents"] == 3 and stored["neighbours_k"] == 4
+    assert 0 <= results["test/safety_rate"] <= 1 and 0 <= results["test/reach_rate"] <= 1
+    assert results["test/episodes"] == 3 and results["test/step_s"] > 0
+    assert main([str(deployable_run), "--n-agents", "1"]) == 2
+
+
+def test_the_tiled_actor_gives_agent_i_the_training_actor_i_mod_n():
+    import torch
+    from tensordict import TensorDict
+
+    from safe_torchrl import keys
+    from safe_torchrl.algorithms.common import make_actor
+    from safe_torchrl.deploy import TiledActor
+
+    actor = make_actor(3, 24, 2, [8])
+    obs = torch.randn(5, 7, 24)
+    tiled = TiledActor(actor, 3)(TensorDict({keys.OBSERVATION: obs}, [5]))[keys.ACTION]
+    for i in range(7):
+        team = obs[:, [i - i % 3 + k if i - i % 3 + k < 7 else 0 for k in range(3)]]
+        own = actor(TensorDict({keys.OBSERVATION: team}, [5]))[keys.ACTION][:, i % 3]
+        torch.testing.assert_close(tiled[:, i], own)
+
+
+def test_the_rates_count_agents_that_touch_and_agents_at_their_goal():
+    import torch
+    from tensordict import TensorDict
+
+    from safe_torchrl import keys
+    from safe_torchrl.deploy import deployment_rates
+
+    state = torch.zeros(1, 2, 3, 4)
+    state[..., 0] = torch.tensor([0.0, 0.2, 2.0])  # agents 0 and 1 within 2 x 0.15 at both steps
+    obs = torch.zeros(1, 2, 3, 24)
+    obs[0, 1, 2, 2] = 0.5  # agent 2 ends 0.5 from its goal, the others on theirs
+    rollout = TensorDict({"next": {keys.AGENT_STATE: state, keys.OBSERVATION: obs,
+                                   "done": torch.zeros(1, 2, 1, dtype=torch.bool)}}, [1, 2])
+    rates = deployment_rates(_cfg(), rollout)
+    assert rates == {"test/safety_rate": pytest.approx(1 / 3), "test/reach_rate": pytest.approx(2 / 3)}
+
+
+def test_a_run_with_the_paper_s_observation_is_refused_naming_what_deploys(soft_run):
+    with pytest.raises(ValueError, match="env.observation=nearest"):
+        evaluate(soft_run[0], n_agents=8)

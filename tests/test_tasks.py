@@ -180,6 +180,8 @@ def test_margins_follow_the_one_step_reach_rule_where_null():
     (["env=give_way", "env.agent_radius=0.2"], "env.agent_radius=0.2", "env.scenario_kwargs"),
     (["env.scenario=give_way"], "env.scenario='give_way'", "set env.task=vmas"),
     (["env=vmas"], "env.scenario=None", "needs a scenario"),
+    (["env.observe_k=0"], "env.observe_k=0", "at least 1 neighbour"),
+    (["env=give_way", "env.observation=nearest"], "env.observation", "it is a setting of navigation"),
 ])
 def test_bad_task_settings_are_refused_at_start_up_by_name(overrides, key, fix):
     with pytest.raises(ValueError) as error:

@@ -25,13 +25,18 @@ from vmas.simulator.utils import ScenarioUtils
 from safe_torchrl import keys
 
 INITS = ("safe", "unsafe")
+OBSERVATIONS = ("paper", "nearest")
 
 
 class SafeNavigation(navigation.Scenario):
     """VMAS navigation with the paper's dynamics, reward, observation and case studies.
 
-    Observation of agent i (4 + 2 + 2(N-1) values): position, velocity, own goal
-    relative to the agent, the other agents' positions relative to the agent.
+    Observation of agent i (``observation="paper"``, 4 + 2 + 2(N-1) values): position,
+    velocity, own goal relative to the agent, the other agents' positions relative to the
+    agent. ``observation="nearest"`` (4 + 5k values, k = ``observe_k``, for any team size):
+    velocity, own goal relative to the agent, and for each of its k nearest others (nearest
+    first) the relative position, the relative velocity and a 1, zeros where fewer than k
+    others exist. No absolute position: a deployment at another team size grows the arena.
     """
 
     def make_world(self, batch_dim: int, device: torch.device, **kwargs) -> World:
@@ -46,7 +51,12 @@ class SafeNavigation(navigation.Scenario):
         self.disturbance = kwargs.pop("disturbance", 0.0)
         self.spawn_half_width = kwargs.pop("spawn_half_width", 1.0)
         self.u_range = kwargs.pop("u_range", 1.0)  # the action box [-u_range, u_range] per dimension
+        self.observation_mode = kwargs.pop("observation", "paper")
+        self.observe_k = kwargs.pop("observe_k", 4)
         ScenarioUtils.check_kwargs_consumed(kwargs)
+        if self.observation_mode not in OBSERVATIONS or self.observe_k < 1:
+            raise ValueError(f"SafeNavigation: observation={self.observation_mode!r}, observe_k={self.observe_k}; "
+                             f"choose one of {OBSERVATIONS} and observe_k >= 1.")
         if self.n_agents < 2:
             raise ValueError(f"SafeNavigation: n_agents={self.n_agents}; at least 2 agents are needed.")
         if self.init not in INITS:
@@ -71,6 +81,8 @@ class SafeNavigation(navigation.Scenario):
             world.add_agent(agent)
             agent.goal = Landmark(name=f"goal_{i}", collide=False, color=agent.color)
             world.add_landmark(agent.goal)
+        self._index = {id(agent): i for i, agent in enumerate(world.agents)}
+        self._nearest = None  # every agent's nearest-k observation, computed at agent 0's call
         return world
 
     def reset_world_at(self, env_index: int | None = None):
@@ -104,9 +116,34 @@ class SafeNavigation(navigation.Scenario):
         return -goal_l1 - self.collision_penalty * in_collision
 
     def observation(self, agent: Agent) -> torch.Tensor:
-        others = [a.state.pos - agent.state.pos for a in self.world.agents if a is not agent]
         goal = agent.goal.state.pos - agent.state.pos
+        if self.observation_mode == "nearest":
+            index = self._index[id(agent)]
+            if index == 0 or self._nearest is None:  # VMAS asks every agent in order after each step and reset
+                self._nearest = self._nearest_neighbours()
+            return torch.cat([agent.state.vel, goal, self._nearest[:, index]], dim=-1)
+        others = [a.state.pos - agent.state.pos for a in self.world.agents if a is not agent]
         return torch.cat([agent.state.pos, agent.state.vel, goal, *others], dim=-1)
+
+    def _nearest_neighbours(self, chunk: int = 128) -> torch.Tensor:
+        """[B, N, 5k]: each agent's k nearest others' relative position and velocity and a 1 (zeros
+        where fewer exist), over chunks of agents (no [B, N, N] tensor at once)."""
+        pos = torch.stack([a.state.pos for a in self.world.agents], 1)  # [B, N, 2]
+        vel = torch.stack([a.state.vel for a in self.world.agents], 1)
+        batch, n = pos.shape[:2]
+        k = min(self.observe_k, n - 1)
+        out = []
+        for start in range(0, n, chunk):
+            rel_pos = pos[:, None] - pos[:, start:start + chunk, None]  # [B, c, N, 2]
+            distance = torch.linalg.vector_norm(rel_pos, dim=-1)
+            own = torch.arange(start, min(start + chunk, n), device=pos.device)
+            distance[:, torch.arange(len(own)), own] = torch.inf
+            nearest = distance.topk(k, dim=-1, largest=False).indices[..., None].expand(-1, -1, -1, 2)  # [B, c, k, 2]
+            rel_vel = vel[:, None] - vel[:, start:start + chunk, None]
+            seen = torch.cat([rel_pos.gather(2, nearest), rel_vel.gather(2, nearest),
+                              pos.new_ones(*nearest.shape[:3], 1)], -1)  # [B, c, k, 5]
+            out.append(torch.nn.functional.pad(seen, (0, 0, 0, self.observe_k - k)).flatten(2))
+        return torch.cat(out, 1)
 
     def done(self) -> torch.Tensor:
         at_goal = [
@@ -135,6 +172,8 @@ def make_env(
     goal_tolerance: float = 0.02,
     safe_separation: float = 0.51,
     spawn_half_width: float | None = None,
+    observation: str = "paper",
+    observe_k: int = 4,
 ) -> TransformedEnv:
     """TorchRL ``VmasEnv`` on :class:`SafeNavigation`, ``num_envs`` vectorized, with a
     ``StepCounter`` that truncates episodes at ``max_steps`` and ``WorldState``
@@ -162,6 +201,7 @@ def make_env(
         goal_tolerance=goal_tolerance,
         safe_separation=safe_separation,
         spawn_half_width=arena_half_width(n_agents) if spawn_half_width is None else spawn_half_width,
+        observation=observation, observe_k=observe_k,
     )
 
 
@@ -175,6 +215,8 @@ def make_env_kwargs(env_cfg) -> dict:
         "u_multiplier": env_cfg.u_multiplier, "max_speed": env_cfg.max_speed,
         "collision_penalty": env_cfg.collision_penalty, "goal_tolerance": env_cfg.goal_tolerance,
         "safe_separation": env_cfg.safe_separation, "spawn_half_width": env_cfg.spawn_half_width,
+        "observation": str(getattr(env_cfg.get("observation", "paper"), "value", env_cfg.get("observation", "paper"))),
+        "observe_k": int(env_cfg.get("observe_k", 4)),
     }
 
 

@@ -1,0 +1,6 @@
+- env=give_way
+- safety=soft
+- seed=2
+- episodes=1000
+- threads=1
+- progress=False

@@ -1,0 +1,6 @@
+- env=passage
+- safety=none
+- seed=2
+- episodes=1000
+- threads=1
+- progress=False

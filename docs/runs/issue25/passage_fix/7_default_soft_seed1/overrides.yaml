@@ -1,0 +1,6 @@
+- env=passage
+- safety=soft
+- seed=1
+- episodes=1000
+- threads=1
+- progress=False
