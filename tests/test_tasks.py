@@ -207,16 +207,23 @@ def test_the_probe_finds_give_way_s_action_disc_and_only_there():
 
 def test_on_give_way_the_env_executes_the_layer_s_action_unchanged(tmp_path):
     """give_way clamps each desired velocity to a disc: behind the layer the executed action
-    (read from the simulator) is the layer's, also where the noisy raw action left the disc."""
+    (read from the simulator) is the layer's, also where the noisy raw action left the disc.
+    (give_way also zeroes a desired velocity below its min_input_norm, 0.08 of v_range 0.5: a
+    dead zone no QP can hold; there the agent executes 0, a stop.)"""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from safe_torchrl.builders import build_parts
+    from safe_torchrl.seeding import seed_everything
 
+    seed_everything(0)
     parts = build_parts(_cfg("env=give_way", "safety=soft", "env.num_envs=8", cache=tmp_path / "cache"))
     with set_exploration_type(ExplorationType.RANDOM):
         rollout = parts.env.rollout(30, parts.policy, break_when_any_done=False)
     assert (torch.linalg.vector_norm(rollout[keys.RAW_ACTION], dim=-1) > 1.05).any()
-    torch.testing.assert_close(rollout["next", *keys.EXECUTED_ACTION], rollout[keys.ACTION], atol=1e-5, rtol=0)
+    executed, safe = rollout["next", *keys.EXECUTED_ACTION], rollout[keys.ACTION]
+    moving = torch.linalg.vector_norm(safe, dim=-1) >= 0.08 / 0.5 + 1e-5
+    torch.testing.assert_close(executed[moving], safe[moving], atol=1e-5, rtol=0)
+    assert (executed[~moving] == 0).all()
 
 
 def test_the_static_rows_decay_is_capped_by_the_task_s_braking_share():

@@ -1,0 +1,7 @@
+- env=give_way
+- algo=iddpg
+- safety=hard
+- seed=2
+- episodes=1000
+- threads=1
+- progress=False
