@@ -3,7 +3,8 @@
 # agents with the nearest-k observation (experiment=scale: 1000 episodes, a pairwise model fitted on 3
 # agents, 4 nearest rows), without and with the soft layer, then deployed at 8 to 256 agents.
 #   bash docs/study_issue30.sh            # both steps
-#   bash docs/study_issue30.sh deploy     # the deployments only (the trained runs exist)
+#   bash docs/study_issue30.sh deploy     # the deployments only (the trained runs exist; done ones are kept)
+#   SIZES="8 16 32 64 128" bash docs/study_issue30.sh deploy   # these team sizes only
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -18,9 +19,11 @@ for run in $OUT/train/*/; do
   trained=$(basename "$run" | sed 's/.*_\(none\|soft\)_seed.*/\1/')
   for layer in none soft; do
     for n in ${SIZES:-8 16 32 64 128 256}; do
+      out="$OUT/deploy/trained_${trained}_deployed_${layer}_n${n}.json"
+      if [ -f "$out" ]; then continue; fi  # done by an earlier call
       $PY -m safe_torchrl.evaluate "$run" --n-agents "$n" --episodes "${EPISODES[$n]}" --safety "$layer" > /dev/null
       mkdir -p "$OUT/deploy"
-      cp "$run/eval.json" "$OUT/deploy/trained_${trained}_deployed_${layer}_n${n}.json"
+      cp "$run/eval.json" "$out"
     done
   done
 done

@@ -1,0 +1,7 @@
+- experiment=scale
+- env.n_agents=8
+- env.observation=nearest
+- safety=none
+- seed=0
+- threads=1
+- progress=False
