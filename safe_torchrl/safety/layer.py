@@ -16,6 +16,7 @@ policy's action; the transform therefore records the executed action under
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -100,7 +101,8 @@ class SafetyLayer(TensorDictModuleBase):
                  rho: float = 500.0, low: float | None = None, high: float | None = None, solver: str = "batched",
                  decay: float = 1.0, disturbance: float = 0.0, error_margin: float = 0.0,
                  differentiable: bool = False, on_infeasible: str = "raw", state_key=None, static_rows=(),
-                 static_error_margin: float = 0.0, static_decay: float | None = None, action_box: bool = True, action_norm: float | None = None,
+                 static_error_margin: float = 0.0, static_decay: float | None = None, action_box: bool = True,
+                 action_norm: float | None = None,
                  observation_key=keys.OBSERVATION, action_key=keys.ACTION,
                  raw_action_key=keys.RAW_ACTION, slack_key=keys.SLACK, infeasible_key=keys.INFEASIBLE,
                  intervention_key=keys.INTERVENTION):
@@ -229,12 +231,13 @@ class SafetyLayer(TensorDictModuleBase):
             segments = tensordict.get(keys.SEGMENTS, None) if self.static_constraints else None
             G, h = self.linearized_constraints(flat(observation), flat(state), flat(segments))
         box = (self.low, self.high) if self.action_box else (None, None)
-        if self.action_box and self.action_norm is not None:
+        octagon = self.action_box and self.action_norm is not None
+        if octagon:
             box = (max(self.low, -self.action_norm * OCTAGON), min(self.high, self.action_norm * OCTAGON))
             G, h = octagon_rows(G, h, agent_shape[0], self.action_norm)
         result = project(action, G.to(action.dtype), h.to(action.dtype), soft=self.soft, rho=self.rho,
                          low=box[0], high=box[1], solver=self.solver, on_infeasible=self.on_infeasible)
-        if result.slack.shape[-1] != self.num_rows:  # the octagon's rows are the action set, not constraints
+        if octagon:  # the octagon's rows are the action set, not constraints: no slack of theirs is reported
             result = result._replace(slack=result.slack[..., : self.num_rows])
         if not self.action_box:
             result = result._replace(action=result.action.clamp(self.low, self.high))
@@ -296,11 +299,18 @@ def octagon_rows(G: Tensor, h: Tensor, n_agents: int, radius: float) -> tuple[Te
     if G.shape[-1] != 2 * n_agents:
         raise ValueError(f"SafetyLayer: action_norm needs 2-D actions per agent; the joint action has {G.shape[-1]} "
                          f"values for {n_agents} agents (set action_norm=None).")
-    normals = G.new_tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]) / math.sqrt(2.0)
-    rows = torch.block_diag(*[normals] * n_agents)  # [4N, 2N]
+    rows = _octagon_normals(n_agents, G.device, G.dtype)
     batch = G.shape[0]
     bound = h.new_full((batch, rows.shape[0]), radius * OCTAGON)
     return torch.cat([G, rows.expand(batch, -1, -1)], 1), torch.cat([h, bound], 1)
+
+
+@functools.lru_cache(maxsize=None)
+def _octagon_normals(n_agents: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """[4N, 2N]: each agent's four diagonal unit normals on its own action (cached: the same every
+    step; do not modify)."""
+    normals = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], dtype=dtype) / math.sqrt(2.0)
+    return torch.block_diag(*[normals] * n_agents).to(device)
 
 
 class SafetyTransform(Transform):
