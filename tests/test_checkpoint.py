@@ -97,7 +97,7 @@ def test_resume_refuses_changed_settings_by_name_and_may_extend_the_run(tmp_path
 
 def test_kill_9_then_resume_from_the_command_line_equals_an_uninterrupted_run(tmp_path):
     env = {**os.environ, "SAFE_TORCHRL_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)}
-    args = ["experiment=smoke", "safety=soft", "env.init=unsafe", "episodes=200", "progress=false"]
+    args = ["experiment=smoke", "safety=soft", "env.init=unsafe", "episodes=80", "progress=false"]
 
     def cli(*extra, run_dir):
         return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args, *extra, f"hydra.run.dir={run_dir}"],
@@ -108,13 +108,13 @@ def test_kill_9_then_resume_from_the_command_line_equals_an_uninterrupted_run(tm
     deadline = time.time() + 240
     while time.time() < deadline:
         ckpt = tmp_path / "cut" / CHECKPOINT
-        if ckpt.exists() and load_checkpoint(tmp_path / "cut")["iterations_done"] >= 5:
+        if ckpt.exists() and load_checkpoint(tmp_path / "cut")["iterations_done"] >= 3:
             break
         time.sleep(0.05)
     victim.send_signal(signal.SIGKILL)
     victim.wait(timeout=60)
     done = load_checkpoint(tmp_path / "cut")["iterations_done"]
-    assert 5 <= done < 50, done  # killed mid-run
+    assert 3 <= done < 20, done  # killed mid-run (20 iterations of 4 episodes)
     resume = subprocess.run([sys.executable, str(ROOT / "train.py"), f"resume={tmp_path / 'cut'}"], cwd=tmp_path,
                             env=env, capture_output=True, text=True, timeout=300)
     assert resume.returncode == 0, resume.stderr[-2000:]

@@ -112,6 +112,14 @@ def _differentiable(rho: float, opt: SolverOptions, compact: bool):
     return last_solve
 
 
+def _sparse(prob: Problem, opt: SolverOptions) -> bool:
+    """Whether the rows couple, on average, at most ``opt.many_rows_coupling`` of the action's
+    coordinates (a host read: CPU only). A multi-agent task's rows do: an agent's static rows
+    touch its own action, a pair's rows the two agents'."""
+    coupled = (prob.Gn != 0).sum(-1).float().mean()
+    return float(coupled) <= opt.many_rows_coupling * prob.G.shape[2]
+
+
 def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: SolverOptions, grad: bool) -> None:
     """Each polish's last solve is the differentiable one where ``grad``: ``board.a`` is the answer."""
     B, K, n = prob.G.shape
@@ -120,6 +128,15 @@ def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
     last_solve = _differentiable(rho, opt, compact) if grad else None
     if K <= opt.few_rows:
         p = few_rows_stage(prob, rho=rho, opt=opt, sync=True, grad=grad)
+        done = board.put(None, p, _no_certificate(p))
+        if bool(done.all()):
+            return
+        keep = (~done).nonzero().squeeze(1)
+        idx, prob = idx[keep], prob.pick(keep)
+    elif opt.many_rows_rounds and _sparse(prob, opt):
+        # Many rows, few of them active (a task's obstacle and octagon rows): the same rounds, each
+        # solve holding only the active rows; what they leave (or give up on) goes on.
+        p = few_rows_stage(prob, rho=rho, opt=opt, sync=True, grad=grad, many=True)
         done = board.put(None, p, _no_certificate(p))
         if bool(done.all()):
             return

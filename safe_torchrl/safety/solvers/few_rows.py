@@ -34,7 +34,7 @@ from safe_torchrl.safety.solvers.problem import Problem, cholesky_solve, mtv, mv
 
 
 def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Tensor | None, st: State,
-                    rho: float, ridge: float) -> tuple[Tensor, Tensor, Tensor]:
+                    rho: float, ridge: float, compact: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """``(a, nu, beta)``: the projection with ``st`` held as equalities, in the caller's units: ``nu``
     [B, K] the row multipliers of ``1/2 ||a - a0||^2 (+ rho/2 sum eps)`` (``rho/2`` on penalized
     rows), ``beta`` [B, n] the signed box multipliers (0 on free coordinates).
@@ -42,7 +42,11 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
     Differentiable in every tensor argument (``beta`` only as far as the caller needs it). An
     inconsistent classification (contradicting active rows, an active row whose free part is
     zero) gives a point that fails the check, and the instance goes on to the interior point.
+    With ``compact`` (a host read: CPU only) the factor holds only as many rows as the most active
+    rows of an instance (inactive rows have zero multipliers: dropping them changes nothing).
     """
+    if compact:
+        return _compact_row_space_solve(a0, G, h, lo, hi, st, rho, ridge)
     dtype = a0.dtype
     fixed = st.at_lo | st.at_hi
     free = (~fixed).to(dtype)
@@ -78,10 +82,28 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
     return a, nu, beta
 
 
-def _round(prob: Problem, st: State, rho: float, opt: SolverOptions):
+def _compact_row_space_solve(a0, G, h, lo, hi, st: State, rho: float, ridge: float):
+    """:func:`row_space_solve` on the active rows gathered first, the penalized rows' constant pull
+    folded into ``a0``."""
+    B, K, n = G.shape
+    width = max(int(st.active.sum(1).max()), 1)
+    if width >= K:
+        return row_space_solve(a0, G, h, lo, hi, st, rho, ridge)
+    pull = st.penalized.to(a0.dtype) * (rho / 2)
+    a0e = a0 - mtv(G, pull) if rho else a0
+    rows = torch.argsort((~st.active).to(torch.int8), dim=1, stable=True)[:, :width]
+    active = st.active.gather(1, rows)
+    part = State(active, torch.zeros_like(active), st.at_lo, st.at_hi)
+    a, nu_part, beta = row_space_solve(a0e, G.gather(1, rows.unsqueeze(-1).expand(-1, -1, n)), h.gather(1, rows),
+                                       lo, hi, part, 0.0, ridge)
+    nu = torch.zeros_like(h).scatter(1, rows, nu_part * active)
+    return a, (nu + pull if rho else nu), beta
+
+
+def _round(prob: Problem, st: State, rho: float, opt: SolverOptions, compact: bool):
     """One equality solve of ``st`` on the detached problem: ``(a, lam, beta)`` in the units of
     :func:`.active_set.classify` (``lam`` for unit-norm rows)."""
-    a, nu, beta = row_space_solve(*prob.detached(), st, rho, opt.few_rows_ridge)
+    a, nu, beta = row_space_solve(*prob.detached(), st, rho, opt.few_rows_ridge, compact)
     return a, nu * prob.norms, beta
 
 
@@ -89,6 +111,23 @@ def _changed(new: State, old: State) -> Tensor:
     """[B] bool: the instances whose classification differs."""
     return ((new.active ^ old.active) | (new.penalized ^ old.penalized)).any(-1) | (
         (new.at_lo ^ old.at_lo) | (new.at_hi ^ old.at_hi)).any(-1)
+
+
+def _release(prob: Problem, st: State, tol: float) -> State:
+    """``st`` with the bound of each coordinate that an almost stuck active row rests on released.
+
+    An active row whose part on the free coordinates has norm ``<= tol`` (unit-norm rows) can be
+    held only by a huge move of those coordinates, or not at all (:func:`row_space_solve` drops a
+    row with no free part), so the rounds never settle: a random action in a box corner, with an
+    obstacle row on one coordinate that the clip pushes out, cycles there. Freed, the coordinates
+    (those the row weighs more than ``tol``) are held by the row instead of the bound."""
+    if tol <= 0:
+        return st
+    fixed = st.at_lo | st.at_hi
+    free_norm = torch.linalg.vector_norm(prob.Gn * (~fixed).unsqueeze(-2), dim=-1)
+    stuck = st.active & (free_norm <= tol)
+    release = ((prob.Gn.abs() > tol) & stuck.unsqueeze(-1)).any(-2) & ~prob.tight
+    return State(st.active, st.penalized, st.at_lo & ~release, st.at_hi & ~release)
 
 
 def _next(prob: Problem, st: State, solved, rho: float) -> State:
@@ -107,30 +146,37 @@ def _next(prob: Problem, st: State, solved, rho: float) -> State:
     return dropped.where(has, new)
 
 
-def _rounds(prob: Problem, st: State, solved, rounds: int, rho: float, opt: SolverOptions, sync: bool):
+def _rounds(prob: Problem, st: State, solved, rounds: int, rho: float, opt: SolverOptions, sync: bool,
+            many: bool):
     """Up to ``rounds`` active-set rounds from ``st`` (``solved`` its solve); returns the last
     classification, its solve and whether it is a fixed point [B] (reclassifying its solve leaves it
     unchanged). With ``sync``, the rounds stop when no instance moves, and once at most half of a
-    batch of more than ``opt.few_rows_narrow`` instances moves, only those go on (solved as a part)."""
+    batch of more than ``opt.few_rows_narrow`` instances moves, only those go on (solved as a part).
+    With ``many`` (many rows, CPU): solves hold only the active rows, stuck rows release their
+    coordinates (:func:`_release`), and after ``opt.many_rows_give_up_after`` rounds with more than
+    half of the instances still moving the rounds stop (generic rows cycle: those go on to the
+    interior point, whose cost hardly depends on how many instances it gets)."""
     for left in range(rounds, -1, -1):
         new = _next(prob, st, solved, rho)
-        moved = _changed(new, st)
+        moved = _changed(new, st)  # by the rule alone: a fixed point of it is a KKT point
+        if many:
+            new = _release(prob, new, opt.stuck_row_tol)
         if left == 0:
             return st, solved, ~moved
         if sync:
             count = int(moved.sum())
-            if count == 0:
+            if count == 0 or (many and rounds - left >= opt.many_rows_give_up_after and 2 * count > len(moved)):
                 return st, solved, ~moved
             if len(moved) > opt.few_rows_narrow and 2 * count <= len(moved):
                 keep = moved.nonzero().squeeze(1)
                 part = prob.pick(keep)
                 part_st = new.pick(keep)
-                part_st, part_solved, part_fixed = _rounds(part, part_st, _round(part, part_st, rho, opt), left - 1, rho,
-                                                           opt, sync)
+                part_st, part_solved, part_fixed = _rounds(part, part_st, _round(part, part_st, rho, opt, many),
+                                                           left - 1, rho, opt, sync, many)
                 solved = tuple(x.index_put((keep,), y) for x, y in zip(solved, part_solved))
                 return st.put(keep, part_st), solved, (~moved).index_put((keep,), part_fixed)
         st = new
-        solved = _round(prob, st, rho, opt)
+        solved = _round(prob, st, rho, opt, many)
 
 
 def _accurate(prob: Problem, a: Tensor, st: State, tol: float) -> Tensor:
@@ -141,14 +187,18 @@ def _accurate(prob: Problem, a: Tensor, st: State, tol: float) -> Tensor:
     return (residual | ~st.active).all(-1) & torch.isfinite(a).all(-1)
 
 
-def few_rows_stage(prob: Problem, *, rho: float, opt: SolverOptions, sync: bool, grad: bool) -> Polished:
+def few_rows_stage(prob: Problem, *, rho: float, opt: SolverOptions, sync: bool, grad: bool,
+                   many: bool = False) -> Polished:
     """Active-set rounds from the clipped action's classification (module doc), then the final
     classification's solve (through autograd where ``grad``) and its check. ``sync`` (the CPU): the
     rounds stop once no instance moves, and narrow to the instances that still move (:func:`_rounds`);
-    else every round solves every instance."""
+    else every round solves every instance. ``many`` (many rows, CPU only): see :func:`_rounds`."""
     with torch.no_grad():
-        st, _ = cold_start(prob, rho)
-        st, (a, lam, beta), fixed = _rounds(prob, st, _round(prob, st, rho, opt), opt.few_rows_rounds, rho, opt, sync)
+        st = cold_start(prob, rho)[0]
+        if many:
+            st = _release(prob, st, opt.stuck_row_tol)
+        st, (a, lam, beta), fixed = _rounds(prob, st, _round(prob, st, rho, opt, many), opt.few_rows_rounds, rho,
+                                            opt, sync, many)
         ok = fixed & _accurate(prob, a, st, opt.kkt_tol)
     if grad:
         # The same solve through autograd, for the instances that passed; the others (theirs is
@@ -156,6 +206,6 @@ def few_rows_stage(prob: Problem, *, rho: float, opt: SolverOptions, sync: bool,
         nothing = torch.zeros_like(st.active)
         stand_in = State(nothing, nothing, prob.tight, torch.zeros_like(st.at_lo))
         a_grad, _, _ = row_space_solve(prob.a0, prob.G, prob.h, prob.lo, prob.hi, st.where(ok, stand_in), rho,
-                                       opt.few_rows_ridge)
+                                       opt.few_rows_ridge, many)
         a = torch.where(ok.unsqueeze(-1), a_grad, a)
     return Polished(a, lam, beta, st, ok)

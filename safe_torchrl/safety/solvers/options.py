@@ -27,6 +27,28 @@ class SolverOptions:
     """Few rows only: primal-dual active-set rounds of :mod:`.few_rows` from the clipped action's
     classification (on the CPU it stops earlier, as soon as no classification changes)."""
 
+    many_rows_rounds: bool = True
+    """CPU, above ``few_rows`` rows: the few-row rounds run first here too, each solve holding only the
+    active rows (a task's obstacle and octagon rows are many, its active ones few), with the two
+    safeguards of ``stuck_row_tol`` and ``many_rows_give_up_after``; False: straight to the
+    interior point."""
+
+    many_rows_coupling: float = 0.75
+    """Many rows: the rounds run where the rows couple, on average, at most this share of the
+    action's coordinates (a task's rows touch an agent's or a pair's coordinates: give_way 0.56,
+    passage 0.27); dense rows (the bench's synthetic families: every coordinate) have many
+    near-active rows at once, on which the rounds cycle, and go straight to the interior point."""
+
+    many_rows_give_up_after: int = 2
+    """Many rows: after this many rounds with more than half of the instances still changing their
+    classification, the rounds stop and those go on to the interior point (generic rows, many of
+    them near-active, cycle)."""
+
+    stuck_row_tol: float = 0.1
+    """Many rows' rounds: an active row whose unit-norm part on the free coordinates is at most this
+    frees the coordinates it weighs more than this from their bounds (:func:`.few_rows._release`;
+    give_way's random exploration actions cycled in the box's corners without it); 0 turns it off."""
+
     few_rows_narrow: int = 64
     """CPU: once at most half of more than this many instances still change their classification, the
     next rounds solve only those (below it, selecting costs more ops than the smaller solves save)."""
