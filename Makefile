@@ -21,8 +21,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The suite in parallel processes (pytest-xdist): one per core, at most TEST_WORKERS.
+TEST_WORKERS ?= 4
 test: install
-	$(PY) -m pytest -q tests --doctest-modules safe_torchrl
+	$(PY) -m pytest -q -n auto --maxprocesses=$(TEST_WORKERS) tests --doctest-modules safe_torchrl
 
 train: install
 	$(PY) train.py $(ARGS)

@@ -10,8 +10,9 @@ instance, solved for the whole batch at once in float64 with no per-instance Pyt
    the KKT conditions;
 3. :mod:`.certificate`: a hard instance is called infeasible only with a Farkas proof;
 4. :mod:`.implicit_backward`: the last equality solve's implicit derivative is the backward;
-5. :mod:`.few_rows`: with few rows, active-set rounds of small row-space solves first (nearly
-   every 3-agent instance ends there; the interior point gets the rest);
+5. :mod:`.few_rows`: with few rows, or many structured ones, active-set rounds of small row-space
+   solves first (nearly every 3-agent instance, and 95% of give_way's, ends there; the interior
+   point gets the rest);
 6. :mod:`.cascade`: strings these together, selecting the unfinished instances on the CPU and
    running a fixed schedule without host-device syncs elsewhere.
 

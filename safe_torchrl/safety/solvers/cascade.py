@@ -1,10 +1,11 @@
 """The stages strung together: who gets polished when, what counts as finished, and the final answer.
 
 - **CPU (a cascade).** Reading a flag on the host costs nothing there, so each stage keeps only
-  the instances it did not finish for the next: with few rows, the active-set rounds of
-  :mod:`.few_rows` first (nearly every collector instance ends there); soft ones then try the
-  hard interior point's first checkpoint (polished as soft); then the interior point, which
-  stops at each checkpoint to polish, check and (hard) try a certificate, and goes on with the
+  the instances it did not finish for the next: the active-set rounds of :mod:`.few_rows` first,
+  with few rows, or with many rows that each couple few coordinates (an agent's or a pair's:
+  then solved on the active rows only); nearly every collector instance ends there. Soft ones
+  then try the hard interior point's first checkpoint (polished as soft); then the interior
+  point, which stops at each checkpoint to polish, check and (hard) try a certificate, and goes on with the
   rest. With many rows it runs in float32 first (half the memory traffic: only the
   classification comes from it; the polish and checks are float64), the unfinished restart
   in float64. Equality solves hold only the active rows (``compact``).

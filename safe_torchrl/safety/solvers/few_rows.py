@@ -21,6 +21,12 @@ whose classification is inconsistent (its point fails the check), is left for th
 alone, so it does not depend on the path that found it; under autograd that solve is plain torch
 ops on the caller's tensors, whose derivative is the implicit one (the KKT system is linear once
 the classification is fixed).
+
+With many rows (``many``, CPU only: a task's obstacle and octagon rows, a large team's pair rows)
+the same rounds pay where few rows are active at once: each solve then holds only the active
+rows, a row stuck on a clipped coordinate frees it (:func:`_release`), and the rounds give up on
+a batch that keeps moving (:func:`_rounds`). The cascade runs them only on structured rows
+(``SolverOptions.many_rows_coupling``).
 """
 from __future__ import annotations
 
