@@ -56,3 +56,21 @@ def test_fit_speed_bench_runs_small_and_writes_only_with_write(tmp_path, monkeyp
     fit_speed.main(["--episodes", "8", "--epochs", "2"])
     out = capsys.readouterr().out
     assert "## Constraint-model fit" in out and "val_within_tol" in out and not target.exists()
+
+
+def test_recorded_bench_records_a_real_run_and_replays_it_with_the_same_answers(tmp_path):
+    """``bench.recorded``: the calls of a smoke run reach the solver (unsafe instances only) and
+    replaying them gives the recorded run's answers under every option set."""
+    import torch
+
+    from safe_torchrl.bench.recorded import VARIANTS, record_calls, replay
+    from safe_torchrl.safety.solvers.options import SolverOptions
+
+    calls = record_calls("give_way", "soft", 8, 0, tmp_path / "cache", tmp_path / "run",
+                         extra=("experiment=smoke", "env.max_steps=30"))
+    assert calls and all(c["G"].shape[1] == 18 and c["soft"] for c in calls)  # give_way: 2 + 8 wall + 8 octagon rows
+    seconds, answers, counts = replay(calls, SolverOptions())
+    assert seconds > 0 and int(counts.sum()) == sum(c["action"].shape[0] for c in calls)
+    for kwargs in VARIANTS.values():
+        _, other, _ = replay(calls, SolverOptions(**kwargs))
+        assert all(torch.equal(a, b) and torch.equal(s, t) for (a, s), (b, t) in zip(other, answers))

@@ -9,9 +9,10 @@ one process, one torch thread, the variants interleaved over ``--reps`` passes (
 variant). It checks that every variant returns the same actions and statuses as the default,
 and reports the milliseconds per call, per instance, and where the instances ended.
 
-Variants: the default options; ``stuck_row_tol=0`` (no release of coordinates that an active row
-leans on); ``sparse_active_rows=0`` (above ``few_rows`` rows, straight to the interior point);
-both off (the solver as it was before them).
+Variants (:class:`~safe_torchrl.safety.solvers.options.SolverOptions` fields): the default;
+``many_rows_give_up_after`` unbounded ("no give-up"); ``stuck_row_tol=0`` ("no release" of the
+coordinates a stuck row rests on); ``many_rows_rounds=False`` ("before": above ``few_rows`` rows
+straight to the interior point, as the solver was before the many-row rounds).
 """
 from __future__ import annotations
 
@@ -35,9 +36,10 @@ VARIANTS = {"default": {}, "no give-up": {"many_rows_give_up_after": 10 ** 6}, "
             "before": {"many_rows_rounds": False}}
 
 
-def record_calls(case: str, safety: str, episodes: int, seed: int, cache: Path, out: Path) -> list[dict]:
+def record_calls(case: str, safety: str, episodes: int, seed: int, cache: Path, out: Path,
+                 extra: tuple[str, ...] = ()) -> list[dict]:
     """Every call of the batched backend (its inputs, detached) in a ``train.py`` run of ``episodes``
-    episodes (``experiment=default``, no periodic test), in this process."""
+    episodes (``experiment=default``, no periodic test; ``extra``: more overrides), in this process."""
     from hydra import compose, initialize_config_dir
 
     from safe_torchrl.config import register_configs, validate
@@ -48,7 +50,7 @@ def record_calls(case: str, safety: str, episodes: int, seed: int, cache: Path, 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=[f"safety={safety}", f"episodes={episodes}", f"seed={seed}",
                                                        "threads=1", "progress=false", "test_every=0",
-                                                       "test_episodes=4", *CASES[case]])
+                                                       "test_episodes=4", *CASES[case], *extra])
     cfg.safety.model.cache_dir = str(cache)
     validate(cfg)
     calls, solve = [], batched.solve
@@ -116,7 +118,8 @@ def recorded_problems(args) -> tuple[str, str]:
         "interleaved, best of the passes. Cells: ms per call (us per instance). `same` = every action and status "
         "equal to the default's.",
         "",
-        "| case | layer | calls | instances, K x n | ended in the few-row rounds | " + " | ".join(VARIANTS) + " | same |",
+        "| case | layer | calls | instances, K x n | ended in the few-row rounds | " + " | ".join(VARIANTS)
+        + " | same |",
         "|---|---|---|---|---|" + "---|" * len(VARIANTS) + "---|",
     ]
     with tempfile.TemporaryDirectory() as tmp:
@@ -131,8 +134,8 @@ def recorded_problems(args) -> tuple[str, str]:
                     for name, opt in options.items():
                         seconds, answers[name], counts = replay(calls, opt)
                         best[name] = min(best[name], seconds)
-                    print(f"  {case} {safety}: " + ", ".join(f"{k} {v * 1e3 / len(calls):.2f} ms" for k, v in best.items()),
-                          file=sys.stderr, flush=True)
+                    times = ", ".join(f"{k} {v * 1e3 / len(calls):.2f} ms" for k, v in best.items())
+                    print(f"  {case} {safety}: {times}", file=sys.stderr, flush=True)
                 same = all(torch.equal(a, b) and torch.equal(s, t) for name in VARIANTS
                            for (a, s), (b, t) in zip(answers[name], answers["default"]))
                 total, ended = stage_ends(calls)

@@ -24,8 +24,8 @@ the classification is fixed).
 
 With many rows (``many``, CPU only: a task's obstacle and octagon rows, a large team's pair rows)
 the same rounds pay where few rows are active at once: each solve then holds only the active
-rows, a row stuck on a clipped coordinate frees it (:func:`_release`), and the rounds give up on
-a batch that keeps moving (:func:`_rounds`). The cascade runs them only on structured rows
+rows, a row that the clip left stuck on a coordinate frees it at the start (:func:`_release`),
+and the rounds give up on a batch that keeps moving (:func:`_rounds`). The cascade runs them only on structured rows
 (``SolverOptions.many_rows_coupling``).
 """
 from __future__ import annotations
@@ -126,7 +126,8 @@ def _release(prob: Problem, st: State, tol: float) -> State:
     held only by a huge move of those coordinates, or not at all (:func:`row_space_solve` drops a
     row with no free part), so the rounds never settle: a random action in a box corner, with an
     obstacle row on one coordinate that the clip pushes out, cycles there. Freed, the coordinates
-    (those the row weighs more than ``tol``) are held by the row instead of the bound."""
+    (those the row weighs more than ``tol``) are held by the row instead of the bound. Applied to
+    the clip's classification, where such rows come from (in every round it only cost ops)."""
     if tol <= 0:
         return st
     fixed = st.at_lo | st.at_hi
@@ -158,15 +159,13 @@ def _rounds(prob: Problem, st: State, solved, rounds: int, rho: float, opt: Solv
     classification, its solve and whether it is a fixed point [B] (reclassifying its solve leaves it
     unchanged). With ``sync``, the rounds stop when no instance moves, and once at most half of a
     batch of more than ``opt.few_rows_narrow`` instances moves, only those go on (solved as a part).
-    With ``many`` (many rows, CPU): solves hold only the active rows, stuck rows release their
-    coordinates (:func:`_release`), and after ``opt.many_rows_give_up_after`` rounds with more than
+    With ``many`` (many rows, CPU): solves hold only the active rows, and after
+    ``opt.many_rows_give_up_after`` rounds with more than
     half of the instances still moving the rounds stop (generic rows cycle: those go on to the
     interior point, whose cost hardly depends on how many instances it gets)."""
     for left in range(rounds, -1, -1):
         new = _next(prob, st, solved, rho)
-        moved = _changed(new, st)  # by the rule alone: a fixed point of it is a KKT point
-        if many:
-            new = _release(prob, new, opt.stuck_row_tol)
+        moved = _changed(new, st)
         if left == 0:
             return st, solved, ~moved
         if sync:
