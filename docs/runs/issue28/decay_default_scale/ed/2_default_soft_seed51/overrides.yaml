@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- env.disturbance=1.0
+- safety=soft
+- safety.decay=1.0
+- seed=51

@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- safety=soft
+- safety.decay=0.5
+- seed=52

@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- safety=soft
+- safety.decay=1.0
+- seed=51

@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- env.init=unsafe
+- safety.margin=0.35
+- safety=soft
+- safety.decay=1.0
+- seed=52
