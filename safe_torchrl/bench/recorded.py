@@ -129,17 +129,17 @@ def recorded_problems(args) -> tuple[str, str]:
                                      Path(tmp) / f"{case}_{safety}")
                 options = {name: dataclasses.replace(SolverOptions(), **kw) for name, kw in VARIANTS.items()}
                 best = {name: float("inf") for name in VARIANTS}
-                answers = {}
+                answers, counts = {}, {}
                 for _ in range(args.reps):
                     for name, opt in options.items():
-                        seconds, answers[name], counts = replay(calls, opt)
+                        seconds, answers[name], counts[name] = replay(calls, opt)
                         best[name] = min(best[name], seconds)
                     times = ", ".join(f"{k} {v * 1e3 / len(calls):.2f} ms" for k, v in best.items())
                     print(f"  {case} {safety}: {times}", file=sys.stderr, flush=True)
                 same = all(torch.equal(a, b) and torch.equal(s, t) for name in VARIANTS
                            for (a, s), (b, t) in zip(answers[name], answers["default"]))
                 total, ended = stage_ends(calls)
-                solved = int(counts[int(Status.SOLVED)])
+                solved = int(counts["default"][int(Status.SOLVED)])
                 shapes = sorted({tuple(c["G"].shape[1:]) for c in calls})
                 cells = " | ".join(f"{best[name] * 1e3 / len(calls):.2f} ({best[name] * 1e6 / total:.0f})"
                                    for name in VARIANTS)

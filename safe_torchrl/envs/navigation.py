@@ -23,6 +23,7 @@ from vmas.simulator.core import Agent, Landmark, Sphere, World
 from vmas.simulator.utils import ScenarioUtils
 
 from safe_torchrl import keys
+from safe_torchrl.config import as_str
 
 INITS = ("safe", "unsafe")
 OBSERVATIONS = ("paper", "nearest")
@@ -215,7 +216,7 @@ def make_env_kwargs(env_cfg) -> dict:
         "u_multiplier": env_cfg.u_multiplier, "max_speed": env_cfg.max_speed,
         "collision_penalty": env_cfg.collision_penalty, "goal_tolerance": env_cfg.goal_tolerance,
         "safe_separation": env_cfg.safe_separation, "spawn_half_width": env_cfg.spawn_half_width,
-        "observation": str(getattr(env_cfg.get("observation", "paper"), "value", env_cfg.get("observation", "paper"))),
+        "observation": as_str(env_cfg.get("observation", "paper")),
         "observe_k": int(env_cfg.get("observe_k", 4)),
     }
 

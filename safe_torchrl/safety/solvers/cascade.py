@@ -125,25 +125,18 @@ def _cascade(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
     """Each polish's last solve is the differentiable one where ``grad``: ``board.a`` is the answer."""
     B, K, n = prob.G.shape
     idx = torch.arange(B, device=prob.a0.device)  # the global indices of the unfinished instances
-    compact = K > opt.few_rows  # gathering the active rows pays off only with many rows
-    last_solve = _differentiable(rho, opt, compact) if grad else None
-    if K <= opt.few_rows:
-        p = few_rows_stage(prob, rho=rho, opt=opt, sync=True, grad=grad)
-        done = board.put(None, p, _no_certificate(p))
-        if bool(done.all()):
-            return
-        keep = (~done).nonzero().squeeze(1)
-        idx, prob = idx[keep], prob.pick(keep)
-    elif opt.many_rows_rounds and _sparse(prob, opt):
-        # Many rows, few of them active (a task's obstacle and octagon rows): the same rounds, each
-        # solve holding only the active rows; what they leave (or give up on) goes on.
-        p = few_rows_stage(prob, rho=rho, opt=opt, sync=True, grad=grad, many=True)
-        done = board.put(None, p, _no_certificate(p))
-        if bool(done.all()):
-            return
-        keep = (~done).nonzero().squeeze(1)
-        idx, prob = idx[keep], prob.pick(keep)
     many = K > opt.few_rows
+    compact = many  # gathering the active rows pays off only with many rows
+    last_solve = _differentiable(rho, opt, compact) if grad else None
+    # With many rows the rounds run where few rows are active at once (a task's obstacle and octagon
+    # rows), each solve holding only the active rows; what they leave (or give up on) goes on.
+    if not many or (opt.many_rows_rounds and _sparse(prob, opt)):
+        p = few_rows_stage(prob, rho=rho, opt=opt, sync=True, grad=grad, many=many)
+        done = board.put(None, p, _no_certificate(p))
+        if bool(done.all()):
+            return
+        keep = (~done).nonzero().squeeze(1)
+        idx, prob = idx[keep], prob.pick(keep)
     schedule = (opt.checkpoints_many_rows if many else opt.checkpoints_few_rows)
     f32 = opt.float32_checkpoints_many_rows if many else ((), ())
     stages = []  # (soft interior point, dtype, checkpoints); each starts from scratch on the unfinished

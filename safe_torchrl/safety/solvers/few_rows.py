@@ -91,7 +91,7 @@ def row_space_solve(a0: Tensor, G: Tensor, h: Tensor, lo: Tensor | None, hi: Ten
 def _compact_row_space_solve(a0, G, h, lo, hi, st: State, rho: float, ridge: float):
     """:func:`row_space_solve` on the active rows gathered first, the penalized rows' constant pull
     folded into ``a0``."""
-    B, K, n = G.shape
+    K, n = G.shape[1:]
     width = max(int(st.active.sum(1).max()), 1)
     if width >= K:
         return row_space_solve(a0, G, h, lo, hi, st, rho, ridge)

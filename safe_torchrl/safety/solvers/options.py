@@ -45,9 +45,10 @@ class SolverOptions:
     them near-active, cycle)."""
 
     stuck_row_tol: float = 0.1
-    """Many rows' rounds, at the clip's classification: an active row whose unit-norm part on the free coordinates is at most this
-    frees the coordinates it weighs more than this from their bounds (:func:`.few_rows._release`;
-    give_way's random exploration actions cycled in the box's corners without it); 0 turns it off."""
+    """Many rows' rounds, at the clip's classification: an active row whose unit-norm part on the
+    free coordinates is at most this frees the coordinates it weighs more than this from their
+    bounds (:func:`.few_rows._release`; give_way's random exploration actions cycled in the box's
+    corners without it); 0 turns it off."""
 
     few_rows_narrow: int = 64
     """CPU: once at most half of more than this many instances still change their classification, the
