@@ -1,4 +1,4 @@
-"""Train Safe MADDPG on VMAS navigation.
+"""Train a multi-agent learner on a VMAS task, behind the safety layer (or without it).
 
     python train.py                                   # default run (<= 10 min on 2 CPU cores)
     python train.py safety=soft env.init=unsafe seed=3

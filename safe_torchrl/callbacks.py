@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ class ValidateOnStart(Callback):
     A single run is checked before Hydra creates its run directory, so a refused run leaves
     none, and a refused resume leaves the run's directory as it was. A sweep composes and
     checks *every* point before the first job is launched (locally or on a cluster launcher),
-    and names each bad point. A job that fails while running is recorded
+    and names each bad point; then its directory is claimed (:func:`claim_sweep_dir`). A job that fails while running is recorded
     (:func:`record_failed_job`) and the others run; the sweep then exits 1 listing them.
     """
 
@@ -45,22 +46,29 @@ class ValidateOnStart(Callback):
             check_paths(config, "hydra.sweep.dir")
         except ValueError as error:
             _refuse(str(error))
+        named_dir = _named_sweep_dir(config)
         hydra = GlobalHydra.instance().hydra
         arguments = [f"{k}={v}" for k, v in (OmegaConf.select(config, "hydra.sweeper.params") or {}).items()]
         arguments += list(config.hydra.overrides.task)
         overrides = OverridesParser.create(config_loader=hydra.config_loader).parse_overrides(arguments)
         errors = []
-        for batch in BasicSweeper.split_arguments(overrides, None):
-            for point in batch:
-                try:
-                    job = hydra.compose_config(config_name, point, run_mode=RunMode.RUN)
-                    validate(job)
-                    if job.resume:  # a sweep of resumes: every checkpoint before the first job
-                        validate(resume_config(job, list(point)))
-                except ValueError as error:
-                    errors.append(f"  point {' '.join(point)}: {error}")
+        points = [point for batch in BasicSweeper.split_arguments(overrides, None) for point in batch]
+        for num, point in enumerate(points):  # the basic sweeper numbers its jobs in this order
+            try:
+                job = hydra.compose_config(config_name, point, run_mode=RunMode.RUN)
+                validate(job)
+                if job.resume:  # a sweep of resumes: every checkpoint before the first job
+                    validate(resume_config(job, list(point)))
+                elif named_dir is not None:  # a default directory is new: it holds nothing
+                    check_job_dir(job, named_dir, num)
+            except ValueError as error:
+                errors.append(f"  point {' '.join(point)}: {error}")
         if errors:
             _refuse(f"{len(errors)} sweep point(s) refused, no job started:\n" + "\n".join(errors))
+        try:
+            claim_sweep_dir(config)
+        except (ValueError, OSError) as error:
+            _refuse(str(error))
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         path = Path(str(config.hydra.sweep.dir)) / FAILED_JOBS
@@ -99,9 +107,8 @@ def claim_run_dir(config: DictConfig) -> None:
     from safe_torchrl.rundir import RunDirError, held_run, unique_run_dir
 
     HydraConfig.instance().set_config(config)  # the directory's name reads hydra's runtime choices
-    named = any(o.split("=", 1)[0].lstrip("+~") == "hydra.run.dir" for o in config.hydra.overrides.hydra)
     run_dir = Path(str(config.hydra.run.dir))
-    if named:
+    if _named(config, "hydra.run.dir"):
         check_writable(run_dir, directory=True)
         if run_dir.is_dir() and (found := held_run(run_dir)):
             raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({found}); choose another directory, "
@@ -109,6 +116,66 @@ def claim_run_dir(config: DictConfig) -> None:
         return
     with read_write(config.hydra), open_dict(config.hydra):
         config.hydra.run.dir = str(unique_run_dir(run_dir))
+
+
+def claim_sweep_dir(config: DictConfig) -> Path:
+    """The sweep's directory, claimed before any job writes. The default name (a time stamp) is
+    created atomically and numbered if taken, as a run's is: two sweeps started in the same second
+    used to share it. Hydra recomposes every job's config from ``hydra.overrides.hydra``, so the
+    claimed name is pinned there as an override, where every job (on any launcher) reads it."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from safe_torchrl.atomic import check_writable
+    from safe_torchrl.rundir import unique_run_dir
+
+    if (sweep_dir := _named_sweep_dir(config)) is not None:
+        check_writable(sweep_dir, directory=True)
+        return sweep_dir
+    HydraConfig.instance().set_config(config)
+    sweep_dir = unique_run_dir(Path(str(config.hydra.sweep.dir)))
+    with read_write(config.hydra), open_dict(config.hydra):
+        config.hydra.sweep.dir = str(sweep_dir)
+        config.hydra.overrides.hydra.append(f"hydra.sweep.dir={_override_value(str(sweep_dir))}")
+    return sweep_dir
+
+
+def check_job_dir(job: DictConfig, sweep_dir: Path, num: int) -> None:
+    """Refuse a sweep point whose job directory already holds a run (a named ``hydra.sweep.dir``
+    of an earlier sweep): Hydra would write its ``.hydra/`` record over that run's."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from safe_torchrl.rundir import RunDirError, held_run
+
+    with read_write(job.hydra), open_dict(job.hydra):
+        job.hydra.job.num = num
+    HydraConfig.instance().set_config(job)
+    job_dir = sweep_dir / str(job.hydra.sweep.subdir)
+    if job_dir.is_dir() and (found := held_run(job_dir)):
+        raise RunDirError(f"its job directory {job_dir} already holds a run ({found}); choose another "
+                          "hydra.sweep.dir, or leave it at its default (a new directory per sweep)")
+
+
+def _named_sweep_dir(config: DictConfig) -> Path | None:
+    """The sweep directory the command line names, else None (the default: a time stamp)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not _named(config, "hydra.sweep.dir"):
+        return None
+    HydraConfig.instance().set_config(config)
+    return Path(str(config.hydra.sweep.dir))
+
+
+def _named(config: DictConfig, key: str) -> bool:
+    """Whether the command line sets the Hydra key ``key``."""
+    return any(o.split("=", 1)[0].lstrip("+~") == key for o in config.hydra.overrides.hydra)
+
+
+def _override_value(value: str) -> str:
+    """``value`` as Hydra's override grammar reads it back unchanged."""
+    if re.fullmatch(r"[\w./-]+", value):
+        return value
+    value = re.sub(r"(\\+)(?='|$)", lambda run: run.group(1) * 2, value)  # only these backslashes escape
+    return "'" + value.replace("'", "\\'") + "'"
 
 
 FAILED_JOBS = "failed_jobs.txt"

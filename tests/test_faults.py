@@ -253,6 +253,43 @@ def test_paths_that_escape_or_are_empty_are_refused_before_anything_is_written(a
     assert sorted(p.name for p in work.iterdir()) == [] and sorted(p.name for p in elsewhere.iterdir()) == ["x.yaml"]
 
 
+def test_a_sweep_whose_default_directory_is_taken_gets_a_number(tmp_path):
+    """Two sweeps started in the same second used to share ``multirun/<date>/<time>``: Hydra
+    recomposes each job's config, so renaming it in the callback did not reach the jobs. Every
+    name the default can take in the next two minutes is taken here: the sweep's job must land in
+    a numbered directory and leave the taken ones as they were."""
+    import datetime
+
+    now = datetime.datetime.now()
+    taken = {tmp_path / "multirun" / f"{t:%Y-%m-%d}" / f"{t:%H-%M-%S}"
+             for t in (now + datetime.timedelta(seconds=s) for s in range(-1, 120))}
+    for path in taken:
+        path.mkdir(parents=True)
+        (path / "other_sweep.txt").write_text("mine")
+    out = _cli("-m", "experiment=smoke", "safety=none", "threads=1", "progress=false", "seed=0", cwd=tmp_path,
+               cache=tmp_path / "cache")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert all(sorted(p.name for p in path.iterdir()) == ["other_sweep.txt"] for path in taken)
+    runs = list((tmp_path / "multirun").glob("*/*/0_smoke_none_seed0/metrics.json"))
+    assert len(runs) == 1 and runs[0].parent.parent.name.endswith("_2"), runs
+    assert (runs[0].parent.parent / "multirun.yaml").is_file()
+
+
+def test_a_sweep_into_a_directory_that_holds_its_runs_is_refused_before_any_job(tmp_path):
+    """``hydra.sweep.dir=<an earlier sweep>``: each job used to be refused only after Hydra had
+    written its ``.hydra/`` record over the earlier run's. The whole sweep is now refused at start,
+    naming the point and the directory, and nothing there changes."""
+    sweep = tmp_path / "sweep"
+    held = sweep / "1_smoke_none_seed1"
+    held.mkdir(parents=True)
+    (held / "metrics.json").write_text("{}")
+    out = _cli("-m", "experiment=smoke", "safety=none", "seed=0,1", f"hydra.sweep.dir={sweep}", cwd=tmp_path,
+               cache=tmp_path / "cache")
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "safety=none seed=1: its job directory" in out.stderr and f"{held} already holds a run (metrics.json)" in out.stderr
+    assert sorted(p.relative_to(sweep).as_posix() for p in sweep.rglob("*")) == [held.name, f"{held.name}/metrics.json"]
+
+
 def test_a_failing_sweep_job_is_recorded_and_the_others_run(tmp_path):
     """A cache directory that is a file fails job 0 at run time (it passes validation: the path is
     a string); the sweep used to end there. Job 1 runs; the sweep exits 1 and lists job 0."""
