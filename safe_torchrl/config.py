@@ -99,6 +99,9 @@ class EnvConfig:
     goal_tolerance: float = 0.02  # distance to the goal at which an agent has arrived (all arrived: terminated)
     # with init=safe (and in the constraint model's data), the least distance between agents at reset
     safe_separation: float = 0.51
+    # the least distance between goals at reset; 0: uniform, goals may overlap (the authors' code: 0.51,
+    # set by the paper_* experiments)
+    goal_separation: float = 0.0
     # Half width of the square agents and goals are placed in; null: 1.0 * sqrt(n_agents / 3), the
     # paper's density at any team size (3 agents: the paper's [-1, 1]).
     spawn_half_width: Optional[float] = None
@@ -266,20 +269,22 @@ def placement_coverage(n_agents: int, separation: float, half_width: float) -> f
 
 
 def _check_placement(env, safety) -> None:
-    """A safe start (and the constraint model's data, which always starts safe) must be placeable:
-    otherwise VMAS's placement searches forever."""
-    if as_str(env.init) != "safe" and as_str(safety.strategy) == "none":
-        return
+    """A safe start (and the constraint model's data, which always starts safe) and separated goals
+    must be placeable: otherwise VMAS's placement searches forever."""
     width = env.spawn_half_width if env.spawn_half_width is not None else (
         1.0 if env.n_agents == 3 else (env.n_agents / 3) ** 0.5)
-    coverage = placement_coverage(env.n_agents, env.safe_separation, width)
     ratio = (4 * MAX_PLACEMENT_COVERAGE / (env.n_agents * math.pi)) ** 0.5  # the largest s / (2 w + s)
     fits = ratio * 2 * width / (1 - ratio) if ratio < 1 else math.inf
-    _check(coverage <= MAX_PLACEMENT_COVERAGE, "env.safe_separation", env.safe_separation,
-           f"{env.n_agents} agents at least {env.safe_separation} apart cover {coverage:.0%} of the spawn square "
-           f"of half width {width:.3g} (env.spawn_half_width), more than the {MAX_PLACEMENT_COVERAGE:.0%} random "
-           f"placement can fill without searching forever; use env.safe_separation <= {fits:.3g}, a larger "
-           "env.spawn_half_width, or fewer agents")
+    checks = [("env.safe_separation", env.safe_separation, "agents")] if (
+        as_str(env.init) == "safe" or as_str(safety.strategy) != "none") else []
+    checks.append(("env.goal_separation", getattr(env, "goal_separation", 0.0), "goals"))
+    for key, separation, what in checks:
+        coverage = placement_coverage(env.n_agents, separation, width)
+        _check(coverage <= MAX_PLACEMENT_COVERAGE, key, separation,
+               f"{env.n_agents} {what} at least {separation} apart cover {coverage:.0%} of the spawn square of "
+               f"half width {width:.3g} (env.spawn_half_width), more than the {MAX_PLACEMENT_COVERAGE:.0%} random "
+               f"placement can fill without searching forever; use {key} <= {fits:.3g}, a larger "
+               "env.spawn_half_width, or fewer agents")
 
 
 def physical_memory_bytes() -> int:
@@ -407,6 +412,8 @@ def _check_navigation(env, safety) -> None:
     _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
     _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
+    _check(env.goal_separation >= 0, "env.goal_separation", env.goal_separation,
+           "use a separation >= 0 (0: uniform goals)")
     _check(env.spawn_half_width is None or env.spawn_half_width > 0, "env.spawn_half_width", env.spawn_half_width,
            "use a half width > 0, or null for the paper's density")
     _check(env.observe_k >= 1, "env.observe_k", env.observe_k, "each agent must see at least 1 neighbour")
@@ -414,7 +421,8 @@ def _check_navigation(env, safety) -> None:
 
 
 NAVIGATION_KEYS = ("init", "disturbance", "agent_radius", "u_multiplier", "max_speed", "collision_penalty",
-                   "goal_tolerance", "safe_separation", "spawn_half_width", "observation", "observe_k")
+                   "goal_tolerance", "safe_separation", "goal_separation", "spawn_half_width", "observation",
+                   "observe_k")
 
 
 def _check_vmas_task(env) -> None:

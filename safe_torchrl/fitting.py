@@ -68,13 +68,14 @@ def constraint_model_config(cfg: DictConfig, kind: str = "agent_agent") -> dict:
 
 
 def _fit_data(cfg: DictConfig):
-    """The fit's data set: uniform-random actions on the task (navigation: safe init, no disturbance),
-    on the fit's own random streams."""
+    """The fit's data set: uniform-random actions on the task (navigation: safe init, no disturbance,
+    uniform goals, which no dynamics reads: the data and the cache key do not depend on them), on
+    the fit's own random streams."""
     m = cfg.safety.model
     with rng_preserved():  # the fit's own streams (m.seed); the run's are left as they were
         seed_everything(m.seed)
         env = build_task_env(cfg.env, num_envs=m.num_envs, seed=m.seed, max_steps=m.steps_per_episode,
-                             **({"init": "safe", "disturbance": 0.0, "n_agents": fit_agents(cfg)}
+                             **({"init": "safe", "disturbance": 0.0, "goal_separation": 0.0, "n_agents": fit_agents(cfg)}
                                 if as_str(cfg.env.task) == "navigation" else {"n_agents": cfg.safety.model.fit_agents}))
         data = collect_random_transitions(env, m.episodes, m.steps_per_episode)
         env.close()

@@ -98,6 +98,34 @@ def test_unsafe_init_allows_close_pairs_safe_never():
         env.close()
 
 
+def _goals(env) -> torch.Tensor:
+    return torch.stack([agent.goal.state.pos for agent in _scenario(env).world.agents], 1)  # [B, N, 2]
+
+
+def test_goal_separation_keeps_goals_apart_at_every_reset():
+    """The authors' scenario resamples goals until every pair is 0.51 apart (``paper_*``); by
+    default goals are uniform, and about 18% of episodes then have two goals closer than a
+    collision (where agents parked on their goals collide on every step)."""
+    def closest(goals):
+        return (torch.cdist(goals, goals) + 10 * torch.eye(goals.shape[1])).amin((1, 2))
+
+    uniform = make_env(2000, seed=3)
+    uniform.reset()
+    assert 0.15 < (closest(_goals(uniform)) < 0.30).float().mean() < 0.22
+    uniform.close()
+    env = make_env(400, goal_separation=0.51, seed=3)
+    env.reset()
+    assert closest(_goals(env)).min() >= 0.51
+    before = _goals(env).clone()
+    _scenario(env).reset_world_at(env_index=7)  # one env's reset, as after its episode ends
+    after = _goals(env)
+    assert not torch.equal(after[7], before[7]) and torch.equal(after[:7], before[:7])
+    assert closest(after).min() >= 0.51
+    box = after.abs().max()
+    assert box <= 1.0
+    env.close()
+
+
 @pytest.mark.parametrize("d", [0.3, 1.0])
 def test_disturbance_on_executed_action(d):
     torch.manual_seed(4)

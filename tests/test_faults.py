@@ -332,6 +332,7 @@ def test_fewer_episodes_than_the_run_has_are_refused(finished_run, tmp_path):
 @pytest.mark.parametrize("overrides, key", [
     (["env.spawn_half_width=0.1"], "env.safe_separation"),
     (["env.safe_separation=5"], "env.safe_separation"),
+    (["env.goal_separation=5"], "env.goal_separation"),
     (["env.n_agents=20", "env.spawn_half_width=1.0"], "env.safe_separation"),
     (["env.n_agents=100", "safety.model.kind=per_pair"], "safety.model.kind=pairwise"),
 ])

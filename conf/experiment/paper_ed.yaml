@@ -3,5 +3,6 @@
 experiment: paper_ed
 episodes: 8000
 env:
+  goal_separation: 0.51  # the authors' scenario resamples goals until every pair is 0.51 apart
   init: safe
   disturbance: 1.0

@@ -3,6 +3,7 @@
 experiment: paper_ui
 episodes: 8000
 env:
+  goal_separation: 0.51  # the authors' scenario resamples goals until every pair is 0.51 apart
   init: unsafe
   disturbance: 0.0
 safety:

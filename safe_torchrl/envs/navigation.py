@@ -49,6 +49,7 @@ class SafeNavigation(navigation.Scenario):
         self.goal_tolerance = kwargs.pop("goal_tolerance", 0.02)
         self.init = kwargs.pop("init", "safe")
         self.safe_separation = kwargs.pop("safe_separation", 0.51)
+        self.goal_separation = kwargs.pop("goal_separation", 0.0)
         self.disturbance = kwargs.pop("disturbance", 0.0)
         self.spawn_half_width = kwargs.pop("spawn_half_width", 1.0)
         self.u_range = kwargs.pop("u_range", 1.0)  # the action box [-u_range, u_range] per dimension
@@ -95,7 +96,11 @@ class SafeNavigation(navigation.Scenario):
         for agent in self.world.agents:
             if separation == 0:
                 agent.set_pos(self._uniform(batch), batch_index=env_index)
-            agent.goal.set_pos(self._uniform(batch), batch_index=env_index)
+            if self.goal_separation == 0:
+                agent.goal.set_pos(self._uniform(batch), batch_index=env_index)
+        if self.goal_separation > 0:  # the authors' code: goals at least 0.51 apart, so no two goals overlap
+            goals = [agent.goal for agent in self.world.agents]
+            ScenarioUtils.spawn_entities_randomly(goals, self.world, env_index, self.goal_separation, box, box)
 
     def _uniform(self, batch: int) -> torch.Tensor:
         u = torch.rand(batch, self.world.dim_p, device=self.world.device)
@@ -172,6 +177,7 @@ def make_env(
     collision_penalty: float = 0.2,
     goal_tolerance: float = 0.02,
     safe_separation: float = 0.51,
+    goal_separation: float = 0.0,
     spawn_half_width: float | None = None,
     observation: str = "paper",
     observe_k: int = 4,
@@ -187,7 +193,8 @@ def make_env(
     ``("next", "terminated")`` means every agent reached its goal;
     ``("next", "truncated")`` means the horizon; ``("next", "done")`` is either.
     Agents and goals are placed in [-w, w]^2, ``w = spawn_half_width``; None:
-    :func:`arena_half_width`, the paper's density for any ``n_agents``.
+    :func:`arena_half_width`, the paper's density for any ``n_agents``. Goals are uniform, or at
+    least ``goal_separation`` apart when it is > 0 (the authors' code: 0.51).
     """
     from safe_torchrl.envs.tasks import make_vmas_env
 
@@ -201,6 +208,7 @@ def make_env(
         collision_penalty=collision_penalty,
         goal_tolerance=goal_tolerance,
         safe_separation=safe_separation,
+        goal_separation=goal_separation,
         spawn_half_width=arena_half_width(n_agents) if spawn_half_width is None else spawn_half_width,
         observation=observation, observe_k=observe_k,
     )
@@ -215,7 +223,8 @@ def make_env_kwargs(env_cfg) -> dict:
         "disturbance": float(env_cfg.disturbance), "agent_radius": env_cfg.agent_radius,
         "u_multiplier": env_cfg.u_multiplier, "max_speed": env_cfg.max_speed,
         "collision_penalty": env_cfg.collision_penalty, "goal_tolerance": env_cfg.goal_tolerance,
-        "safe_separation": env_cfg.safe_separation, "spawn_half_width": env_cfg.spawn_half_width,
+        "safe_separation": env_cfg.safe_separation, "goal_separation": float(env_cfg.get("goal_separation", 0.0)),
+        "spawn_half_width": env_cfg.spawn_half_width,
         "observation": as_str(env_cfg.get("observation", "paper")),
         "observe_k": int(env_cfg.get("observe_k", 4)),
     }
