@@ -98,6 +98,53 @@ def test_unsafe_init_allows_close_pairs_safe_never():
         env.close()
 
 
+def _particle_env_step(pos, vel, force, radius=0.15, dt=0.1, damping=0.25, max_speed=0.2, contact_force=100.0,
+                       margin=1e-3):
+    """One step of the multi-agent particle env (the authors' physics) for unit-mass agents, written
+    from its formulas as an independent reference: a soft contact force on every pair, damping, the
+    force, the speed cap, then the position."""
+    force = force.clone()
+    n = len(pos)
+    for a in range(n):
+        for b in range(a + 1, n):
+            delta = pos[a] - pos[b]
+            dist = delta.norm()
+            penetration = torch.logaddexp(torch.zeros(()), -(dist - 2 * radius) / margin) * margin
+            push = contact_force * delta / dist * penetration
+            force[a], force[b] = force[a] + push, force[b] - push
+    vel = vel * (1 - damping) + force * dt
+    speed = vel.norm(dim=-1, keepdim=True)
+    vel = torch.where(speed > max_speed, vel / speed * max_speed, vel)
+    return pos + vel * dt, vel
+
+
+@pytest.mark.parametrize("gap", [-0.1, -0.02, -0.001, 0.05])
+def test_contact_dynamics_match_the_particle_env(gap):
+    """Our agents push each other apart as the authors' particle env does (same force law and
+    constants, to 1e-5 after a step), so physics cannot explain a difference in how often agents
+    touch. Outside contact VMAS applies no force, where the particle env's soft force is at most
+    0.07 (100 x 1e-3 x log 2) and gone a few 1e-3 away."""
+    env = make_env(1, seed=0)
+    td = env.reset()
+    agents = _scenario(env).world.agents
+    pos = torch.tensor([[0.0, 0.0], [0.3 + gap, 0.05], [-0.8, 0.7]]).double()
+    pos[1] = pos[1] / pos[1].norm() * (0.3 + gap)
+    vel = torch.tensor([[0.1, 0.05], [-0.15, 0.0], [0.0, -0.1]]).double()
+    action = torch.tensor([[0.9, -0.3], [-1.0, 0.4], [0.2, 0.2]]).double()
+    for agent, p, v in zip(agents, pos, vel):
+        agent.set_pos(p.float()[None], batch_index=None)
+        agent.set_vel(v.float()[None], batch_index=None)
+    td.set(keys.ACTION, action.float()[None])
+    env.step(td)
+    expected_pos, expected_vel = _particle_env_step(pos, vel, 5.0 * action)
+    got_pos = torch.stack([a.state.pos[0] for a in agents]).double()
+    got_vel = torch.stack([a.state.vel[0] for a in agents]).double()
+    tol = 1e-5
+    torch.testing.assert_close(got_pos, expected_pos, atol=tol, rtol=0)
+    torch.testing.assert_close(got_vel, expected_vel, atol=10 * tol, rtol=0)
+    env.close()
+
+
 def _goals(env) -> torch.Tensor:
     return torch.stack([agent.goal.state.pos for agent in _scenario(env).world.agents], 1)  # [B, N, 2]
 
