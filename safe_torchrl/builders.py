@@ -97,12 +97,16 @@ class Safety:
     fitted: FittedModel | None = None  # the agent-agent rows' model (None without agent_agent rows)
     layer: SafetyLayer | None = None
     projection: SafetyLayer | None = None
+    target: SafetyLayer | None = None  # algo.target_projection: the TD target's own (its counts are not the run's)
     static: tuple = ()  # the fitted models of the obstacle and arena rows, in safety.constraints' order
 
 
 def build_safety(cfg: DictConfig, device) -> Safety:
     """The fitted constraint model (cache or fit) and the layers built on it (nothing for ``safety=none``)."""
     if as_str(cfg.safety.strategy) in ("none", "lagrangian"):
+        if cfg.algo.get("target_projection"):
+            log.info("algo.target_projection=true: safety=%s has no layer, so the TD target takes pi'(x') as is",
+                     as_str(cfg.safety.strategy))
         return Safety()
     data = shared_fit_data(cfg)  # one data set for every kind's fit
     fitted = constraint_model(cfg, data) if "agent_agent" in constraint_kinds(cfg) else None
@@ -115,7 +119,8 @@ def build_safety(cfg: DictConfig, device) -> Safety:
     static_nets = [item.model.to(device) for item in static]
     projection = (build_safety_layer(cfg, model, differentiable=True, static=static_nets)
                   if cfg.safety.differentiable else None)
-    return Safety(fitted, build_safety_layer(cfg, model, static=static_nets), projection, static)
+    target = build_safety_layer(cfg, model, static=static_nets) if cfg.algo.get("target_projection") else None
+    return Safety(fitted, build_safety_layer(cfg, model, static=static_nets), projection, target, static)
 
 
 @dataclass
@@ -167,7 +172,7 @@ def learner_spec(cfg: DictConfig, env: EnvBase, safety: Safety) -> LearnerSpec:
                        action_dim=env.full_action_spec[keys.ACTION].shape[-1], device=torch.device(cfg.device),
                        iterations=math.ceil(cfg.episodes / cfg.env.num_envs),
                        frames_per_batch=cfg.env.num_envs * cfg.env.max_steps, episode_steps=cfg.env.max_steps,
-                       action_projection=safety.projection,
+                       action_projection=safety.projection, target_projection=safety.target,
                        cost=build_lagrangian_cost(cfg) if lagrangian else None,
                        cost_budget=float(cfg.safety.cost_budget), lambda_init=float(cfg.safety.lambda_init),
                        lambda_lr=float(cfg.safety.lambda_lr))

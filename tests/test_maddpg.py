@@ -2,7 +2,7 @@
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.objectives import DDPGLoss
+from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms.common import STATE_ACTION_VALUE, make_actor
@@ -124,6 +124,49 @@ def test_critic_loss_is_ddpg_td0():
         next_q = loss.value_network(next_td).get(STATE_ACTION_VALUE)
     target = data.get(("next", *keys.REWARD)) + 0.9 * next_q
     torch.testing.assert_close(meta["target_value"], target.squeeze(-1), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("learner", ["maddpg", "iddpg"])
+def test_the_projected_target_bootstraps_from_the_layers_next_action(learner):
+    """algo.target_projection: the TD target is r + gamma Q'(x', proj(pi'(x'))), the action the run
+    executes at x' (computed here by hand with the target networks and the same layer), and only
+    the target changes: the prediction, the actor loss and the loss's state_dict are those of the
+    plain loss, and no hook is left on the actor."""
+    from safe_torchrl.algorithms.iddpg import IDDPGLoss
+    from safe_torchrl.algorithms.iddpg import make_critic as make_local_critic
+
+    def build(target_projection=None):
+        torch.manual_seed(0)
+        actor = make_actor(N, OBS, ACT, [8])
+        if learner == "maddpg":
+            return make_loss(actor, make_critic(N, OBS, ACT, [16]), gamma=0.9, target_projection=target_projection)
+        loss = IDDPGLoss(actor, make_local_critic(N, OBS, ACT, [16]), delay_actor=True, delay_value=True)
+        loss.set_keys(state_action_value=STATE_ACTION_VALUE, reward=keys.REWARD, done=keys.DONE,
+                      terminated=keys.TERMINATED)
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=0.9)
+        loss.set_target_projection(target_projection)
+        return loss
+
+    layer = _projection(margin=2.0)
+    layer.differentiable = False
+    plain, projected = build(), build(layer)
+    data = _batch()
+    _, meta_plain = plain.loss_value(data.clone())
+    _, meta = projected.loss_value(data.clone())
+    with projected.target_actor_network_params.to_module(projected.actor_network):
+        next_td = projected.actor_network(data.get("next").clone())
+    raw_next = next_td.get(keys.ACTION).clone()
+    layer(next_td)
+    assert (next_td.get(keys.ACTION) - raw_next).abs().max() > 1e-3  # the rows move the next action
+    with projected.target_value_network_params.to_module(projected.value_network):
+        next_q = projected.value_network(next_td).get(STATE_ACTION_VALUE)
+    target = data.get(("next", *keys.REWARD)) + 0.9 * next_q
+    torch.testing.assert_close(meta["target_value"], target.squeeze(-1), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(meta["target_value"], meta_plain["target_value"])
+    torch.testing.assert_close(meta["pred_value"], meta_plain["pred_value"])
+    torch.testing.assert_close(projected.loss_actor(data.clone())[0], plain.loss_actor(data.clone())[0])
+    assert not projected.actor_network._forward_hooks
+    assert projected.state_dict().keys() == plain.state_dict().keys()
 
 
 def _projection(margin=2.0):

@@ -88,6 +88,8 @@ class LearnerSpec:
     frames_per_batch: int  # env steps (of all envs) collected per iteration
     episode_steps: int  # steps of a full episode (env.max_steps)
     action_projection: Callable[[TensorDictBase], TensorDictBase] | None = None  # differentiable layer, if any
+    # the layer for the TD target's action (algo.target_projection of MADDPG and IDDPG), if any
+    target_projection: Callable[[TensorDictBase], TensorDictBase] | None = None
     cost: Callable[[TensorDictBase], object] | None = None
     cost_budget: float = 0.0
     lambda_init: float = 0.0

@@ -39,6 +39,39 @@ class DDPGConfig(AlgoConfig):
     ou_sigma_end: float = 0.05  # noise scale at the last iteration
     max_grad_norm: Optional[float] = None  # per agent and per critic
     noise: NoisePlacement = NoisePlacement.before_layer  # the exploration noise before or after the safety layer
+    # the TD target's action pi'(x') through the safety layer: the action the run executes at x', on
+    # which the critic learns (false: the raw pi'(x'), as the authors' code and TorchRL's DDPGLoss)
+    target_projection: bool = False
+
+
+class ProjectedTarget:
+    """A ``DDPGLoss`` mixin: with ``target_projection`` (a safety layer, or any callable that maps
+    a tensordict of observations and actions to the executed actions) the TD target bootstraps from
+    Q'(x', proj(pi'(x'))) instead of Q'(x', pi'(x')).
+
+    Why: the replay holds executed actions, so Q learns the value of the policy *behind the layer*;
+    its Bellman target must take the action that policy executes at x'. The raw pi'(x') is an action
+    the system does not take wherever the layer intervenes. DDPGLoss's value estimator calls the
+    (target) actor on the next state only inside ``loss_value``, so a forward hook on the actor,
+    held for that call, projects exactly the target's action and nothing else."""
+
+    target_projection = None
+
+    def set_target_projection(self, projection) -> None:
+        self.__dict__["target_projection"] = projection  # not a submodule: the loss's state_dict is unchanged
+
+    def loss_value(self, tensordict: TensorDictBase):
+        if self.target_projection is None:
+            return super().loss_value(tensordict)
+        handle = self.actor_network.register_forward_hook(self._project_target_action)
+        try:
+            return super().loss_value(tensordict)
+        finally:
+            handle.remove()
+
+    def _project_target_action(self, module, args, output: TensorDictBase) -> None:
+        with torch.no_grad():
+            self.target_projection(output)
 
 
 def check_config(cfg) -> None:

@@ -22,7 +22,7 @@ from safe_torchrl import keys
 from safe_torchrl.algorithms import LearnerSpec
 from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, actor_loss_from_critic, make_actor, own_action_only,
                                            project_each_critic)
-from safe_torchrl.algorithms.ddpg import DDPGConfig, DDPGLearner, check_config
+from safe_torchrl.algorithms.ddpg import DDPGConfig, DDPGLearner, ProjectedTarget, check_config
 
 __all__ = ["IDDPGConfig", "IDDPGLoss", "LocalCritics", "build_learner", "check_config", "make_critic"]
 
@@ -54,11 +54,12 @@ def make_critic(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int],
                             in_keys=[keys.OBSERVATION, keys.ACTION], out_keys=[STATE_ACTION_VALUE])
 
 
-class IDDPGLoss(DDPGLoss):
+class IDDPGLoss(ProjectedTarget, DDPGLoss):
     """``DDPGLoss`` with an optional ``action_projection`` in the actor update: agent i's critic
     scores agent i's part of the projection of [its policy action, the others' replay actions]
     (as :class:`~safe_torchrl.algorithms.maddpg.MADDPGLoss` does), so each actor learns through
-    a differentiable safety layer and only from its own critic."""
+    a differentiable safety layer and only from its own critic. ``set_target_projection``
+    projects the TD target's action (:class:`~safe_torchrl.algorithms.ddpg.ProjectedTarget`)."""
 
     def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
                  action_projection: Callable[[TensorDictBase], TensorDictBase] | None = None, **kwargs):
@@ -86,6 +87,7 @@ def build_learner(algo, spec: LearnerSpec) -> DDPGLearner:
     actor = make_actor(n, obs, act, algo.actor_hidden, spec.device)
     critic = make_critic(n, obs, act, algo.critic_hidden, spec.device)
     loss = IDDPGLoss(actor, critic, delay_actor=True, delay_value=True, action_projection=spec.action_projection)
+    loss.set_target_projection(spec.target_projection)
     loss.set_keys(state_action_value=STATE_ACTION_VALUE, reward=keys.REWARD, done=keys.DONE,
                   terminated=keys.TERMINATED)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=algo.gamma)

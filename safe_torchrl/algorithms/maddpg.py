@@ -19,7 +19,7 @@ from safe_torchrl import keys
 from safe_torchrl.algorithms import LearnerSpec
 from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, actor_loss_from_critic, make_actor, own_action_only,
                                            project_each_critic)
-from safe_torchrl.algorithms.ddpg import DDPGConfig, DDPGLearner, check_config
+from safe_torchrl.algorithms.ddpg import DDPGConfig, DDPGLearner, ProjectedTarget, check_config
 
 __all__ = ["CentralizedCritics", "MADDPGConfig", "MADDPGLoss", "build_learner", "check_config", "make_critic",
            "make_loss", "own_action_only"]
@@ -67,7 +67,7 @@ def make_critic(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int],
     )
 
 
-class MADDPGLoss(DDPGLoss):
+class MADDPGLoss(ProjectedTarget, DDPGLoss):
     """TorchRL's ``DDPGLoss`` with MADDPG's actor update.
 
     ``DDPGLoss`` feeds all policy actions to the critic at once, so the gradient
@@ -77,7 +77,8 @@ class MADDPGLoss(DDPGLoss):
     (:func:`own_action_only`). ``action_projection``, when given, maps those joint
     actions (with the observations) to the executed ones inside the loss, so the
     actors learn through a differentiable safety layer. The critic loss, the
-    target networks and the TD(0) estimator are DDPGLoss's own.
+    target networks and the TD(0) estimator are DDPGLoss's own; ``set_target_projection``
+    projects the target's action (:class:`~safe_torchrl.algorithms.ddpg.ProjectedTarget`).
 
     Every key it reads is in ``tensor_keys`` (DDPGLoss's plus ``action``), so
     ``set_keys(action=..., reward=..., ...)`` configures all of them. The override uses
@@ -113,8 +114,9 @@ class MADDPGLoss(DDPGLoss):
 
 
 def make_loss(actor: TensorDictModule, critic: TensorDictModule, *, gamma: float,
-              action_projection=None) -> MADDPGLoss:
+              action_projection=None, target_projection=None) -> MADDPGLoss:
     loss = MADDPGLoss(actor, critic, delay_actor=True, delay_value=True, action_projection=action_projection)
+    loss.set_target_projection(target_projection)
     loss.set_keys(state_action_value=STATE_ACTION_VALUE, reward=keys.REWARD, done=keys.DONE,
                   terminated=keys.TERMINATED)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
@@ -126,5 +128,6 @@ def build_learner(algo, spec: LearnerSpec) -> DDPGLearner:
     n, obs, act = spec.n_agents, spec.observation_dim, spec.action_dim
     actor = make_actor(n, obs, act, algo.actor_hidden, spec.device)
     critic = make_critic(n, obs, act, algo.critic_hidden, spec.device)
-    loss = make_loss(actor, critic, gamma=algo.gamma, action_projection=spec.action_projection)
+    loss = make_loss(actor, critic, gamma=algo.gamma, action_projection=spec.action_projection,
+                     target_projection=spec.target_projection)
     return DDPGLearner(algo, spec, actor, critic, loss)
