@@ -7,11 +7,24 @@
 #   bash docs/study_issue28.sh goals   the same paper rows with the authors' goal placement (goals
 #                                      0.51 apart, env.goal_separation, which the paper_* experiments
 #                                      set from the commit that added it), unconstrained rows first
+#   bash docs/study_issue28.sh ours_goals   our ED rows with those goals
+#   bash docs/study_issue28.sh target       algo.target_projection false/true, default scale, UI and ED
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-multirun/issue28}
 PY=${PY:-python}
 common=(hydra/launcher=joblib hydra.launcher.n_jobs=2 progress=false threads=1)
+if [[ ${1:-} == ours_goals ]]; then  # our rows in ED with the authors' goal placement (beside ours_ed's uniform goals)
+  $PY train.py -m "${common[@]}" safety=soft,hard experiment=paper_ed seed=21,22,23 hydra.sweep.dir="$out/ours_ed_goals"
+  exit 0
+fi
+if [[ ${1:-} == target ]]; then  # the TD target through the layer or not, default scale, seeds no table uses
+  $PY train.py -m "${common[@]}" safety=soft env.disturbance=1.0 algo.target_projection=false,true seed=61,62 \
+      hydra.sweep.dir="$out/target_ed"
+  $PY train.py -m "${common[@]}" safety=soft env.init=unsafe algo.target_projection=false,true seed=61,62 \
+      hydra.sweep.dir="$out/target_ui"
+  exit 0
+fi
 if [[ ${1:-} == goals ]]; then
   $PY train.py -m "${common[@]}" safety=none,paper_soft,paper_hard experiment=paper_ui,paper_ed seed=21,22,23 \
       hydra.sweep.dir="$out/table1_goals"
