@@ -13,9 +13,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-multirun/issue28}
 PY=${PY:-python}
-common=(hydra/launcher=joblib hydra.launcher.n_jobs=2 progress=false threads=1)
+common=(hydra/launcher=joblib hydra.launcher.n_jobs=${JOBS:-2} progress=false threads=1)
 if [[ ${1:-} == ours_goals ]]; then  # our rows in ED with the authors' goal placement (beside ours_ed's uniform goals)
-  $PY train.py -m "${common[@]}" safety=soft,hard experiment=paper_ed seed=21,22,23 hydra.sweep.dir="$out/ours_ed_goals"
+  $PY train.py -m "${common[@]}" safety=${SAFETIES:-soft,hard} experiment=paper_ed seed=21,22,23 \
+      hydra.sweep.dir="$out/ours_ed_goals"
   exit 0
 fi
 if [[ ${1:-} == target ]]; then  # the TD target through the layer or not, default scale, seeds no table uses
