@@ -6,7 +6,8 @@ One row per case and method: training reward (mean over seeds, 95% t-interval), 
 collision pair-steps (and as a share of the unconstrained row), test collision pair-steps per
 100 episodes, infeasible training episodes, new collisions (training, test), training time per
 run, and the paper's values (its reward with its 95% interval) with whether our mean reward lies
-inside that interval. "the authors' code" rows are ``safety=paper_*`` (the paper's rows: no drift
+inside that interval. A case whose goals were placed apart (``env.goal_separation``, the authors'
+scenario: 0.51) is its own row group. "the authors' code" rows are ``safety=paper_*`` (the paper's rows: no drift
 term, no robust tightening; an infeasible QP executes the raw action; the noise before the
 layer, paper_soft without the action box); "Algorithm 1's text" the same rows with
 ``algo.noise=after_layer``; "ours" are ``safety=hard|soft``.
@@ -57,7 +58,9 @@ def main(roots):
     collection = collect([Path(r) for r in roots])
     rows = {}
     for group in collection.groups:
-        rows[(group.case, method(group.config))] = group
+        separation = group.config["env"].get("goal_separation") or 0
+        case = group.case + (f", goals {separation:g} apart" if separation else "")  # the authors' goal placement
+        rows[(case, method(group.config))] = group
     lines = ["| case | method | seeds | reward (training) | collisions, training (vs MADDPG) | collisions, test, "
              "per 100 episodes | infeasible episodes, training | new collisions, training | new collisions, test | "
              "training time per run (s) | the paper: reward (95% interval), collisions training, test, infeasible | "
@@ -74,7 +77,7 @@ def main(roots):
             share = f" ({statistics.fmean(collisions) / base_mean:.1%})" if base_mean else ""
             per100 = [t * 100 / e for t, e in zip(values(group, "test/collisions_total"), values(group, "test/episodes"))]
             strategy = group.config["safety"]["strategy"]
-            paper = PAPER.get((case, strategy)) if name == "MADDPG" or AUTHORS in name or TEXT in name else None
+            paper = PAPER.get((case.split(",")[0], strategy)) if name == "MADDPG" or AUTHORS in name or TEXT in name else None
             reward = values(group, "train/reward_mean")
             paper_cell = "-" if paper is None else (f"{paper[0]} ({paper[1][0]}, {paper[1][1]}), {paper[2]}, {paper[3]}"
                                                      + (f", {paper[4]:.1%}" if paper[4] is not None else ""))
