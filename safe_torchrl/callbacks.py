@@ -31,6 +31,7 @@ class ValidateOnStart(Callback):
             validate(config)
             if config.resume:  # the checkpoint and the overrides, before Hydra writes into the run's directory
                 validate(resume_config(config, list(config.hydra.overrides.task)))
+                hold(Path(str(config.resume)), resume=True)
             else:
                 claim_run_dir(config)
         except (ValueError, OSError) as error:  # Hydra would turn any other exception into a warning
@@ -47,6 +48,7 @@ class ValidateOnStart(Callback):
         except ValueError as error:
             _refuse(str(error))
         named_dir = _named_sweep_dir(config)
+        job_dirs: dict[str, str] = {}  # a job's subdirectory -> the point that has it
         hydra = GlobalHydra.instance().hydra
         arguments = [f"{k}={v}" for k, v in (OmegaConf.select(config, "hydra.sweeper.params") or {}).items()]
         arguments += list(config.hydra.overrides.task)
@@ -55,12 +57,14 @@ class ValidateOnStart(Callback):
         points = [point for batch in BasicSweeper.split_arguments(overrides, None) for point in batch]
         for num, point in enumerate(points):  # the basic sweeper numbers its jobs in this order
             try:
-                job = hydra.compose_config(config_name, point, run_mode=RunMode.RUN)
+                # as the launcher composes a job: the command's Hydra overrides, then the point
+                job = hydra.compose_config(config_name, list(config.hydra.overrides.hydra) + list(point),
+                                           run_mode=RunMode.RUN)
                 validate(job)
                 if job.resume:  # a sweep of resumes: every checkpoint before the first job
                     validate(resume_config(job, list(point)))
-                elif named_dir is not None:  # a default directory is new: it holds nothing
-                    check_job_dir(job, named_dir, num)
+                else:
+                    check_job_dir(job, named_dir, num, job_dirs, " ".join(point))
             except ValueError as error:
                 errors.append(f"  point {' '.join(point)}: {error}")
         if errors:
@@ -89,6 +93,12 @@ def check_paths(config: DictConfig, output_key: str) -> None:
             raise ValueError(f"{group}={choice}: an option of the {group} group is a file name in conf/{group}/ "
                              f"(no '/', no leading '.'); put your preset in conf/{group}/, or add its directory to "
                              "hydra.searchpath")
+    for key in ("hydra.output_subdir", "hydra.job.name"):  # where Hydra writes its record and the log
+        value = OmegaConf.select(config, key)
+        if value is not None and (Path(str(value)).is_absolute() or ".." in Path(str(value)).parts
+                                  or (key == "hydra.job.name" and "/" in str(value))):
+            raise ValueError(f"{key}={value!r} would write outside the run's directory; use a plain name "
+                             "(no '/', no '..'), or leave it at its default")
     parent, _, leaf = output_key.rpartition(".")
     # unresolved: Hydra resolves the directory's name later (it reads the runtime choices)
     output = OmegaConf.to_container(OmegaConf.select(config, parent), resolve=False).get(leaf)
@@ -113,6 +123,7 @@ def claim_run_dir(config: DictConfig) -> None:
         if run_dir.is_dir() and (found := held_run(run_dir)):
             raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({found}); choose another directory, "
                               f"or continue that run with resume={run_dir}")
+        hold(run_dir, resume=False)  # a second command naming it now is refused before Hydra writes there
         return
     with read_write(config.hydra), open_dict(config.hydra):
         config.hydra.run.dir = str(unique_run_dir(run_dir))
@@ -139,9 +150,23 @@ def claim_sweep_dir(config: DictConfig) -> Path:
     return sweep_dir
 
 
-def check_job_dir(job: DictConfig, sweep_dir: Path, num: int) -> None:
-    """Refuse a sweep point whose job directory already holds a run (a named ``hydra.sweep.dir``
-    of an earlier sweep): Hydra would write its ``.hydra/`` record over that run's."""
+def hold(run_dir: Path, *, resume: bool) -> None:
+    """Take ``run_dir``'s :class:`~safe_torchrl.rundir.RunClaim` before Hydra writes its record
+    and log there; this process's ``train()`` holds it on, and it is released at exit if the run
+    never starts."""
+    import atexit
+
+    from safe_torchrl.rundir import RunClaim
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atexit.register(RunClaim(run_dir, resume=resume).release)
+
+
+def check_job_dir(job: DictConfig, sweep_dir: Path | None, num: int, taken: dict[str, str], point: str) -> None:
+    """Refuse a sweep point whose job directory leaves the sweep's (``hydra.sweep.subdir`` absolute
+    or with ``..``), is another point's (a subdir without ``${hydra.job.num}``), or already holds a
+    run (a named ``hydra.sweep.dir`` of an earlier sweep; ``sweep_dir`` None: a new default one).
+    Hydra would write the job's ``.hydra/`` record there before the run's own checks."""
     from hydra.core.hydra_config import HydraConfig
 
     from safe_torchrl.rundir import RunDirError, held_run
@@ -149,8 +174,15 @@ def check_job_dir(job: DictConfig, sweep_dir: Path, num: int) -> None:
     with read_write(job.hydra), open_dict(job.hydra):
         job.hydra.job.num = num
     HydraConfig.instance().set_config(job)
-    job_dir = sweep_dir / str(job.hydra.sweep.subdir)
-    if job_dir.is_dir() and (found := held_run(job_dir)):
+    subdir = str(job.hydra.sweep.subdir)
+    if not subdir.strip() or Path(subdir).is_absolute() or ".." in Path(subdir).parts:
+        raise RunDirError(f"hydra.sweep.subdir={subdir!r}: a job's directory must be a relative path inside the "
+                          "sweep directory (not empty, not absolute, no '..'); leave it at its default")
+    if (other := taken.setdefault(subdir, point)) != point:
+        raise RunDirError(f"hydra.sweep.subdir={subdir!r} is also the directory of point {other}; every job needs "
+                          "its own (keep ${hydra.job.num} in hydra.sweep.subdir)")
+    job_dir = None if sweep_dir is None else sweep_dir / subdir
+    if job_dir is not None and job_dir.is_dir() and (found := held_run(job_dir)):
         raise RunDirError(f"its job directory {job_dir} already holds a run ({found}); choose another "
                           "hydra.sweep.dir, or leave it at its default (a new directory per sweep)")
 

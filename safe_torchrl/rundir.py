@@ -8,7 +8,10 @@ were lost. Three mechanisms keep that from happening:
   (``os.mkdir``) before Hydra writes into it; a name that is taken gets ``_2``, ``_3``...
 - :class:`RunClaim`: ``train()`` holds ``run.lock`` (pid, host, time; created with
   ``O_EXCL``) while it writes, so a second process, a resume included, is refused while the
-  first is alive; a lock left by a process that died on this host is taken over, with a warning.
+  first is alive; a lock left by a process that died on this host is taken over, with a warning,
+  with the temporary files its atomic writes left. The command line takes the claim before Hydra
+  writes its record and log into a named or resumed directory; ``train()`` in the same process
+  then holds it on (the claim is re-entrant within a process).
 - a directory that already holds a run (``metrics.json`` or ``checkpoint.pt``) is refused
   unless the command resumes it.
 """
@@ -51,6 +54,15 @@ def unique_run_dir(path: str | os.PathLike, attempts: int = 1000) -> Path:
     raise RunDirError(f"{path} and {attempts - 1} numbered variants exist; set hydra.run.dir to a new directory")
 
 
+def remove_stale_temporaries(run_dir: Path) -> None:
+    """Delete the temporary files (``.<name>.tmp-<pid>``, :func:`~safe_torchrl.atomic.atomic_write`)
+    that a process killed mid-write left in ``run_dir``: their pid is dead on this host."""
+    for tmp in run_dir.glob(".*.tmp-*"):
+        pid = tmp.name.rpartition("-")[2]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -79,10 +91,14 @@ class RunClaim:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 holder = self._holder()
+                if holder == "this process":  # the command line's claim: held on by this train()
+                    self.path.write_text(self.owner + "\n")
+                    return
                 if holder is None:  # stale: its process is gone; take it over
                     log.warning("%s was left by a run that is no longer alive; taking the directory over",
                                 self.path)
                     self.path.unlink(missing_ok=True)
+                    remove_stale_temporaries(self.path.parent)
                     continue
                 raise RunDirError(f"{self.path.parent} is being written by {holder}; wait for that run to end or "
                                   f"choose another directory (if that process is gone, delete {self.path})") from None
@@ -99,6 +115,8 @@ class RunClaim:
             return "another process"
         parts = text.split()
         if len(parts) >= 4 and parts[0] == "pid" and parts[1].isdigit():
+            if parts[3] == socket.gethostname() and int(parts[1]) == os.getpid():
+                return "this process"
             if parts[3] == socket.gethostname() and not _pid_alive(int(parts[1])):
                 return None
             return text

@@ -467,6 +467,9 @@ def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: Di
             except Exception as error:  # noqa: BLE001 - recorded in metrics.json, the run's numbers stay
                 save_errors[name] = "".join(traceback.format_exception_only(type(error), error)).strip()
                 log.error("saving %s failed: %s", name, save_errors[name])
+        if failed := trainer.faults.get("checkpoint_failures"):  # the run cannot be resumed or extended from its end
+            save_errors["checkpoint"] = (f"{failed} checkpoint write(s) failed (faults.checkpoint_failures); "
+                                         f"{run_dir / CHECKPOINT} holds the last one written, if any")
         if save_errors and failure is None:
             metrics["save_errors"] = save_errors
             try:

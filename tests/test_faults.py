@@ -148,6 +148,50 @@ def test_a_run_directory_another_live_process_writes_is_refused_and_a_dead_ones_
     assert not (run / LOCK).exists()
 
 
+def test_a_dead_writers_temporary_files_go_with_its_lock(tmp_path):
+    """A run killed mid-write leaves ``.<file>.tmp-<pid>`` beside its stale lock: the process that
+    takes the directory over removes them, and leaves a live process's alone."""
+    from safe_torchrl.rundir import LOCK, RunClaim
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / LOCK).write_text(f"pid {dead.pid} on {socket.gethostname()} since then\n")
+        (tmp_path / f".checkpoint.pt.tmp-{dead.pid}").write_bytes(b"half")
+        (tmp_path / f".metrics.json.tmp-{live.pid}").write_bytes(b"being written")
+        RunClaim(tmp_path, resume=True).release()
+        assert sorted(p.name for p in tmp_path.iterdir()) == [f".metrics.json.tmp-{live.pid}"]
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_a_command_naming_a_directory_another_live_run_writes_leaves_it_untouched(finished_run, tmp_path):
+    """Two commands with one ``hydra.run.dir`` (or a resume of a live run): the second used to be
+    refused only inside ``train()``, after Hydra had written its ``.hydra/`` record and log lines
+    over the first's. The claim is now taken before Hydra writes: nothing there changes."""
+    from safe_torchrl.rundir import LOCK
+
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        fresh = tmp_path / "fresh"
+        fresh.mkdir()
+        (fresh / LOCK).write_text(f"pid {live.pid} on {socket.gethostname()} since now\n")
+        run = _copy(finished_run, tmp_path)
+        (run / LOCK).write_text(f"pid {live.pid} on {socket.gethostname()} since now\n")
+        before = {p.relative_to(run) for p in run.rglob("*")}
+        for args, where in ((("experiment=smoke", f"hydra.run.dir={fresh}"), fresh),
+                            ((f"resume={run}", "episodes=16"), run)):
+            out = _cli(*args, cwd=tmp_path, cache=finished_run[1])
+            assert out.returncode == 2 and f"being written by pid {live.pid}" in out.stderr, out.stderr[-2000:]
+        assert sorted(p.name for p in fresh.iterdir()) == [LOCK]
+        assert {p.relative_to(run) for p in run.rglob("*")} == before
+    finally:
+        live.kill()
+        live.wait()
+
+
 def test_a_checkpoint_from_another_run_and_a_finished_run_are_not_resumed(finished_run, tmp_path):
     run = _copy(finished_run, tmp_path)
     with pytest.raises(CheckpointError, match="finished run .*raise episodes above 8"):
@@ -220,7 +264,7 @@ def test_a_file_size_limit_leaves_no_truncated_file_and_the_command_says_so(tmp_
     assert "critic.pt" in out.stderr and "save_errors" in out.stderr
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["status"] == "completed" and metrics["faults"]["checkpoint_failures"] >= 1
-    assert set(metrics["save_errors"]) == {"weights", "plots"}
+    assert set(metrics["save_errors"]) == {"weights", "plots", "checkpoint"}
     assert not [p.name for p in run.iterdir() if ".tmp" in p.name]
     assert not (run / CHECKPOINT).exists() and not (run / "critic.pt").exists() and not (run / "reward.png").exists()
     assert torch.load(run / "actor.pt", weights_only=True)  # what is there is whole
@@ -288,6 +332,26 @@ def test_a_sweep_into_a_directory_that_holds_its_runs_is_refused_before_any_job(
     assert out.returncode == 2, out.stderr[-2000:]
     assert "safety=none seed=1: its job directory" in out.stderr and f"{held} already holds a run (metrics.json)" in out.stderr
     assert sorted(p.relative_to(sweep).as_posix() for p in sweep.rglob("*")) == [held.name, f"{held.name}/metrics.json"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["-m", "seed=0,1", "hydra.sweep.subdir=same"], "is also the directory of point"),  # both jobs in one directory
+    (["-m", "seed=0", "hydra.sweep.subdir=../out"], "must be a relative path inside the sweep directory"),
+    (["-m", "seed=0", "hydra.sweep.subdir={abs}"], "must be a relative path inside the sweep directory"),
+    (["hydra.output_subdir=../record"], "hydra.output_subdir='../record' would write outside"),
+    (["hydra.job.name=../log"], "hydra.job.name='../log' would write outside"),
+])
+def test_job_directories_that_leave_the_sweep_or_collide_are_refused_before_any_job(args, message, tmp_path):
+    """Each used to run: jobs sharing one directory (the second refused after Hydra wrote over the
+    first's record), or a job, Hydra's record or the log written outside the run's directory."""
+    args = [a.replace("{abs}", str(tmp_path / "abs")) for a in args]
+    (tmp_path / "work").mkdir()
+    flags = [a for a in args if a == "-m"]
+    out = _cli(*flags, "experiment=smoke", "safety=none", *[a for a in args if a != "-m"],
+               f"hydra.sweep.dir={tmp_path / 'sweep'}",
+               f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path / "work", cache=tmp_path / "cache")
+    assert out.returncode == 2 and message in out.stderr, out.stderr[-2000:]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["work"]
 
 
 def test_a_failing_sweep_job_is_recorded_and_the_others_run(tmp_path):
