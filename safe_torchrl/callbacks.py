@@ -11,7 +11,7 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
-from safe_torchrl.config import validate
+from safe_torchrl.config import as_str, validate
 from safe_torchrl.resume import resume_config
 
 
@@ -29,6 +29,7 @@ class ValidateOnStart(Callback):
         try:
             check_paths(config, "hydra.run.dir")
             validate(config)
+            check_cache_dir(config)
             if config.resume:  # the checkpoint and the overrides, before Hydra writes into the run's directory
                 validate(resume_config(config, list(config.hydra.overrides.task)))
                 hold(Path(str(config.resume)), resume=True)
@@ -61,6 +62,7 @@ class ValidateOnStart(Callback):
                 job = hydra.compose_config(config_name, list(config.hydra.overrides.hydra) + list(point),
                                            run_mode=RunMode.RUN)
                 validate(job)
+                check_cache_dir(job)
                 if job.resume:  # a sweep of resumes: every checkpoint before the first job
                     validate(resume_config(job, list(point)))
                 else:
@@ -105,6 +107,21 @@ def check_paths(config: DictConfig, output_key: str) -> None:
     if output is None or not str(output).strip():
         raise ValueError(f"{output_key}={output!r}: an empty output directory would put the run's files in the "
                          f"working directory; give {output_key} a directory, or leave it at its default")
+
+
+def check_cache_dir(config: DictConfig) -> None:
+    """A run with a layer must be able to use its model cache: refused here, not after the run's
+    directory is written (a cache path under a regular file, say)."""
+    from safe_torchrl.atomic import check_writable
+
+    if as_str(OmegaConf.select(config, "safety.strategy")) in ("none", "lagrangian"):
+        return
+    cache = Path(str(config.safety.model.cache_dir)).expanduser()
+    try:
+        check_writable(cache, directory=True)
+    except OSError as error:
+        raise ValueError(f"safety.model.cache_dir={str(config.safety.model.cache_dir)!r}: {error}; set it (or "
+                         "SAFE_TORCHRL_CACHE) to a directory this user can write") from None
 
 
 def claim_run_dir(config: DictConfig) -> None:

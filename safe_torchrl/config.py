@@ -410,6 +410,10 @@ def _check_navigation(env, safety) -> None:
     _check(env.u_multiplier > 0, "env.u_multiplier", env.u_multiplier,
            "the control authority must be > 0 (the paper uses 5)")
     _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
+    width = env.spawn_half_width if env.spawn_half_width is not None else math.sqrt(max(env.n_agents or 3, 1) / 3)
+    _check(env.goal_tolerance < 2 * math.sqrt(2) * width, "env.goal_tolerance", env.goal_tolerance,
+           f"a tolerance as large as the spawn square's diagonal ({2 * math.sqrt(2) * width:.3g}) counts every agent "
+           "as arrived at its first step, so every episode ends there; use a tolerance well below it (0.02)")
     _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
     _check(env.goal_separation >= 0, "env.goal_separation", env.goal_separation,
@@ -553,6 +557,7 @@ def ignored_safety_keys(cfg: DictConfig) -> dict[str, Any]:
 
 
 FLOAT32_SAFE = 1.8e19  # ~ sqrt(3.4e38): a product of two settings stays finite in float32
+FLOAT32_TINY = 1.2e-38  # float32's smallest normal number: anything smaller is 0 or denormal there
 MAX_THREADS = 256  # threads=100000 made torch's thread pool segfault; a cluster node may have more cores
 
 
@@ -586,6 +591,9 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
                value, f"the run computes in float32, where the env and the layer multiply settings together: every "
                f"number must stay within +-{FLOAT32_SAFE:.3g} (the square root of float32's largest value), or "
                "products overflow to inf and NaN (e.g. env.u_multiplier=1e30 froze the agents)")
+        _check(isinstance(value, bool) or not isinstance(value, float) or value == 0 or abs(value) >= FLOAT32_TINY,
+               key, value, f"the run computes in float32, where a number below {FLOAT32_TINY:.3g} in size rounds to "
+               "0 (env.u_multiplier=1e-46 passed '> 0' and failed in the fit); use 0 or a larger value")
     env, safety = cfg.env, cfg.safety
     _check(re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*", str(cfg.experiment)) is not None, "experiment",
            cfg.experiment, "it names the run directory: use letters, digits and _ . + - (no '/', no leading '.')")

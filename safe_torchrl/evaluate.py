@@ -21,6 +21,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -288,10 +289,16 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
         width, height = frames[0].size
         command = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s",
                    f"{width}x{height}", "-r", "10", "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2",
-                   "-pix_fmt", "yuv420p", str(path)]
-        subprocess.run(command, input=b"".join(f.tobytes() for f in frames), check=True)
+                   "-pix_fmt", "yuv420p"]
+        tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.mp4")  # a full disk leaves no truncated video
+        try:
+            subprocess.run([*command, str(tmp)], input=b"".join(f.tobytes() for f in frames), check=True)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
     else:
-        frames[0].save(path, save_all=True, append_images=frames[1:], duration=100, loop=0)
+        atomic_write(path, lambda f: frames[0].save(f, format="GIF", save_all=True, append_images=frames[1:],
+                                                    duration=100, loop=0))
     return path
 
 

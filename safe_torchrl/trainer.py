@@ -35,7 +35,7 @@ from safe_torchrl.builders import build_contact_counter, build_env, build_parts,
 from safe_torchrl.rundir import LOCK, RunClaim
 from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError, rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, ignored_safety_keys, validate
-from safe_torchrl.errors import RunOutputError
+from safe_torchrl.errors import RunOutputError, SafeTorchRLError
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.obstacles import STATIC_KINDS
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
@@ -428,7 +428,10 @@ def _train_claimed(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, star
     except BaseException as error:  # noqa: BLE001 - recorded, then re-raised
         metrics["status"] = "failed"
         metrics["error"] = "".join(traceback.format_exception_only(type(error), error)).strip()
-        log.error("run failed: %s\n%s", metrics["error"], traceback.format_exc())
+        if isinstance(error, SafeTorchRLError):  # a refusal that names its fix: the message is the news
+            log.error("run failed: %s", metrics["error"])
+        else:
+            log.error("run failed: %s\n%s", metrics["error"], traceback.format_exc())
         raise
     finally:
         metrics["wall_time_s"] = time.time() - start

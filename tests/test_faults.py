@@ -414,6 +414,8 @@ def test_settings_that_would_hang_or_exhaust_memory_are_refused_at_start_up(over
     (["env.u_multiplier=1e30"], "env.u_multiplier"),  # the agents never moved: VMAS's speed clamp overflowed
     (["env.collision_penalty=1e39"], "env.collision_penalty"),  # NaN rewards, a "completed" run
     (["env.disturbance=1e39"], "env.disturbance"),
+    (["env.u_multiplier=1e-46"], "rounds to 0"),  # > 0 in float64, 0 in float32: failed in the fit
+    (["env.goal_tolerance=5"], "counts every agent as arrived"),  # 160 one-step episodes for episodes=8
     (["algo.buffer_size=1000000000000"], "algo.buffer_size=1000000000000 is invalid: the run would need"),
     (["algo.actor_hidden=[1000000,1000000]"], r"algo.actor_hidden=\[1000000, 1000000\] is invalid: the run"),
     (["algo=mappo", "env.num_envs=100000000"], "env.num_envs=100000000 is invalid: the run would need"),
@@ -530,6 +532,43 @@ def test_an_unusable_cache_directory_is_named_with_the_fix(tmp_path):
     for cache in (a_file, a_file / "below"):
         with pytest.raises(CacheDirError, match="set safety.model.cache_dir"):
             constraint_model(_cfg("safety=soft", cache=cache))
+
+
+def test_an_unusable_cache_directory_is_refused_before_the_run_directory_is_written(tmp_path):
+    """A cache path under a regular file used to fail once the model was fetched, after the run's
+    directory, .hydra/ and metrics.json were written, with a traceback."""
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    out = _cli("experiment=smoke", f"safety.model.cache_dir={a_file / 'c'}", f"hydra.run.dir={tmp_path / 'run'}",
+               cwd=tmp_path, cache=tmp_path / "cache")
+    assert out.returncode == 2 and "safety.model.cache_dir=" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_refusal_inside_the_run_prints_its_message_not_a_traceback(tmp_path):
+    """A diverging fit is refused after the run started (its lr passes the rules): the message
+    names the fix, and no traceback reaches the console (they did, for every such refusal)."""
+    out = _cli("experiment=smoke", "safety.model.lr=1e15", f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path,
+               cache=tmp_path / "cache")
+    assert out.returncode == 2 and "Lower the learning rate" in out.stderr, out.stderr[-2000:]
+    assert "Traceback" not in out.stderr
+
+
+def test_a_cache_that_cannot_be_written_leaves_the_run_going_with_its_fitted_model(tmp_path, monkeypatch, caplog):
+    """The cache is a convenience: a full disk at its write used to end the run (SaveError, which
+    train.py did not catch). The fitted model is returned, with a warning."""
+    from safe_torchrl.atomic import SaveError
+    from safe_torchrl.builders import constraint_model
+    from safe_torchrl.safety import store
+
+    def full_disk(path, *args, **kwargs):
+        raise SaveError(f"writing {path} failed (OSError: [Errno 27] File too large)")
+
+    monkeypatch.setattr(store, "save_constraint_model", full_disk)
+    with caplog.at_level("WARNING"):
+        fitted = constraint_model(_cfg("safety=soft", cache=tmp_path / "cache"))
+    assert fitted.model is not None and not fitted.reused
+    assert "not cached" in caplog.text and not list((tmp_path / "cache").glob("*.pt"))
 
 
 def test_a_cache_whose_lock_cannot_be_taken_is_read_when_it_holds_the_model(tmp_path):

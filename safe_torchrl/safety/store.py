@@ -29,7 +29,7 @@ from typing import Callable
 
 import torch
 
-from safe_torchrl.atomic import atomic_write
+from safe_torchrl.atomic import SaveError, atomic_write
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.fit import FitReport
 from safe_torchrl.safety.model import ConstraintModel
@@ -267,6 +267,11 @@ def cached_constraint_model(config: dict, cache_dir: str | os.PathLike,
                 log.warning("%s; moved it to %s and refitting", error, aside)
         model, report = fit()
         check_finite(model, report, "the fit")
-        save_constraint_model(path, model, entry, report)
+        try:
+            save_constraint_model(path, model, entry, report)
+        except SaveError as error:  # the cache is a convenience: the run goes on with the model it fitted
+            log.warning("%s; the fitted model is used but not cached (the next run with this config fits again)",
+                        error)
+            return model, report, path, False
         log.info("constraint model fitted and stored in %s", path)
         return model, report, path, False
