@@ -418,8 +418,9 @@ def _check_navigation(env, safety) -> None:
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
     _check(env.goal_separation >= 0, "env.goal_separation", env.goal_separation,
            "use a separation >= 0 (0: uniform goals)")
-    _check(env.spawn_half_width is None or env.spawn_half_width > 0, "env.spawn_half_width", env.spawn_half_width,
-           "use a half width > 0, or null for the paper's density")
+    _check(env.spawn_half_width is None or 0 < env.spawn_half_width <= 1e9, "env.spawn_half_width",
+           env.spawn_half_width, "use a half width in (0, 1e9] (squared distances across a larger arena leave "
+           "float32's range: the fit diverged at 1e19), or null for the paper's density")
     _check(env.observe_k >= 1, "env.observe_k", env.observe_k, "each agent must see at least 1 neighbour")
     _check_placement(env, safety)
 

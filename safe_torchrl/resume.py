@@ -106,8 +106,9 @@ def check_resumable(stored: dict, requested: dict, iterations_done: int, num_env
                     run_dir: str | Path | None = None) -> None:
     """Refuse, by name, a setting that differs from the checkpointed run's and would change
     its meaning, or ``episodes`` below the run's own; with ``run_dir``, also a finished run
-    that ``requested`` does not extend (it would only rewrite the run's timing)."""
-    before, now = flatten(stored), flatten(requested)
+    that ``requested`` does not extend (it would only rewrite the run's timing). A key the code
+    added since the run was written counts at its default: a run of an older version resumes."""
+    before, now = flatten(with_defaults(stored)), flatten(requested)
     changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
     if changed:
         detail = ", ".join(f"{k}={now.get(k)!r} (the run has {before.get(k)!r})" for k in changed)
@@ -149,6 +150,15 @@ def load_resumable(run_dir: str | Path) -> dict:
     check_checkpoint(payload, Path(run_dir) / CHECKPOINT)
     check_belongs(payload, run_dir)
     return payload
+
+
+def with_defaults(stored: dict) -> dict:
+    """``stored`` (a checkpoint's config) with the schema's defaults for the keys it lacks."""
+    try:
+        return OmegaConf.to_container(OmegaConf.merge(run_schema(stored["algo"]["name"]), stored), resolve=True,
+                                      enum_to_str=True)
+    except Exception:  # noqa: BLE001 - a config this code does not read: compared as stored (and refused)
+        return stored
 
 
 def resume_config(cfg: DictConfig, overrides: list[str]) -> DictConfig:

@@ -192,6 +192,24 @@ def test_a_command_naming_a_directory_another_live_run_writes_leaves_it_untouche
         live.wait()
 
 
+def test_a_run_written_before_a_key_was_added_resumes(finished_run, tmp_path):
+    """A checkpoint of an older version lacks the keys added since (here algo.target_projection and
+    env.goal_separation): they count at their defaults instead of as changed settings."""
+    from safe_torchrl.resume import resume_config
+
+    run = _copy(finished_run, tmp_path)
+    payload = torch.load(run / CHECKPOINT, weights_only=False)
+    del payload["config"]["algo"]["target_projection"], payload["config"]["env"]["goal_separation"]
+    torch.save(payload, run / CHECKPOINT)
+    cfg = _cfg("safety=soft", "episodes=16", cache=finished_run[1])
+    cfg.resume = str(run)
+    assert resume_config(cfg, ["episodes=16"]).env.goal_separation == 0.0
+    changed = _cfg("safety=soft", "episodes=16", "env.goal_separation=0.51", cache=finished_run[1])
+    changed.resume = str(run)
+    with pytest.raises(ValueError, match="env.goal_separation=0.51"):
+        resume_config(changed, ["episodes=16", "env.goal_separation=0.51"])
+
+
 def test_a_checkpoint_from_another_run_and_a_finished_run_are_not_resumed(finished_run, tmp_path):
     run = _copy(finished_run, tmp_path)
     with pytest.raises(CheckpointError, match="finished run .*raise episodes above 8"):
@@ -355,15 +373,13 @@ def test_job_directories_that_leave_the_sweep_or_collide_are_refused_before_any_
 
 
 def test_a_failing_sweep_job_is_recorded_and_the_others_run(tmp_path):
-    """A cache directory that is a file fails job 0 at run time (it passes validation: the path is
-    a string); the sweep used to end there. Job 1 runs; the sweep exits 1 and lists job 0."""
-    not_a_dir = tmp_path / "file"
-    not_a_dir.write_text("")
+    """A fit that diverges fails job 1 at run time (its learning rate passes the rules); the sweep
+    used to end there. Job 0 runs; the sweep exits 1 and lists job 1."""
     sweep = tmp_path / "sweep"
-    out = _cli("-m", "experiment=smoke", "safety=soft", f"safety.model.cache_dir={not_a_dir},{tmp_path / 'cache'}",
-               f"hydra.sweep.dir={sweep}", cwd=tmp_path, cache=tmp_path / "cache")
+    out = _cli("-m", "experiment=smoke", "safety=soft", "safety.model.lr=2e-3,1e15", f"hydra.sweep.dir={sweep}",
+               cwd=tmp_path, cache=tmp_path / "cache")
     assert out.returncode == 1, out.stderr[-2000:]
-    assert "1 sweep job(s) failed" in out.stderr and "job 0 (" in out.stderr and "cannot be used" in out.stderr
+    assert "1 sweep job(s) failed" in out.stderr and "job 1 (" in out.stderr and "diverged" in out.stderr
     assert (sweep / "failed_jobs.txt").read_text().count("\n") == 1
     statuses = sorted(json.loads(m.read_text())["status"] for m in sweep.glob("*/metrics.json"))
     assert statuses == ["completed", "failed"]
@@ -415,7 +431,8 @@ def test_settings_that_would_hang_or_exhaust_memory_are_refused_at_start_up(over
     (["env.collision_penalty=1e39"], "env.collision_penalty"),  # NaN rewards, a "completed" run
     (["env.disturbance=1e39"], "env.disturbance"),
     (["env.u_multiplier=1e-46"], "rounds to 0"),  # > 0 in float64, 0 in float32: failed in the fit
-    (["env.goal_tolerance=5"], "counts every agent as arrived"),  # 160 one-step episodes for episodes=8
+    (["env.goal_tolerance=5"], "counts every agent as arrived"),
+    (["env.spawn_half_width=1e19"], "env.spawn_half_width"),  # the fit diverged, blaming its learning rate  # 160 one-step episodes for episodes=8
     (["algo.buffer_size=1000000000000"], "algo.buffer_size=1000000000000 is invalid: the run would need"),
     (["algo.actor_hidden=[1000000,1000000]"], r"algo.actor_hidden=\[1000000, 1000000\] is invalid: the run"),
     (["algo=mappo", "env.num_envs=100000000"], "env.num_envs=100000000 is invalid: the run would need"),
