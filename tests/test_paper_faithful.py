@@ -108,9 +108,9 @@ def test_a_rollout_that_misses_an_episode_end_is_refused():
 
 
 def test_the_test_phase_runs_exactly_test_episodes_with_early_terminations(tmp_path):
-    """A goal tolerance larger than the arena ends most episodes at once; an env that is done
+    """A goal tolerance near the arena's diagonal ends most episodes at once; an env that is done
     is not counted again, so test/episodes is test_episodes."""
-    cfg = _cfg("safety=none", "env.goal_tolerance=10.0", "test_episodes=5")
+    cfg = _cfg("safety=none", "env.goal_tolerance=2.5", "test_episodes=5")
     metrics = Trainer(cfg, tmp_path / "run").test()
     assert metrics["test/episodes"] == 5
 
