@@ -411,7 +411,7 @@ def _check_navigation(env, safety) -> None:
            "the control authority must be > 0 (the paper uses 5)")
     _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
     width = env.spawn_half_width if env.spawn_half_width is not None else math.sqrt(max(env.n_agents or 3, 1) / 3)
-    _check(env.goal_tolerance < 2 * math.sqrt(2) * width, "env.goal_tolerance", env.goal_tolerance,
+    _check(width <= 0 or env.goal_tolerance < 2 * math.sqrt(2) * width, "env.goal_tolerance", env.goal_tolerance,
            f"a tolerance as large as the spawn square's diagonal ({2 * math.sqrt(2) * width:.3g}) counts every agent "
            "as arrived at its first step, so every episode ends there; use a tolerance well below it (0.02)")
     _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
