@@ -21,8 +21,9 @@ class ValidateOnStart(Callback):
     A single run is checked before Hydra creates its run directory, so a refused run leaves
     none, and a refused resume leaves the run's directory as it was. A sweep composes and
     checks *every* point before the first job is launched (locally or on a cluster launcher),
-    and names each bad point; then its directory is claimed (:func:`claim_sweep_dir`). A job that fails while running is recorded
-    (:func:`record_failed_job`) and the others run; the sweep then exits 1 listing them.
+    and names each bad point; then its directory is claimed (:func:`claim_sweep_dir`). A job that
+    fails while running is recorded (:func:`record_failed_job`) and the others run; the sweep
+    then exits 1 listing them.
     """
 
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:

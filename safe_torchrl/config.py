@@ -268,11 +268,18 @@ def placement_coverage(n_agents: int, separation: float, half_width: float) -> f
     return n_agents * math.pi * (separation / 2) ** 2 / (2 * half_width + separation) ** 2
 
 
+def _spawn_half_width(env) -> float:
+    """The spawn square's half width: ``env.spawn_half_width``, or the paper's density for the team
+    (navigation's ``arena_half_width``: 1.0 * sqrt(n_agents / 3))."""
+    if env.spawn_half_width is not None:
+        return env.spawn_half_width
+    return 1.0 if env.n_agents in (None, 3) else (env.n_agents / 3) ** 0.5
+
+
 def _check_placement(env, safety) -> None:
     """A safe start (and the constraint model's data, which always starts safe) and separated goals
     must be placeable: otherwise VMAS's placement searches forever."""
-    width = env.spawn_half_width if env.spawn_half_width is not None else (
-        1.0 if env.n_agents == 3 else (env.n_agents / 3) ** 0.5)
+    width = _spawn_half_width(env)
     ratio = (4 * MAX_PLACEMENT_COVERAGE / (env.n_agents * math.pi)) ** 0.5  # the largest s / (2 w + s)
     fits = ratio * 2 * width / (1 - ratio) if ratio < 1 else math.inf
     checks = [("env.safe_separation", env.safe_separation, "agents")] if (
@@ -410,7 +417,7 @@ def _check_navigation(env, safety) -> None:
     _check(env.u_multiplier > 0, "env.u_multiplier", env.u_multiplier,
            "the control authority must be > 0 (the paper uses 5)")
     _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
-    width = env.spawn_half_width if env.spawn_half_width is not None else math.sqrt(max(env.n_agents or 3, 1) / 3)
+    width = _spawn_half_width(env)
     _check(width <= 0 or env.goal_tolerance < 2 * math.sqrt(2) * width, "env.goal_tolerance", env.goal_tolerance,
            f"a tolerance as large as the spawn square's diagonal ({2 * math.sqrt(2) * width:.3g}) counts every agent "
            "as arrived at its first step, so every episode ends there; use a tolerance well below it (0.02)")

@@ -289,8 +289,8 @@ def write_video(rollout: TensorDictBase, cfg: DictConfig, path: Path, num_episod
         width, height = frames[0].size
         command = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s",
                    f"{width}x{height}", "-r", "10", "-i", "-", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2",
-                   "-pix_fmt", "yuv420p"]
-        tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.mp4")  # a full disk leaves no truncated video
+                   "-pix_fmt", "yuv420p", "-f", "mp4"]
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")  # atomic_write's naming: no truncated video
         try:
             subprocess.run([*command, str(tmp)], input=b"".join(f.tobytes() for f in frames), check=True)
             os.replace(tmp, path)
