@@ -8,6 +8,7 @@
 #                                      0.51 apart, env.goal_separation, which the paper_* experiments
 #                                      set from the commit that added it), unconstrained rows first
 #   bash docs/study_issue28.sh ours_goals   our ED rows with those goals
+#   bash docs/study_issue28.sh goals_rest   the goals part's remaining paper rows, our UI rows and ED hard
 #   bash docs/study_issue28.sh target       algo.target_projection false/true, default scale, UI and ED
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,6 +25,17 @@ if [[ ${1:-} == target ]]; then  # the TD target through the layer or not, defau
       hydra.sweep.dir="$out/target_ed"
   $PY train.py -m "${common[@]}" safety=soft env.init=unsafe algo.target_projection=false,true seed=61,62 \
       hydra.sweep.dir="$out/target_ui"
+  exit 0
+fi
+if [[ ${1:-} == goals_rest ]]; then  # the goals part's jobs 8-17 (its sweep stopped after job 7), then our UI
+  # rows and ED hard rows with those goals (fcb8a3b: the same numbers as e8d9695, checked on a smoke run)
+  $PY train.py -m "${common[@]}" safety=paper_hard experiment=paper_ui,paper_ed seed=21,22,23 \
+      hydra.sweep.dir="$out/table1_goals_hard"
+  $PY train.py -m "${common[@]}" safety=paper_soft experiment=paper_ed seed=21,22,23 \
+      hydra.sweep.dir="$out/table1_goals_soft_ed"
+  $PY train.py -m "${common[@]}" safety=paper_soft experiment=paper_ui seed=23 hydra.sweep.dir="$out/table1_goals_soft_ui23"
+  $PY train.py -m "${common[@]}" safety=hard,soft experiment=paper_ui seed=21,22,23 hydra.sweep.dir="$out/ours_ui_goals"
+  $PY train.py -m "${common[@]}" safety=hard experiment=paper_ed seed=21,22,23 hydra.sweep.dir="$out/ours_ed_goals_hard"
   exit 0
 fi
 if [[ ${1:-} == goals ]]; then
