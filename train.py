@@ -11,6 +11,7 @@ Exit codes: 0 done; 2 refused (a setting, a checkpoint or a cache file; the mess
 every job and exits 1 at the end if any failed, listing them (also in <sweep dir>/failed_jobs.txt).
 """
 import logging
+import os
 import sys
 
 import hydra
@@ -24,10 +25,14 @@ from safe_torchrl.resume import resume_config
 register_configs()
 
 
+_started = []  # set once the task function runs: an error before it is Hydra's refusal of the command line
+
+
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float:
     from safe_torchrl.errors import RunOutputError, SafeTorchRLError
 
+    _started.append(True)
     try:
         validate(cfg)  # before any compute
         if cfg.resume:  # the stored run's config, with this command's overrides
@@ -87,5 +92,27 @@ def tag_sweep_job() -> None:
     logging.setLogRecordFactory(factory)
 
 
+def run_command_line() -> None:
+    """``main()``, with Hydra's refusals of the command line (a value of the wrong type, a group
+    option that does not exist, an override it cannot parse) as one line and exit code 2. With
+    HYDRA_FULL_ERROR set by the user, Hydra's own report stays."""
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from safe_torchrl.callbacks import hydra_refusal
+
+    if os.environ.get("HYDRA_FULL_ERROR"):
+        main()
+        return
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # Hydra then raises its errors instead of printing them
+    try:
+        main()
+    except (HydraException, OmegaConfBaseException) as error:
+        if _started:
+            raise
+        print(f"error: {hydra_refusal(error)}", file=sys.stderr)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
-    main()
+    run_command_line()

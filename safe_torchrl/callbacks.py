@@ -8,8 +8,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hydra.errors import HydraException
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
+from omegaconf.errors import OmegaConfBaseException
 
 from safe_torchrl.config import as_str, validate
 from safe_torchrl.resume import resume_config
@@ -70,6 +72,8 @@ class ValidateOnStart(Callback):
                     check_job_dir(job, named_dir, num, job_dirs, " ".join(point))
             except ValueError as error:
                 errors.append(f"  point {' '.join(point)}: {error}")
+            except (HydraException, OmegaConfBaseException) as error:  # a value of the wrong type, a missing option
+                errors.append(f"  point {' '.join(point)}: {hydra_refusal(error)}")
         if errors:
             _refuse(f"{len(errors)} sweep point(s) refused, no job started:\n" + "\n".join(errors))
         try:
@@ -246,3 +250,30 @@ def record_failed_job(sweep_dir: str, num: int, overrides: str, code: int, messa
 def _refuse(message: str, code: int = 2) -> None:
     print(f"error: {message}", file=sys.stderr)
     sys.exit(code)
+
+
+def hydra_refusal(error: BaseException) -> str:
+    """Hydra's refusal of a command line (an override it cannot parse, a value of the wrong type, a
+    group option that does not exist) as one line that names the override and the fix: Hydra's own
+    message runs over several lines (the schema's class names, its search path, a stack-trace hint)."""
+    lines = [line.strip() for e in (error, error.__cause__) if e is not None for line in str(e).splitlines()]
+    lines = [line for line in lines if line]
+    merging = next((line.removeprefix("Error merging override ") for line in lines
+                    if line.startswith("Error merging override ")), None)
+    if merging is not None:  # a value the schema's type refuses: its first line says why
+        reason = next((line for line in lines[1:] if not re.match(r"(full_key|reference_type|object_type)[:=]", line)),
+                      "the schema refuses it")
+        return (f"config: {merging} is invalid: {reason} (`python train.py --cfg job` prints every key with its "
+                "value)")
+    missing = re.search(r"Could not find '([^']+)'", str(error))
+    if missing is not None:  # a group option that does not exist
+        group, _, option = missing.group(1).rpartition("/")
+        text = str(error)
+        start = text.find("Available options")
+        options = [o for o in re.findall(r"^\t(\S+)$", text[start:], flags=re.M) if not o.endswith("_schema")] \
+            if start >= 0 else []  # (an algorithm's *_schema is its structured config, not an option)
+        choose = f"choose one of {', '.join(options)}" if options else "`python train.py --help` lists the groups"
+        return f"config: {group}={option} is invalid: the {group} group has no option {option!r}; {choose}"
+    reason = "; ".join(line for line in lines if not line.startswith(("Set the environment", "See https://")))
+    return (f"config: the command line could not be read: {reason} (quote a value holding brackets, commas or "
+            "spaces, e.g. 'algo.actor_hidden=[64,64]'; see Hydra's override grammar)")

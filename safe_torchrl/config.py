@@ -320,7 +320,8 @@ def run_memory_bytes(cfg, n_agents: int, obs_size: int, action_size: int) -> dic
     """About how much memory a run's learner takes, by the key that sizes each part (float32):
     the replay buffer (``algo.buffer_size`` transitions of every agent's observation, next
     observation, four action-sized entries and a few flags), one collected batch
-    (``env.num_envs`` x ``env.max_steps`` such steps), and the networks (per agent: an actor, and
+    (``env.num_envs`` x ``env.max_steps`` such steps), the test phase's rollout (``test_episodes``
+    envs in parallel, each step kept: the larger of it and the periodic tests'), and the networks (per agent: an actor, and
     two critics on the joint observation and action, the upper bound of every learner here) with
     their targets, gradients and Adam's two moments. An over-estimate on purpose: it refuses
     settings that cannot fit, not settings that barely do."""
@@ -330,8 +331,10 @@ def run_memory_bytes(cfg, n_agents: int, obs_size: int, action_size: int) -> dic
     critic = _mlp_parameters(n_agents * (obs_size + action_size), list(algo.critic_hidden), 1)
     widest = max([*algo.actor_hidden, *algo.critic_hidden])
     batch = int(algo.get("batch_size", None) or algo.get("minibatch_size", None) or 1)
+    test_key = "test_episodes" if cfg.test_episodes >= cfg.test_episodes_periodic else "test_episodes_periodic"
     return {"algo.buffer_size": step * int(algo.get("buffer_size", None) or 0),
             "env.num_envs": step * int(cfg.env.num_envs) * int(cfg.env.max_steps),
+            test_key: step * int(cfg[test_key]) * int(cfg.env.max_steps),
             "algo.actor_hidden": 4 * 5 * n_agents * actor + 4 * 3 * batch * n_agents * widest,
             "algo.critic_hidden": 4 * 5 * n_agents * 2 * critic}
 
@@ -430,6 +433,22 @@ def _check_navigation(env, safety) -> None:
            "float32's range: the fit diverged at 1e19), or null for the paper's density")
     _check(env.observe_k >= 1, "env.observe_k", env.observe_k, "each agent must see at least 1 neighbour")
     _check_placement(env, safety)
+
+
+RETURN_MAX = 1e15  # squared (TD errors, Adam's second moments) with room for batch sums below float32's 3.4e38
+
+
+def _check_return_range(cfg, n_agents: int) -> None:
+    """The largest collision return a critic can be asked to fit (the penalty for every other
+    agent, on every step of the discounted horizon) stays where its square is finite in float32:
+    env.collision_penalty=1e19 passed the per-setting bound and made every critic update non-finite."""
+    env, gamma = cfg.env, float(OmegaConf.select(cfg, "algo.gamma", default=1.0))
+    horizon = env.max_steps if gamma >= 1 else min(env.max_steps, 1 / (1 - gamma))
+    worst = env.collision_penalty * max(n_agents - 1, 1) * horizon
+    _check(worst <= RETURN_MAX, "env.collision_penalty", env.collision_penalty,
+           f"with {n_agents} agents and a horizon of {horizon:.4g} steps a return reaches {worst:.3g}, whose square "
+           f"(the critic's loss, Adam's moments) overflows float32; keep penalty x (agents - 1) x horizon <= "
+           f"{RETURN_MAX:.0e} (the paper uses 0.2)")
 
 
 NAVIGATION_KEYS = ("init", "disturbance", "agent_radius", "u_multiplier", "max_speed", "collision_penalty",
@@ -615,6 +634,8 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
     else:
         _check_vmas_task(env)
     n_agents = _check_task_constraints(cfg)
+    if navigation:
+        _check_return_range(cfg, n_agents)
     # Under safety=none every safety key is ignored (the trainer logs the ones set): the learner's
     # rules see the safety group's defaults.
     if as_str(safety.strategy) != "none":

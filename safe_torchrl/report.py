@@ -397,11 +397,15 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"no completed runs (metrics.json with status 'completed') under {args.roots}")
     text = table(collection)
     print(text)
-    if args.out:
-        atomic_write(args.out, lambda f: f.write(legend(collection) + "\n\n" + text + "\n"), binary=False)
-    if args.plots:
-        for path in plot_cases(collection, args.plots):
-            print(f"wrote {path}", file=sys.stderr)
+    try:  # a disk that fills now: one line and exit 3 (outputs not written), as train.py does
+        if args.out:
+            atomic_write(args.out, lambda f: f.write(legend(collection) + "\n\n" + text + "\n"), binary=False)
+        if args.plots:
+            for path in plot_cases(collection, args.plots):
+                print(f"wrote {path}", file=sys.stderr)
+    except OSError as error:
+        print(f"error: {error}; the table is printed above", file=sys.stderr)
+        raise SystemExit(3) from None
 
 
 if __name__ == "__main__":

@@ -448,11 +448,16 @@ def _train_claimed(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, star
 
 
 def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: DictConfig) -> None:
-    """metrics.json, then the weights and plots. A failure to save the weights or plots is
-    recorded in metrics.json (``save_errors``); a failure to write metrics.json itself (a full
+    """metrics.json, then the weights and plots, then metrics.json again. A failure to save the
+    weights or plots is recorded in metrics.json (``save_errors``; the first write holds a
+    ``pending`` entry, so a failed rewrite never leaves a record that says all was saved); a
+    failure to write metrics.json itself (a full
     disk, a read-only directory) logs the metrics and raises :class:`RunOutputError`, after
     the weights have been tried."""
     failure = None
+    if trainer is not None:  # until the saves are done: a failed rewrite must not leave a clean record
+        metrics["save_errors"] = {"pending": "the weights and plots were being written when metrics.json was last "
+                                             "saved; this run's rewrite after them failed"}
     try:
         write_metrics(metrics, run_dir)
     except OSError as error:
@@ -473,8 +478,10 @@ def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: Di
         if failed := trainer.faults.get("checkpoint_failures"):  # the run cannot be resumed or extended from its end
             save_errors["checkpoint"] = (f"{failed} checkpoint write(s) failed (faults.checkpoint_failures); "
                                          f"{run_dir / CHECKPOINT} holds the last one written, if any")
-        if save_errors and failure is None:
+        metrics.pop("save_errors")
+        if save_errors:
             metrics["save_errors"] = save_errors
+        if failure is None:
             try:
                 write_metrics(metrics, run_dir)
             except OSError as error:

@@ -297,6 +297,23 @@ def _cli(*args, cwd, cache):
 
 
 @pytest.mark.parametrize("args, message", [
+    (["env.n_agents=abc"], "env.n_agents=abc is invalid: Value 'abc' of type 'str' could not be converted to Integer"),
+    (["safety=hardd"], "safety=hardd is invalid: the safety group has no option 'hardd'; choose one of hard, "
+                       "lagrangian, none, paper_hard, paper_soft, soft"),
+    (["algo.actor_hidden=[64,64"], "could not be read: no viable alternative at input '[64,64'"),
+    (["-m", "safety=hard,hardd"], "point safety=hardd: config: safety=hardd is invalid"),
+])
+def test_hydras_refusals_of_the_command_line_are_one_line_with_the_fix(args, message, tmp_path):
+    """Hydra's own messages ran over 5-12 lines (schema class names, its search path, a stack-trace
+    hint) and exited 1."""
+    out = _cli(*args, cwd=tmp_path, cache=tmp_path / "cache")
+    assert out.returncode == 2 and message in out.stderr, out.stderr[-800:]
+    assert "Traceback" not in out.stderr and "HYDRA_FULL_ERROR" not in out.stderr and "Warning" not in out.stderr
+    assert out.stderr.strip().count("\n") == (1 if "-m" in args else 0)  # a sweep: a header line, then the point
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+@pytest.mark.parametrize("args, message", [
     (["experiment={elsewhere}/x"], "an option of the experiment group"),  # a preset from outside conf/
     (["hydra.run.dir="], "hydra.run.dir=''"),  # the run written into the working directory
     (["-m", "hydra.sweep.dir=", "seed=1,2"], "hydra.sweep.dir=''"),
@@ -430,6 +447,8 @@ def test_settings_that_would_hang_or_exhaust_memory_are_refused_at_start_up(over
     (["env.u_multiplier=1e30"], "env.u_multiplier"),  # the agents never moved: VMAS's speed clamp overflowed
     (["env.collision_penalty=1e39"], "env.collision_penalty"),  # NaN rewards, a "completed" run
     (["env.disturbance=1e39"], "env.disturbance"),
+    (["env.collision_penalty=1e19"], "a return reaches"),  # within +-1.8e19, yet every critic update non-finite
+    (["test_episodes=100000000"], "test_episodes=100000000 is invalid: the run would need"),  # failed after training
     (["env.u_multiplier=1e-46"], "rounds to 0"),  # > 0 in float64, 0 in float32: failed in the fit
     (["env.goal_tolerance=5"], "counts every agent as arrived"),
     (["env.spawn_half_width=1e19"], "env.spawn_half_width"),  # the fit diverged, blaming its learning rate  # 160 one-step episodes for episodes=8
@@ -698,7 +717,7 @@ def test_evaluate_refuses_zero_video_episodes_before_the_rollout(finished_run):
     assert not (finished_run[0] / "eval.json").exists()
 
 
-def test_outputs_and_inputs_are_checked_before_the_work(finished_run, tmp_path, capsys):
+def test_outputs_and_inputs_are_checked_before_the_work(finished_run, tmp_path, capsys, monkeypatch):
     """diagnose A B with B missing used to throw A's finished diagnosis away; an output that cannot
     be written used to fail after the work. (Run as root here, so "cannot be written" is a path
     under a file, which no user can create.)"""
@@ -716,6 +735,16 @@ def test_outputs_and_inputs_are_checked_before_the_work(finished_run, tmp_path, 
         report.main([str(run), "--plots", str(a_file)])
     assert report.main([str(run), "--out", str(tmp_path / "new" / "dir" / "t.md")]) is None  # missing dirs: made
     assert (tmp_path / "new" / "dir" / "t.md").is_file()
+    import safe_torchrl.report as report_module
+    from safe_torchrl.atomic import SaveError
+
+    def full_disk(path, write, **kwargs):
+        raise SaveError(f"writing {path} failed (OSError: [Errno 28] No space left on device)")
+
+    monkeypatch.setattr(report_module, "atomic_write", full_disk)  # the disk fills after the checks
+    with pytest.raises(SystemExit) as exit_:
+        report.main([str(run), "--plots", str(tmp_path / "plots")])
+    assert exit_.value.code == 3 and "No space left on device" in capsys.readouterr().err
     (run / "eval.json").mkdir()  # eval.json cannot be written: refused before the rollout
     assert evaluate.main([str(run)]) == 2 and "is a directory" in capsys.readouterr().err
 

@@ -92,6 +92,31 @@ def test_a_failing_weight_save_keeps_metrics_and_plots(tmp_path, monkeypatch):
     assert (tmp_path / "run" / "reward.png").exists()  # the plots were still written
 
 
+def test_a_failed_rewrite_of_metrics_never_leaves_a_clean_record(tmp_path, monkeypatch):
+    """The weights fail and so does the rewrite that would record it: the metrics.json left is the
+    first write, which says the saves were pending, not that everything was saved."""
+    from safe_torchrl import trainer as trainer_module
+    from safe_torchrl.errors import RunOutputError
+
+    writes, write = [], trainer_module.write_metrics
+
+    def full_disk_after_first_final_write(metrics, run_dir):
+        writes.append(metrics.get("status"))
+        if writes.count("completed") > 1:
+            raise OSError("No space left on device")
+        write(metrics, run_dir)
+
+    def broken_save(obj, path, *args, **kwargs):
+        raise OSError(f"disk full while writing {path}")
+
+    monkeypatch.setattr(trainer_module, "write_metrics", full_disk_after_first_final_write)
+    monkeypatch.setattr(trainer_module.torch, "save", broken_save)
+    with pytest.raises(RunOutputError, match="could not be written"):
+        train(_cfg("safety=none", "checkpoint_every=0", cache=tmp_path / "cache"), tmp_path / "run")
+    stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert stored["status"] == "completed" and list(stored["save_errors"]) == ["pending"]
+
+
 def test_differentiable_safety_trains_end_to_end(tmp_path):
     metrics = train(_cfg("safety=soft", "safety.differentiable=true", "env.init=unsafe", cache=tmp_path / "cache"),
                     tmp_path / "run")
