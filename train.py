@@ -94,7 +94,8 @@ def tag_sweep_job() -> None:
 
 def run_command_line() -> None:
     """``main()``, with Hydra's refusals of the command line (a value of the wrong type, a group
-    option that does not exist, an override it cannot parse) as one line and exit code 2. With
+    option that does not exist, an override it cannot parse) as one line and exit code 2, and a
+    failure of Hydra's own writes before the run as one line and exit code 3. With
     HYDRA_FULL_ERROR set by the user, Hydra's own report stays."""
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
@@ -112,6 +113,12 @@ def run_command_line() -> None:
             raise
         print(f"error: {hydra_refusal(error)}", file=sys.stderr)
         sys.exit(2)
+    except OSError as error:  # Hydra's own record of the run (.hydra/, under a full disk or a file-size limit)
+        if _started:
+            raise
+        print(f"error: Hydra could not write the run's record ({error}); nothing was run: free disk space or raise "
+              "the file-size limit (ulimit -f), then rerun", file=sys.stderr)
+        sys.exit(3)
 
 
 if __name__ == "__main__":

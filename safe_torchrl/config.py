@@ -339,6 +339,21 @@ def run_memory_bytes(cfg, n_agents: int, obs_size: int, action_size: int) -> dic
             "algo.critic_hidden": 4 * 5 * n_agents * 2 * critic}
 
 
+def check_run_memory(cfg, n_agents: int, parts_of: tuple[str, ...] | None = None) -> None:
+    """Refuse a run that would not fit in this machine's memory, naming the key that sizes the
+    largest part; ``parts_of``: only those parts (an evaluation's rollout: ``("test_episodes",)``)."""
+    from safe_torchrl.envs.tasks import probe_task
+
+    _, obs_size, action_size = probe_task(cfg.env)
+    parts, have = run_memory_bytes(cfg, n_agents, obs_size, action_size), physical_memory_bytes()
+    parts = {k: v for k, v in parts.items() if parts_of is None or k in parts_of}
+    if sum(parts.values()) > 0.8 * have:
+        key = max(parts, key=parts.get)
+        _check(False, key, OmegaConf.select(cfg, key), f"the run would need about {sum(parts.values()) / 2**30:.1f} GiB "
+               f"({', '.join(f'{k}: {v / 2**30:.1f}' for k, v in parts.items())} GiB; "
+               f"safe_torchrl.config.run_memory_bytes), this machine has {have / 2**30:.1f} GiB; lower {key}")
+
+
 def check_value(ok: bool, key: str, value: Any, rule: str) -> None:
     """Refuse ``key=value`` unless ``ok``, saying the rule (and so the fix): every config check's form."""
     if not ok:
@@ -643,15 +658,7 @@ def validate(cfg: DictConfig | ConfigSchema) -> None:
         check_config(cfg)  # the algorithm's own keys (its module's check_config)
     else:
         check_config(OmegaConf.merge(cfg, {"safety": OmegaConf.structured(SafetyConfig(strategy=Strategy.none))}))
-    from safe_torchrl.envs.tasks import probe_task
-
-    _, obs_size, action_size = probe_task(env)
-    parts, have = run_memory_bytes(cfg, n_agents, obs_size, action_size), physical_memory_bytes()
-    if sum(parts.values()) > 0.8 * have:
-        key = max(parts, key=parts.get)
-        _check(False, key, OmegaConf.select(cfg, key), f"the run would need about {sum(parts.values()) / 2**30:.1f} GiB "
-               f"({', '.join(f'{k}: {v / 2**30:.1f}' for k, v in parts.items())} GiB; "
-               f"safe_torchrl.config.run_memory_bytes), this machine has {have / 2**30:.1f} GiB; lower {key}")
+    check_run_memory(cfg, n_agents)
     _check(cfg.episodes >= 1, "episodes", cfg.episodes, "train for at least 1 episode")
     _check(cfg.test_episodes >= 0, "test_episodes", cfg.test_episodes, "it must be >= 0")
     _check(cfg.test_every is None or cfg.test_every >= 0, "test_every", cfg.test_every,

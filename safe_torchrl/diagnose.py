@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     except (SafeTorchRLError, OSError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    results, failures = [], []
+    results, failures, code = [], [], 2
     for run in args.runs:  # a damaged or unfinished run: one line, and the others are still diagnosed
         try:
             results.append(diagnose(run, noise=args.noise))
@@ -210,10 +210,14 @@ def main(argv: list[str] | None = None) -> int:
         for kind in (k for k in STATIC_KINDS if k in r):
             print(f"  {kind}: " + _line(r[kind], "contact-steps", STATIC_CAUSES))
     if args.json:
-        atomic_write(args.json, lambda f: f.write(json.dumps(results, indent=2)), binary=False)
+        try:
+            atomic_write(args.json, lambda f: f.write(json.dumps(results, indent=2)), binary=False)
+        except OSError as error:  # a disk that filled during the rollouts: the results are printed above
+            failures.append(f"error: {error}")
+            code = 3
     for line in failures:
         print(line, file=sys.stderr)
-    return 2 if failures else 0
+    return code if failures else 0
 
 
 if __name__ == "__main__":

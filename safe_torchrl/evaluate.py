@@ -33,11 +33,11 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from safe_torchrl.atomic import atomic_write, check_writable
+from safe_torchrl.atomic import SaveError, atomic_write, check_writable
 from safe_torchrl import keys
 from safe_torchrl.builders import build_actor, build_safety_layer, constraint_model
 from safe_torchrl.fitting import static_models
-from safe_torchrl.config import Strategy, as_str, run_schema, validate
+from safe_torchrl.config import Strategy, as_str, check_run_memory, run_schema, validate
 from safe_torchrl.builders import constraint_margins_or_default
 from safe_torchrl.collisions import ContactCounter
 from safe_torchrl.deploy import TiledActor, deployment_config, deployment_rates
@@ -148,7 +148,12 @@ def evaluate(run_dir: str | Path, *, episodes: int | None = None, safety: str | 
     if episodes < 1:
         raise ValueError(f"evaluate: episodes={episodes}; evaluate at least 1 episode")
     deployed = {}
-    if n_agents is not None:
+    if n_agents is None:  # the rollout keeps every step of its episodes envs: refused before, not failed during
+        try:
+            check_run_memory(OmegaConf.merge(cfg, {"test_episodes": episodes}), team_size(cfg.env), ("test_episodes",))
+        except ValueError as error:
+            raise ValueError(f"evaluate --episodes {episodes}: {error}") from None
+    else:
         trained = team_size(cfg.env)
         cfg = deployment_config(cfg, n_agents, episodes)
         validate(cfg)
@@ -322,10 +327,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.run.is_dir():  # eval.json (and the video) go into the run's directory: writable before the rollout
             check_writable(args.run / "eval.json")
+    except OSError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    try:
         results = evaluate(args.run, episodes=args.episodes, safety=args.safety, device=args.device,
                            video=args.video, video_episodes=args.video_episodes, video_stride=args.video_stride,
                            video_format=args.video_format, allow_incomplete=args.allow_incomplete,
                            n_agents=args.n_agents)
+    except SaveError as error:  # the rollout ran; its results could not be written
+        print(f"error: {error}", file=sys.stderr)
+        return 3
     except (SafeTorchRLError, ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

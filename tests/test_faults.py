@@ -288,6 +288,20 @@ def test_a_file_size_limit_leaves_no_truncated_file_and_the_command_says_so(tmp_
     assert torch.load(run / "actor.pt", weights_only=True)  # what is there is whole
 
 
+def test_hydras_own_record_failing_to_write_is_one_line_and_exit_3(tmp_path):
+    """Under a 1 KiB limit Hydra's .hydra/config.yaml fails before the run starts: that was a
+    traceback through Hydra's frames."""
+    import resource
+
+    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, str(ROOT / "train.py"), "experiment=smoke", "safety=none", "threads=1",
+                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=240,
+                         preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024)))
+    assert out.returncode == 3 and out.stderr.strip().count("\n") == 0, out.stderr[-2000:]
+    assert "Hydra could not write the run's record ([Errno 27] File too large); nothing was run" in out.stderr
+
+
 # -- the command line: refused before Hydra writes anything ----------------------------------------
 
 def _cli(*args, cwd, cache):
@@ -741,10 +755,18 @@ def test_outputs_and_inputs_are_checked_before_the_work(finished_run, tmp_path, 
     def full_disk(path, write, **kwargs):
         raise SaveError(f"writing {path} failed (OSError: [Errno 28] No space left on device)")
 
-    monkeypatch.setattr(report_module, "atomic_write", full_disk)  # the disk fills after the checks
+    monkeypatch.setattr(report_module, "atomic_write", full_disk)  # the disk fills after the checks: exit 3, one line
     with pytest.raises(SystemExit) as exit_:
         report.main([str(run), "--plots", str(tmp_path / "plots")])
     assert exit_.value.code == 3 and "No space left on device" in capsys.readouterr().err
+    monkeypatch.setattr(diagnose, "atomic_write", full_disk)
+    assert diagnose.main([str(run), "--json", str(tmp_path / "d.json")]) == 3
+    assert "d.json failed" in capsys.readouterr().err
+    assert evaluate.main([str(run), "--episodes", "100000000"]) == 2  # failed to allocate in the rollout
+    assert "evaluate --episodes 100000000: config: test_episodes=100000000 is invalid: the run would need" in \
+        capsys.readouterr().err
+    monkeypatch.setattr(evaluate, "atomic_write", full_disk)
+    assert evaluate.main([str(run), "--episodes", "2"]) == 3 and "eval.json failed" in capsys.readouterr().err
     (run / "eval.json").mkdir()  # eval.json cannot be written: refused before the rollout
     assert evaluate.main([str(run)]) == 2 and "is a directory" in capsys.readouterr().err
 
