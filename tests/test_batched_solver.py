@@ -374,3 +374,35 @@ def test_the_no_sync_answer_does_not_depend_on_autograd(soft):
     solved = plain.status == int(Status.SOLVED)
     if not soft:  # (this starved soft schedule solves none)
         assert solved.sum() >= 5 and leaf.grad[solved].abs().sum() > 0  # the solved ones carry their gradient
+
+
+@pytest.mark.parametrize("soft", [False, True])
+@pytest.mark.parametrize("n, k", [(6, 6), (6, 20)])
+def test_the_no_sync_early_exit_gives_the_same_answer_bit_for_bit(soft, n, k, monkeypatch):
+    """``no_sync_exit_reads`` only stops the fixed schedule where every instance has finished, so the
+    answer (action, slack, status) and its gradient are those of the full schedule, bit for bit:
+    on a batch whose rows are all slack (it stops after the few-row stage, or at the first
+    checkpoint with more rows) and on random ones (most run the whole schedule)."""
+    from safe_torchrl.safety.solvers import interior_point
+
+    runs = []
+    run = interior_point.InteriorPoint.run
+    monkeypatch.setattr(interior_point.InteriorPoint, "run", lambda self, *a, **kw: (runs.append(1), run(self, *a, **kw))[1])
+    rng = np.random.default_rng(3)
+    full = dataclasses.replace(batched.OPTIONS, cascade_devices=())
+    early = dataclasses.replace(full, no_sync_exit_reads=True)
+    a0, G, h, low, high, _ = (torch.as_tensor(x) for x in make_problems(rng, 64, n, k, degenerate=False))
+    slack_rows = h.abs() + G.abs().sum(-1) * 3  # no point of the box comes near them
+    checkpoints = len(full.checkpoints_no_sync[int(soft)])
+    for rows, early_runs in ((slack_rows, 0 if k <= full.few_rows else 1), (h, None)):
+        answers = []
+        for options in (full, early):
+            runs.clear()
+            leaf = a0.clone().requires_grad_(True)
+            out = batched.solve(leaf, G, rows, soft=soft, rho=RHO / 2, low=low, high=high, options=options)
+            (out.action * torch.linspace(0.5, 1.5, n, dtype=out.action.dtype)).sum().backward()
+            answers.append((out.action.detach(), out.slack, out.status, leaf.grad))
+            if early_runs is not None:
+                assert len(runs) == (checkpoints if options is full else early_runs)
+        for a, b in zip(*answers):
+            assert torch.equal(a, b)

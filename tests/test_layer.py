@@ -400,11 +400,17 @@ def test_the_layer_counts_each_projection_outcome(fitted_model):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("soft", [False, True])
-def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft):
-    """The layer's step on CUDA (rows, model, projection, status counts) makes no host-device sync:
-    under ``set_sync_debug_mode("error")`` any sync raises. The first call warms caches."""
+def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft, monkeypatch):
+    """With ``no_sync_exit_reads=False`` the layer's step on CUDA (rows, model, projection, status
+    counts) makes no host-device sync: under ``set_sync_debug_mode("error")`` any sync raises. The
+    first call warms caches."""
+    import dataclasses
+
     from tensordict import TensorDict
 
+    from safe_torchrl.safety.solvers import batched
+
+    monkeypatch.setattr(batched, "OPTIONS", dataclasses.replace(batched.OPTIONS, no_sync_exit_reads=False))
     constraint = CollisionAvoidance(N_AGENTS, MARGIN)
     model = ConstraintModel(N_AGENTS * 10, N_AGENTS * 2, N_AGENTS * (N_AGENTS - 1), drift=True).to("cuda")
     layer = SafetyLayer(model, constraint, soft=soft)
@@ -420,6 +426,36 @@ def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft):
         torch.cuda.set_sync_debug_mode("default")
     assert out[keys.ACTION].device.type == "cuda"
     assert sum(layer.pop_status_counts().values()) == 2 * 256
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("soft", [False, True])
+def test_layer_step_on_cuda_reads_the_host_at_most_once_a_stage(soft):
+    """By default (``no_sync_exit_reads``) the step reads on the host only whether every instance
+    has finished, after the few-row stage and at each checkpoint but the last."""
+    import warnings
+
+    from tensordict import TensorDict
+
+    from safe_torchrl.safety.solvers import batched
+
+    constraint = CollisionAvoidance(N_AGENTS, MARGIN)
+    model = ConstraintModel(N_AGENTS * 10, N_AGENTS * 2, N_AGENTS * (N_AGENTS - 1), drift=True).to("cuda")
+    layer = SafetyLayer(model, constraint, soft=soft)
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    td = TensorDict({keys.OBSERVATION: torch.randn(256, N_AGENTS, 10, device="cuda", generator=gen),
+                     keys.ACTION: torch.rand(256, N_AGENTS, 2, device="cuda", generator=gen) * 2 - 1}, [256])
+    layer(td.clone())
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("warn")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            layer(td.clone())
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    syncs = [w for w in caught if "synchroniz" in str(w.message)]
+    assert len(syncs) <= len(batched.OPTIONS.checkpoints_no_sync[int(soft)]), [str(w.message) for w in syncs]
 
 
 def test_set_keys_renames_what_the_layer_reads_and_writes(constraint):

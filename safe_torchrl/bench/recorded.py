@@ -12,7 +12,9 @@ and reports the milliseconds per call, per instance, and where the instances end
 Variants (:class:`~safe_torchrl.safety.solvers.options.SolverOptions` fields): the default;
 ``many_rows_give_up_after`` unbounded ("no give-up"); ``stuck_row_tol=0`` ("no release" of the
 coordinates a stuck row rests on); ``many_rows_rounds=False`` ("before": above ``few_rows`` rows
-straight to the interior point, as the solver was before the many-row rounds).
+straight to the interior point, as the solver was before the many-row rounds). With
+``--variants no_sync``: the path off the CPU (CUDA's), forced with ``cascade_devices=()``, with
+and without ``no_sync_exit_reads``, beside the CPU's cascade.
 """
 from __future__ import annotations
 
@@ -34,6 +36,12 @@ CASES = {"give_way": ["env=give_way"], "passage": ["env=passage"], "simple_sprea
          "navigation_unsafe": ["env.init=unsafe", "safety.margin=0.35"]}
 VARIANTS = {"default": {}, "no give-up": {"many_rows_give_up_after": 10 ** 6}, "no release": {"stuck_row_tol": 0.0},
             "before": {"many_rows_rounds": False}}
+# The path off the CPU (CUDA), forced here with cascade_devices=(): its fixed schedule, and the same
+# with a host read after each stage that stops it once every instance has finished.
+NO_SYNC_TITLE = "The no-sync path's early exit"
+NO_SYNC_VARIANTS = {"cascade (CPU path)": {}, "fixed schedule": {"cascade_devices": ()},
+                    "fixed + exit reads": {"cascade_devices": (), "no_sync_exit_reads": True}}
+SETS = {"rows": (TITLE, VARIANTS, "default"), "no_sync": (NO_SYNC_TITLE, NO_SYNC_VARIANTS, "fixed schedule")}
 
 
 def record_calls(case: str, safety: str, episodes: int, seed: int, cache: Path, out: Path,
@@ -110,25 +118,30 @@ def recorded_problems(args) -> tuple[str, str]:
     from safe_torchrl.safety.solvers.result import Status
 
     torch.set_num_threads(1)
+    title, variants, reference = SETS[args.variants]
     lines = [
         f"Command: `python -m safe_torchrl.bench.recorded --cases {','.join(args.cases)} --episodes {args.episodes} "
-        f"--reps {args.reps}{' --write' if args.write else ''}`; one torch thread, on {os.cpu_count()} cores.  ",
+        f"--reps {args.reps}{f' --variants {args.variants}' if args.variants != 'rows' else ''}"
+        f"{' --write' if args.write else ''}`; one torch thread, on {os.cpu_count()} cores.  ",
         f"Each case: every solver call of a `train.py` run (`experiment=default episodes={args.episodes} "
         f"seed={args.seed}`, MADDPG with OU noise before the layer), recorded, then replayed with each option set, "
         "interleaved, best of the passes. Cells: ms per call (us per instance). `same` = every action and status "
-        "equal to the default's.",
+        f"of every variant equal to {reference!r}'s" + (" (the cascade's are not compared: another path, its answers "
+                                                       "agree to the solver's tolerances)." if args.variants == "no_sync"
+                                                       else "."),
         "",
-        "| case | layer | calls | instances, K x n | ended in the few-row rounds | " + " | ".join(VARIANTS)
+        "| case | layer | calls | instances, K x n | ended in the few-row rounds | " + " | ".join(variants)
         + " | same |",
-        "|---|---|---|---|---|" + "---|" * len(VARIANTS) + "---|",
+        "|---|---|---|---|---|" + "---|" * len(variants) + "---|",
     ]
+    compared = [name for name in variants if args.variants != "no_sync" or name != "cascade (CPU path)"]
     with tempfile.TemporaryDirectory() as tmp:
         for case in args.cases:
             for safety in ("hard", "soft"):
                 calls = record_calls(case, safety, args.episodes, args.seed, Path(args.cache or Path(tmp) / "models"),
                                      Path(tmp) / f"{case}_{safety}")
-                options = {name: dataclasses.replace(SolverOptions(), **kw) for name, kw in VARIANTS.items()}
-                best = {name: float("inf") for name in VARIANTS}
+                options = {name: dataclasses.replace(SolverOptions(), **kw) for name, kw in variants.items()}
+                best = {name: float("inf") for name in variants}
                 answers, counts = {}, {}
                 for _ in range(args.reps):
                     for name, opt in options.items():
@@ -136,17 +149,17 @@ def recorded_problems(args) -> tuple[str, str]:
                         best[name] = min(best[name], seconds)
                     times = ", ".join(f"{k} {v * 1e3 / len(calls):.2f} ms" for k, v in best.items())
                     print(f"  {case} {safety}: {times}", file=sys.stderr, flush=True)
-                same = all(torch.equal(a, b) and torch.equal(s, t) for name in VARIANTS
-                           for (a, s), (b, t) in zip(answers[name], answers["default"]))
+                same = all(torch.equal(a, b) and torch.equal(s, t) for name in compared
+                           for (a, s), (b, t) in zip(answers[name], answers[reference]))
                 total, ended = stage_ends(calls)
-                solved = int(counts["default"][int(Status.SOLVED)])
+                solved = int(counts[reference][int(Status.SOLVED)])
                 shapes = sorted({tuple(c["G"].shape[1:]) for c in calls})
                 cells = " | ".join(f"{best[name] * 1e3 / len(calls):.2f} ({best[name] * 1e6 / total:.0f})"
-                                   for name in VARIANTS)
+                                   for name in variants)
                 lines.append(f"| {case} | {safety} | {len(calls)} | {total} ({solved} solved), "
                              f"{', '.join(f'{k} x {n}' for k, n in shapes)} | {ended / total:.1%} | {cells} | "
                              f"{'yes' if same else 'NO'} |")
-    return TITLE, "\n".join(lines)
+    return title, "\n".join(lines)
 
 
 def main(argv=None) -> None:
@@ -157,7 +170,10 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--reps", type=int, default=3, help="replay passes per variant (best is kept)")
     parser.add_argument("--cache", help="constraint-model cache (default: a fresh one, fitted here)")
-    parser.add_argument("--write", action="store_true", help=f"replace '## {TITLE}' in docs/BENCHMARKS.md")
+    parser.add_argument("--variants", choices=sorted(SETS), default="rows",
+                        help="rows: the many-row rounds' options; no_sync: the CUDA path's fixed schedule, forced "
+                             "on this device, with and without its exit reads")
+    parser.add_argument("--write", action="store_true", help="replace the set's '## <title>' in docs/BENCHMARKS.md")
     args = parser.parse_args(argv)
     unknown = sorted(set(args.cases) - set(CASES))
     if unknown:

@@ -12,7 +12,7 @@
 - **Other devices (CUDA).** Selecting instances would be a host-device sync, so every instance
   runs to the last checkpoint and keeps, by mask, the result of the first checkpoint that
   finished it (with few rows, :mod:`.few_rows`' fixed number of rounds first). Nothing in the
-  forward syncs.
+  forward syncs, unless ``no_sync_exit_reads`` lets it stop where every instance has finished.
 
 An instance is finished when its polish passes the KKT check (``Status.SOLVED``) or, hard only,
 when the interior point's row multipliers prove it infeasible (``Status.INFEASIBLE``, see
@@ -174,6 +174,8 @@ def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
         p = few_rows_stage(prob, rho=rho, opt=opt, sync=False, grad=False)
         board.where(p.ok, p, _no_certificate(p))
         finished = p.ok
+        if opt.no_sync_exit_reads and bool(finished.all()):
+            return
     ipm = InteriorPoint(prob, soft=soft, rho=rho, options=opt)
     iters = 0
     for number, checkpoint in enumerate(checkpoints):
@@ -185,6 +187,8 @@ def _no_sync(prob: Problem, board: _Board, *, soft: bool, rho: float, opt: Solve
         now = p.ok | certified
         board.where(~finished & (now | last), p, certified)
         finished = finished | now
+        if opt.no_sync_exit_reads and not last and bool(finished.all()):
+            return
 
 
 def solve_float64(prob: Problem, *, soft: bool, rho: float, opt: SolverOptions) -> tuple[Tensor, Tensor, Tensor]:
