@@ -74,3 +74,17 @@ def test_recorded_bench_records_a_real_run_and_replays_it_with_the_same_answers(
     for kwargs in VARIANTS.values():
         _, other, _ = replay(calls, SolverOptions(**kwargs))
         assert all(torch.equal(a, b) and torch.equal(s, t) for (a, s), (b, t) in zip(other, answers))
+
+
+def test_gpu_bench_runs_with_the_cuda_path_forced_on_the_cpu(tmp_path, monkeypatch, capsys):
+    """``bench.gpu --device cpu``: every variant steps the env and the table has a row per policy."""
+    from safe_torchrl.bench import gpu
+
+    target = tmp_path / "BENCHMARKS.md"
+    monkeypatch.setattr(projection, "BENCHMARKS_MD", target)
+    monkeypatch.setattr(gpu, "_ms_per_step", lambda env, policy, steps, device: (
+        env.rollout(2, policy=policy, break_when_any_done=False), 1.0)[1])  # 2 steps: a check, not a timing
+    gpu.main(["--device", "cpu", "--quick", "--reps", "1"])
+    out = capsys.readouterr().out
+    assert "## The layer's step on CUDA" in out and not target.exists()
+    assert "| goal-seeking, noise | unsafe | 100 |" in out and "| untrained actor | safe | 100 |" in out
