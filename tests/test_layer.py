@@ -398,19 +398,10 @@ def test_the_layer_counts_each_projection_outcome(fitted_model):
     assert sum(layer.pop_status_counts().values()) == 0  # popped: counting starts again
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-@pytest.mark.parametrize("soft", [False, True])
-def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft, monkeypatch):
-    """With ``no_sync_exit_reads=False`` the layer's step on CUDA (rows, model, projection, status
-    counts) makes no host-device sync: under ``set_sync_debug_mode("error")`` any sync raises. The
-    first call warms caches."""
-    import dataclasses
-
+def _warm_cuda_layer(soft: bool):
+    """A layer on CUDA and a batch of 256 it has already been called on once (caches warm)."""
     from tensordict import TensorDict
 
-    from safe_torchrl.safety.solvers import batched
-
-    monkeypatch.setattr(batched, "OPTIONS", dataclasses.replace(batched.OPTIONS, no_sync_exit_reads=False))
     constraint = CollisionAvoidance(N_AGENTS, MARGIN)
     model = ConstraintModel(N_AGENTS * 10, N_AGENTS * 2, N_AGENTS * (N_AGENTS - 1), drift=True).to("cuda")
     layer = SafetyLayer(model, constraint, soft=soft)
@@ -419,6 +410,20 @@ def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft, monkeypatch):
                      keys.ACTION: torch.rand(256, N_AGENTS, 2, device="cuda", generator=gen) * 2 - 1}, [256])
     layer(td.clone())
     torch.cuda.synchronize()
+    return layer, td
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("soft", [False, True])
+def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft, monkeypatch):
+    """With ``no_sync_exit_reads=False`` the layer's step on CUDA (rows, model, projection, status
+    counts) makes no host-device sync: under ``set_sync_debug_mode("error")`` any sync raises."""
+    import dataclasses
+
+    from safe_torchrl.safety.solvers import batched
+
+    monkeypatch.setattr(batched, "OPTIONS", dataclasses.replace(batched.OPTIONS, no_sync_exit_reads=False))
+    layer, td = _warm_cuda_layer(soft)
     torch.cuda.set_sync_debug_mode("error")
     try:
         out = layer(td.clone())
@@ -435,18 +440,9 @@ def test_layer_step_on_cuda_reads_the_host_at_most_once_a_stage(soft):
     has finished, after the few-row stage and at each checkpoint but the last."""
     import warnings
 
-    from tensordict import TensorDict
-
     from safe_torchrl.safety.solvers import batched
 
-    constraint = CollisionAvoidance(N_AGENTS, MARGIN)
-    model = ConstraintModel(N_AGENTS * 10, N_AGENTS * 2, N_AGENTS * (N_AGENTS - 1), drift=True).to("cuda")
-    layer = SafetyLayer(model, constraint, soft=soft)
-    gen = torch.Generator(device="cuda").manual_seed(0)
-    td = TensorDict({keys.OBSERVATION: torch.randn(256, N_AGENTS, 10, device="cuda", generator=gen),
-                     keys.ACTION: torch.rand(256, N_AGENTS, 2, device="cuda", generator=gen) * 2 - 1}, [256])
-    layer(td.clone())
-    torch.cuda.synchronize()
+    layer, td = _warm_cuda_layer(soft)
     torch.cuda.set_sync_debug_mode("warn")
     try:
         with warnings.catch_warnings(record=True) as caught:
