@@ -415,14 +415,9 @@ def _warm_cuda_layer(soft: bool):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("soft", [False, True])
-def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft, monkeypatch):
-    """With ``no_sync_exit_reads=False`` the layer's step on CUDA (rows, model, projection, status
-    counts) makes no host-device sync: under ``set_sync_debug_mode("error")`` any sync raises."""
-    import dataclasses
-
-    from safe_torchrl.safety.solvers import batched
-
-    monkeypatch.setattr(batched, "OPTIONS", dataclasses.replace(batched.OPTIONS, no_sync_exit_reads=False))
+def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft):
+    """By default (``no_sync_exit_reads=False``) the layer's step on CUDA (rows, model, projection,
+    status counts) makes no host-device sync: under ``set_sync_debug_mode("error")`` any sync raises."""
     layer, td = _warm_cuda_layer(soft)
     torch.cuda.set_sync_debug_mode("error")
     try:
@@ -435,13 +430,15 @@ def test_layer_step_on_cuda_never_synchronizes_with_the_host(soft, monkeypatch):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 @pytest.mark.parametrize("soft", [False, True])
-def test_layer_step_on_cuda_reads_the_host_at_most_once_a_stage(soft):
-    """By default (``no_sync_exit_reads``) the step reads on the host only whether every instance
-    has finished, after the few-row stage and at each checkpoint but the last."""
+def test_layer_step_on_cuda_reads_the_host_at_most_once_a_stage(soft, monkeypatch):
+    """With ``no_sync_exit_reads`` the step reads on the host only whether every instance has
+    finished, after the few-row stage and at each checkpoint but the last."""
+    import dataclasses
     import warnings
 
     from safe_torchrl.safety.solvers import batched
 
+    monkeypatch.setattr(batched, "OPTIONS", dataclasses.replace(batched.OPTIONS, no_sync_exit_reads=True))
     layer, td = _warm_cuda_layer(soft)
     torch.cuda.set_sync_debug_mode("warn")
     try:

@@ -5,10 +5,11 @@ Section "The layer's step on CUDA": navigation with 3 agents, rolled out step by
 noise at the unsafe start (agents start close and push towards goals through each other: the
 layer acts on most steps, and the interior point runs) and an untrained MADDPG actor at the safe
 start. Per env step, in milliseconds: no layer; the hard and soft layers with the solver's
-default options (on CUDA the fixed schedule with its exit reads, ``no_sync_exit_reads``); the
-soft layer on the fixed schedule without them (no host sync at all); the soft layer on the
-cascade run on the GPU (it keeps only the unfinished instances for each stage, reading the host
-at each); and, on the CPU, the same soft layer on the CPU's cascade. Variants are interleaved over ``--reps`` passes (best kept);
+default options (on CUDA the fixed schedule, no host sync); the soft layer with the fixed
+schedule's exit reads (``no_sync_exit_reads``: one host read a stage, stopping once every
+instance has finished); the soft layer on the cascade run on the GPU (it keeps only the
+unfinished instances for each stage, reading the host at each); and, on the CPU, the same soft
+layer on the CPU's cascade. Variants are interleaved over ``--reps`` passes (best kept);
 CUDA timings synchronize before reading the clock.
 
 ``--device cpu`` runs the same measurement with the CUDA path forced on the CPU
@@ -92,7 +93,7 @@ def layer_step(args) -> tuple[str, str]:
         "none": (None, {}, device),
         "hard": ({"soft": False}, forced, device),
         "soft": ({"soft": True}, forced, device),
-        "soft, no exit reads": ({"soft": True}, {**forced, "no_sync_exit_reads": False}, device),
+        "soft, exit reads": ({"soft": True}, {**forced, "no_sync_exit_reads": True}, device),
         "soft, CPU cascade": ({"soft": True}, {}, "cpu"),
     }
     if device.startswith("cuda"):  # the cascade on the GPU: it compacts, with a host read per stage

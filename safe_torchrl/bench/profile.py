@@ -91,7 +91,13 @@ class StageTimer:
         self._patches.clear()
 
 
-def _policy_and_env(n_agents: int, num_envs: int, init: str, model, constraint):
+def _policy_and_env(n_agents: int, num_envs: int, init: str, model, constraint, policy: str = "actor"):
+    """``policy``: "actor" (an untrained MADDPG actor) or "goal" (straight at each agent's goal,
+    :class:`~safe_torchrl.bench.gpu.GoalSeeking`: agents that start close push into each other)."""
+    from tensordict.nn import TensorDictModule
+
+    from safe_torchrl import keys
+    from safe_torchrl.bench.gpu import GoalSeeking
     from safe_torchrl.envs import make_env
     from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
     from safe_torchrl.algorithms.common import make_actor
@@ -99,13 +105,16 @@ def _policy_and_env(n_agents: int, num_envs: int, init: str, model, constraint):
 
     env = make_env(num_envs, seed=0, init=init, n_agents=n_agents)
     torch.manual_seed(0)
-    actor = make_actor(n_agents, env.observation_spec[("agents", "observation")].shape[-1], 2, [100, 100])
+    actor = make_actor(n_agents, env.observation_spec[("agents", "observation")].shape[-1], 2, [100, 100]) \
+        if policy == "actor" else TensorDictModule(GoalSeeking(sigma=0.0), in_keys=[keys.OBSERVATION],
+                                                   out_keys=[keys.ACTION])
     noise = OrnsteinUhlenbeckNoise(sigma_init=0.3, sigma_end=0.3)
     layer = SafetyLayer(model, constraint, soft=True, decay=0.5, error_margin=0.02)
     return env, actor, noise, layer
 
 
-def profile_step(n_agents: int, num_envs: int, init: str, model, constraint, steps: int) -> dict:
+def profile_step(n_agents: int, num_envs: int, init: str, model, constraint, steps: int,
+                 policy: str = "actor") -> dict:
     """ms per step of the env, the actor + noise and the layer (median over ``steps``), the layer's
     stages (mean ms per step), its ops per call and the instances reaching the solver per step."""
     from torch.profiler import ProfilerActivity, profile
@@ -113,7 +122,7 @@ def profile_step(n_agents: int, num_envs: int, init: str, model, constraint, ste
 
     from safe_torchrl import keys
 
-    env, actor, noise, layer = _policy_and_env(n_agents, num_envs, init, model, constraint)
+    env, actor, noise, layer = _policy_and_env(n_agents, num_envs, init, model, constraint, policy)
     td = env.reset()
     times = defaultdict(list)
     inputs = []
@@ -167,22 +176,24 @@ def collector_step_profile(args) -> tuple[str, str]:
 
     steps = 10 if args.quick else 40
     model, constraint = _small_constraint_model()
-    cases = [(3, 60, "safe", model, constraint), (3, 600, "safe", model, constraint),
-             (3, 600, "unsafe", model, constraint)]
+    cases = [(3, 60, "safe", model, constraint, "actor"), (3, 600, "safe", model, constraint, "actor"),
+             (3, 600, "unsafe", model, constraint, "actor"), (3, 100, "unsafe", model, constraint, "goal")]
     if not args.quick:
-        cases.append((20, 100, "safe", *_twenty_agent_model()))
+        cases.append((20, 100, "safe", *_twenty_agent_model(), "actor"))
     results = []
-    for n_agents, num_envs, init, m, c in cases:
-        r = profile_step(n_agents, num_envs, init, m, c, steps)
-        results.append((n_agents, num_envs, init, r))
-        print(f"  {n_agents} agents x {num_envs} envs ({init}): layer {r['ms']['layer']:.2f} ms, "
+    for n_agents, num_envs, init, m, c, policy in cases:
+        r = profile_step(n_agents, num_envs, init, m, c, steps, policy)
+        label = init + (", goal-seeking" if policy == "goal" else "")
+        results.append((n_agents, num_envs, label, r))
+        print(f"  {n_agents} agents x {num_envs} envs ({label}): layer {r['ms']['layer']:.2f} ms, "
               f"env {r['ms']['env step']:.2f} ms, {r['ops']:.0f} ops", file=sys.stderr, flush=True)
     head = [f"{n} agents x {e} envs ({i})" for n, e, i, _ in results]
     lines = [
         f"Command: `{_command(args).replace('bench.projection', 'bench.profile')}`; torch threads="
         f"{torch.get_num_threads()}; load average before the run {os.getloadavg()[0]:.1f} on "
         f"{os.cpu_count()} cores.  ",
-        f"Stepped as a collector steps ({steps} steps after 10 of warm-up), untrained actor, OU noise sigma 0.3, "
+        f"Stepped as a collector steps ({steps} steps after 10 of warm-up), untrained actor (goal-seeking: each "
+        "action points at the agent's goal, the agents starting close push into each other), OU noise sigma 0.3, "
         "soft layer with our rows (decay 0.5, reserve 0.02); 3 agents: per-pair model, every ordered pair "
         "(K = 6); 20 agents: pairwise model fitted on 3 agents, 4 nearest rows (K = 80). Step times are medians; "
         "stage times are exclusive means (each function's own time, its timed callees in their rows), "

@@ -78,15 +78,14 @@ class SolverOptions:
     """(hard, soft) checkpoints off ``cascade_devices``: every instance runs to the last, and each
     keeps the result of the first checkpoint that solved it or proved it infeasible."""
 
-    no_sync_exit_reads: bool = True
+    no_sync_exit_reads: bool = False
     """Off ``cascade_devices``: read on the host, after the few-row stage and at each checkpoint but
     the last, whether every instance has finished, and stop there if so (at most
-    ``len(checkpoints)`` syncs a call, each saving the rest of the fixed schedule; the answer is
-    the same bit for bit). On recorded calls, with this path forced on the CPU, the fixed schedule
-    cost 11x the early exit (docs/BENCHMARKS.md "The no-sync path's early exit"); a host read on
-    CUDA costs tens of microseconds, the schedule's ~1000 kernel launches milliseconds. Not yet
-    timed on a GPU (``python -m safe_torchrl.bench.gpu``). False: a step with no host sync at all
-    (e.g. for CUDA-graph capture)."""
+    ``len(checkpoints)`` syncs a call; the answer is the same bit for bit). On recorded calls with
+    this path forced on the CPU it saved 11-20% at 3 agents and nothing on give_way or passage,
+    where some instance of nearly every call runs the whole schedule (docs/BENCHMARKS.md "The
+    no-sync path's early exit"), so the default keeps the step free of host syncs until
+    ``python -m safe_torchrl.bench.gpu`` has timed it on a GPU."""
 
     soft_tries_hard_first: bool = True
     """CPU: a soft instance is first polished (as soft) from the hard interior point at its first
