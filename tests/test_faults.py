@@ -310,16 +310,34 @@ def _cli(*args, cwd, cache):
                           text=True, timeout=240)
 
 
+@pytest.mark.parametrize("override, message", [
+    ("env.n_agents=abc", "env.n_agents=abc is invalid: Value 'abc' of type 'str' could not be converted to Integer"),
+    ("env.init=sideways", "env.init=sideways is invalid: Invalid value 'sideways', expected one of [safe, unsafe]"),
+    ("safety=hardd", "safety=hardd is invalid: the safety group has no option 'hardd'; choose one of hard, "
+                     "lagrangian, none, paper_hard, paper_soft, soft"),
+    ("algo=x", "algo=x is invalid: the algo group has no option 'x'; choose one of iddpg, ippo, maddpg, mappo, masac"),
+    ("algo.actor_hidden=[64,64", "could not be read: no viable alternative at input '[64,64'"),
+])
+def test_hydras_refusals_read_as_one_line_that_names_the_override_and_the_fix(override, message):
+    """Hydra's own messages ran over 5-12 lines (schema class names, its search path, a stack-trace
+    hint); an algorithm's structured schema (``maddpg_schema``) is no option to offer."""
+    from hydra import compose, initialize_config_dir
+
+    from safe_torchrl.callbacks import hydra_refusal
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        with pytest.raises(Exception) as error:
+            compose("config", overrides=[override])
+    line = hydra_refusal(error.value)
+    assert message in line and "\n" not in line and "_schema" not in line
+
+
 @pytest.mark.parametrize("args, message", [
-    (["env.n_agents=abc"], "env.n_agents=abc is invalid: Value 'abc' of type 'str' could not be converted to Integer"),
-    (["safety=hardd"], "safety=hardd is invalid: the safety group has no option 'hardd'; choose one of hard, "
-                       "lagrangian, none, paper_hard, paper_soft, soft"),
-    (["algo.actor_hidden=[64,64"], "could not be read: no viable alternative at input '[64,64'"),
+    (["safety=hardd"], "error: config: safety=hardd is invalid: the safety group has no option 'hardd'"),
     (["-m", "safety=hard,hardd"], "point safety=hardd: config: safety=hardd is invalid"),
 ])
 def test_hydras_refusals_of_the_command_line_are_one_line_with_the_fix(args, message, tmp_path):
-    """Hydra's own messages ran over 5-12 lines (schema class names, its search path, a stack-trace
-    hint) and exited 1."""
+    """From the command line: exit 2 (was 1), no traceback or Hydra hint, nothing written."""
     out = _cli(*args, cwd=tmp_path, cache=tmp_path / "cache")
     assert out.returncode == 2 and message in out.stderr, out.stderr[-800:]
     assert "Traceback" not in out.stderr and "HYDRA_FULL_ERROR" not in out.stderr and "Warning" not in out.stderr
