@@ -9,6 +9,7 @@
 #                                      set from the commit that added it), unconstrained rows first
 #   bash docs/study_issue28.sh ours_goals   our ED rows with those goals
 #   bash docs/study_issue28.sh goals_rest   the goals part's remaining paper rows, our UI rows and ED hard
+#   bash docs/study_issue28.sh decay1_goals our ED soft rows with decay 1 and those goals (beside goals_rest)
 #   bash docs/study_issue28.sh target       algo.target_projection false/true, default scale, UI and ED
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,6 +26,11 @@ if [[ ${1:-} == target ]]; then  # the TD target through the layer or not, defau
       hydra.sweep.dir="$out/target_ed"
   $PY train.py -m "${common[@]}" safety=soft env.init=unsafe algo.target_projection=false,true seed=61,62 \
       hydra.sweep.dir="$out/target_ui"
+  exit 0
+fi
+if [[ ${1:-} == decay1_goals ]]; then  # our soft rows in ED with decay 1 (the ablation's pick), the authors' goals
+  $PY train.py -m hydra/launcher=joblib hydra.launcher.n_jobs=${JOBS:-1} progress=false threads=1 safety=soft \
+      safety.decay=1.0 experiment=paper_ed seed=21,22,23 hydra.sweep.dir="$out/ours_ed_goals_decay1"
   exit 0
 fi
 if [[ ${1:-} == goals_rest ]]; then  # the goals part's jobs 8-17 (its sweep stopped after job 7), then our UI
