@@ -60,7 +60,7 @@ def main(roots):
     for group in collection.groups:
         separation = group.config["env"].get("goal_separation") or 0
         case = group.case + (f", goals {separation:g} apart" if separation else "")  # the authors' goal placement
-        rows[(case, method(group.config))] = group
+        rows[(case, method(group.config) + (f" [{group.label}]" if group.label else ""))] = group
     lines = ["| case | method | seeds | reward (training) | collisions, training (vs MADDPG) | collisions, test, "
              "per 100 episodes | infeasible episodes, training | new collisions, training | new collisions, test | "
              "training time per run (s) | the paper: reward (95% interval), collisions training, test, infeasible | "
@@ -69,15 +69,15 @@ def main(roots):
     for case in sorted({c for c, _ in rows}):
         base = rows.get((case, "MADDPG"))
         base_mean = statistics.fmean(values(base, "train/collisions_total")) if base else None
-        for name in ORDER:
-            group = rows.get((case, name))
-            if group is None:
-                continue
+        names = sorted((n for c, n in rows if c == case), key=lambda n: (ORDER.index(n.split(" [")[0]), n))
+        for name in names:  # a group told apart by a setting (its label) follows its method's row
+            group = rows[(case, name)]
             collisions = values(group, "train/collisions_total")
             share = f" ({statistics.fmean(collisions) / base_mean:.1%})" if base_mean else ""
             per100 = [t * 100 / e for t, e in zip(values(group, "test/collisions_total"), values(group, "test/episodes"))]
             strategy = group.config["safety"]["strategy"]
-            paper = PAPER.get((case.split(",")[0], strategy)) if name == "MADDPG" or AUTHORS in name or TEXT in name else None
+            paper = PAPER.get((case.split(",")[0], strategy)) if name.split(" [")[0] == "MADDPG" or AUTHORS in name \
+                or TEXT in name else None
             reward = values(group, "train/reward_mean")
             paper_cell = "-" if paper is None else (f"{paper[0]} ({paper[1][0]}, {paper[1][1]}), {paper[2]}, {paper[3]}"
                                                      + (f", {paper[4]:.1%}" if paper[4] is not None else ""))
