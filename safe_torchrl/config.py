@@ -321,9 +321,9 @@ def run_memory_bytes(cfg, n_agents: int, obs_size: int, action_size: int) -> dic
     the replay buffer (``algo.buffer_size`` transitions of every agent's observation, next
     observation, four action-sized entries and a few flags), one collected batch
     (``env.num_envs`` x ``env.max_steps`` such steps), the test phase's rollout (``test_episodes``
-    envs in parallel, each step kept: the larger of it and the periodic tests'), and the networks (per agent: an actor, and
-    two critics on the joint observation and action, the upper bound of every learner here) with
-    their targets, gradients and Adam's two moments. An over-estimate on purpose: it refuses
+    envs in parallel, each step kept: the larger of it and the periodic tests'), and the networks
+    (per agent: an actor, and two critics on the joint observation and action, the upper bound of
+    every learner here) with their targets, gradients and Adam's two moments. An over-estimate on purpose: it refuses
     settings that cannot fit, not settings that barely do."""
     algo = cfg.algo
     step = 4 * n_agents * (2 * obs_size + 4 * action_size + 16)

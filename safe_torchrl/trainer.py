@@ -451,9 +451,8 @@ def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: Di
     """metrics.json, then the weights and plots, then metrics.json again. A failure to save the
     weights or plots is recorded in metrics.json (``save_errors``; the first write holds a
     ``pending`` entry, so a failed rewrite never leaves a record that says all was saved); a
-    failure to write metrics.json itself (a full
-    disk, a read-only directory) logs the metrics and raises :class:`RunOutputError`, after
-    the weights have been tried."""
+    failure to write metrics.json itself (a full disk, a read-only directory) logs the metrics and
+    raises :class:`RunOutputError`, after the weights have been tried."""
     failure = None
     if trainer is not None:  # until the saves are done: a failed rewrite must not leave a clean record
         metrics["save_errors"] = {"pending": "the weights and plots were being written when metrics.json was last "
