@@ -1,6 +1,6 @@
 """The paper's Table 1 shape from paper-scale runs, beside the paper's values.
 
-    python docs/table1.py <run dirs or sweep dirs>... > table.md
+    python docs/table1.py [--same-code A,B] <run dirs or sweep dirs>... > table.md
 
 One row per case and method: training reward (mean over seeds, 95% t-interval), training
 collision pair-steps (and as a share of the unconstrained row), test collision pair-steps per
@@ -10,8 +10,11 @@ inside that interval. A case whose goals were placed apart (``env.goal_separatio
 scenario: 0.51) is its own row group. "the authors' code" rows are ``safety=paper_*`` (the paper's rows: no drift
 term, no robust tightening; an infeasible QP executes the raw action; the noise before the
 layer, paper_soft without the action box); "Algorithm 1's text" the same rows with
-``algo.noise=after_layer``; "ours" are ``safety=hard|soft``.
+``algo.noise=after_layer``; "ours" are ``safety=hard|soft``. Runs of different commits pool only
+when ``--same-code`` names them (commits checked to compute the same numbers); a group told apart
+from its method's other groups by a setting is labelled with it.
 """
+import json
 import statistics
 import sys
 from pathlib import Path
@@ -54,13 +57,30 @@ def values(group, key):
     return out
 
 
-def main(roots):
-    collection = collect([Path(r) for r in roots])
-    rows = {}
+def labels(keyed: list) -> list[str]:
+    """For ``(case, method, group)`` triples: each group's settings that differ from another group
+    of the same case and method ("" where it is the only one)."""
+    out = []
+    for case, name, group in keyed:
+        peers = [g for c, n, g in keyed if (c, n) == (case, name)]
+        keys = sorted({k for g in peers for k in set(g.settings) | set(group.settings)
+                       if g.settings.get(k) != group.settings.get(k)})
+        out.append(", ".join(f"{k}={json.loads(group.settings[k]) if k in group.settings else '-'}" for k in keys))
+    return out
+
+
+def main(argv):
+    same_code = ()
+    if argv[:1] == ["--same-code"]:
+        same_code, argv = tuple(argv[1].split(",")), argv[2:]
+    collection = collect([Path(r) for r in argv], same_code)
+    keyed = []
     for group in collection.groups:
         separation = group.config["env"].get("goal_separation") or 0
         case = group.case + (f", goals {separation:g} apart" if separation else "")  # the authors' goal placement
-        rows[(case, method(group.config) + (f" [{group.label}]" if group.label else ""))] = group
+        keyed.append((case, method(group.config), group))
+    rows = {(case, name + (f" [{label}]" if label else "")): group
+            for (case, name, group), label in zip(keyed, labels(keyed))}
     lines = ["| case | method | seeds | reward (training) | collisions, training (vs MADDPG) | collisions, test, "
              "per 100 episodes | infeasible episodes, training | new collisions, training | new collisions, test | "
              "training time per run (s) | the paper: reward (95% interval), collisions training, test, infeasible | "

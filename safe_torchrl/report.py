@@ -91,10 +91,18 @@ def is_count(key: str) -> bool:
     return not key.endswith("reward_mean")
 
 
-def settings(metrics: dict) -> dict[str, str]:
-    """What identifies a run's meaning: its config without the seed and operational keys, and its commit."""
-    flat = {k: json.dumps(v) for k, v in flatten(metrics["config"]).items() if k not in OPERATIONAL}
-    flat["code.commit"] = json.dumps((metrics.get("code") or {}).get("commit"))
+def settings(metrics: dict, same_code: tuple[str, ...] = ()) -> dict[str, str]:
+    """What identifies a run's meaning: its config without the seed and operational keys, and its
+    commit. A commit among ``same_code`` (hashes or their prefixes, which the caller has checked
+    compute the same numbers) counts as one, and its config gets the schema's defaults for keys
+    added since (as a resume reads it)."""
+    from safe_torchrl.resume import with_defaults
+
+    config, commit = metrics["config"], (metrics.get("code") or {}).get("commit")
+    if commit and any(commit.startswith(c) for c in same_code):
+        config, commit = with_defaults(config), "+".join(same_code)
+    flat = {k: json.dumps(v) for k, v in flatten(config).items() if k not in OPERATIONAL}
+    flat["code.commit"] = json.dumps(commit)
     return flat
 
 
@@ -136,8 +144,8 @@ def _metrics_files(root: Path) -> list[Path]:
     return sorted(root.rglob("metrics.json")) if root.is_dir() else []
 
 
-def collect(roots: list[Path] | Path) -> Collection:
-    """Every run under ``roots``, grouped by all settings but the seed."""
+def collect(roots: list[Path] | Path, same_code: tuple[str, ...] = ()) -> Collection:
+    """Every run under ``roots``, grouped by all settings but the seed (``same_code``: see :func:`settings`)."""
     roots = [roots] if isinstance(roots, Path) else list(roots)
     by_key: dict[tuple, Group] = {}
     skipped: list[str] = []
@@ -159,7 +167,7 @@ def collect(roots: list[Path] | Path) -> Collection:
                 skipped.append(f"{path}: status {metrics.get('status')!r} ({metrics.get('error', 'no error recorded')})")
                 continue
             try:
-                s = settings(metrics)
+                s = settings(metrics, same_code)
                 case_study(metrics["config"])  # reads config.env: a malformed one is skipped here, not mid-report
             except (KeyError, TypeError, ValueError, AttributeError) as error:
                 skipped.append(f"{path}: malformed config ({type(error).__name__}: {error})")

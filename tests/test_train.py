@@ -354,6 +354,18 @@ def test_report_never_pools_runs_that_differ_and_names_what_it_skipped(tmp_path)
     assert "| 2* |" in text and summary.count("distinct seed") == 3
     assert f"{runs / 'e' / 'metrics.json'}: status 'failed' (boom)" in summary
     assert f"{tmp_path / 'missing'}: no metrics.json found" in summary
+    # b at another commit, before a key existed: its own group, unless the caller names both commits as
+    # computing the same numbers (then the missing key reads as its default)
+    older = json.loads((runs / "b" / "metrics.json").read_text())
+    commit = older["code"]["commit"]
+    older["code"]["commit"] = "f" * 40
+    older["seed"] = older["config"]["seed"] = 2
+    del older["config"]["algo"]["target_projection"]
+    (runs / "f").mkdir()
+    (runs / "f" / "metrics.json").write_text(json.dumps(older))
+    assert sorted(len(g.runs) for g in collect(runs).groups) == [1, 1, 1, 2]
+    if commit:  # (a checkout without git records none)
+        assert sorted(len(g.runs) for g in collect(runs, same_code=(commit[:7], "fffffff")).groups) == [1, 1, 3]
 
 
 def _run_metrics(metrics: dict) -> dict:
