@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety=soft
+- safety.decay=1.0
+- experiment=paper_ed
+- seed=23
