@@ -271,9 +271,11 @@ def placement_coverage(n_agents: int, separation: float, half_width: float) -> f
 def _spawn_half_width(env) -> float:
     """The spawn square's half width: ``env.spawn_half_width``, or the paper's density for the team
     (navigation's ``arena_half_width``: 1.0 * sqrt(n_agents / 3))."""
+    from safe_torchrl.envs.navigation import arena_half_width
+
     if env.spawn_half_width is not None:
         return env.spawn_half_width
-    return 1.0 if env.n_agents in (None, 3) else (env.n_agents / 3) ** 0.5
+    return arena_half_width(3 if env.n_agents is None else env.n_agents)
 
 
 def _check_placement(env, safety) -> None:
@@ -323,8 +325,8 @@ def run_memory_bytes(cfg, n_agents: int, obs_size: int, action_size: int) -> dic
     (``env.num_envs`` x ``env.max_steps`` such steps), the test phase's rollout (``test_episodes``
     envs in parallel, each step kept: the larger of it and the periodic tests'), and the networks
     (per agent: an actor, and two critics on the joint observation and action, the upper bound of
-    every learner here) with their targets, gradients and Adam's two moments. An over-estimate on purpose: it refuses
-    settings that cannot fit, not settings that barely do."""
+    every learner here) with their targets, gradients and Adam's two moments. An over-estimate on
+    purpose: it refuses settings that cannot fit, not settings that barely do."""
     algo = cfg.algo
     step = 4 * n_agents * (2 * obs_size + 4 * action_size + 16)
     actor = _mlp_parameters(obs_size, list(algo.actor_hidden), 2 * action_size)

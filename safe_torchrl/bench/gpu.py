@@ -119,7 +119,7 @@ def layer_step(args) -> tuple[str, str]:
             print(f"  {policy_kind} {init} {num_envs} envs: " + ", ".join(f"{k} {v:.2f} ms" for k, v in best.items()),
                   file=sys.stderr, flush=True)
             rows.append((policy_kind, init, num_envs, best))
-    name = torch.cuda.get_device_name() if device.startswith("cuda") else f"CPU, CUDA path forced"
+    name = torch.cuda.get_device_name() if device.startswith("cuda") else "CPU, CUDA path forced"
     lines = [
         f"Command: `python -m safe_torchrl.bench.gpu --device {device} --reps {args.reps}"
         f"{' --quick' if args.quick else ''}{' --write' if args.write else ''}`; device: {name}; "

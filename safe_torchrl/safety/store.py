@@ -269,9 +269,8 @@ def cached_constraint_model(config: dict, cache_dir: str | os.PathLike,
         check_finite(model, report, "the fit")
         try:
             save_constraint_model(path, model, entry, report)
+            log.info("constraint model fitted and stored in %s", path)
         except SaveError as error:  # the cache is a convenience: the run goes on with the model it fitted
             log.warning("%s; the fitted model is used but not cached (the next run with this config fits again)",
                         error)
-            return model, report, path, False
-        log.info("constraint model fitted and stored in %s", path)
         return model, report, path, False
