@@ -10,6 +10,10 @@ cause at the step before. ``--noise SIGMA`` replays the training condition inste
 OU exploration noise of that sigma before the layer (and a stochastic actor sampling),
 on the test phase's streams.
 
+- ``contact_force``: at the step before, an agent of the pair touched another agent or moved
+  faster than its own control can make it go (its top speed, from the world's constants): a
+  collision's push, which no row models and no action in one step can undo (VMAS simple_spread's
+  overlapping starts throw agents at 5-9x their top speed into a third);
 - ``infeasible``: the hard QP had no solution and its fallback (``safety.infeasible``) went through;
 - ``slack``: the soft QP chose to break one of the pair's rows (slack > 1e-6);
 - ``disturbance``: the layer's action kept the predicted distance at contact or above,
@@ -40,13 +44,14 @@ from safe_torchrl import keys
 from safe_torchrl.builders import build_constraint
 from safe_torchrl.constraints import ordered_pairs, pairwise_distances
 from safe_torchrl.envs.tasks import task_geometry
+from safe_torchrl.envs.world import top_speed
 from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.evaluate import NotARun, load_run
 from safe_torchrl.metrics import first_episode_mask
 from safe_torchrl.obstacles import STATIC_KINDS
 from safe_torchrl.trainer import evaluation_rollout
 
-CAUSES = ("infeasible", "slack", "disturbance", "model_error")
+CAUSES = ("contact_force", "infeasible", "slack", "disturbance", "model_error")
 STATIC_CAUSES = ("no_row", *CAUSES)
 SLACK_TOL = 1e-6
 
@@ -73,13 +78,14 @@ def diagnose(run_dir: str | Path, noise: float | None = None) -> dict:
 
 def sort_pair_contacts(cfg, rollout, layer, constraint) -> dict:
     """The agent-agent contacts of ``rollout`` by cause (the module docstring)."""
-    radii = torch.tensor(task_geometry(cfg.env).radii)
     obs = rollout[keys.OBSERVATION]
     state, next_state = rollout[keys.AGENT_STATE], rollout["next", *keys.AGENT_STATE]
     distance, next_distance = pairwise_distances(state[..., :2]), pairwise_distances(next_state[..., :2])
     n = state.shape[-2]
     i, j = ordered_pairs(n)
     upper = (i < j).nonzero().squeeze(-1)  # each unordered pair once: its (i < j) row
+    geometry = task_geometry(cfg.env)
+    radii = torch.tensor(geometry.radii)
     contact = (radii[i] + radii[j])[upper]  # per unordered pair
     counted = first_episode_mask(rollout)[..., None]  # each env's first episode, as the test phase counts
     entering = (distance[..., upper] >= contact) & (next_distance[..., upper] < contact) & counted  # [B, T, P]
@@ -107,10 +113,13 @@ def sort_pair_contacts(cfg, rollout, layer, constraint) -> dict:
     infeasible = rollout[keys.INFEASIBLE][..., None].expand_as(entering)
     slacked = both(slack, torch.maximum) > SLACK_TOL
     disturbed = (both(safe_pred, torch.minimum) >= contact) & (both(executed_pred, torch.minimum) < contact)
-    for cause, mask in (("infeasible", infeasible), ("slack", slacked & ~infeasible),
-                        ("disturbance", disturbed & ~slacked & ~infeasible)):
-        result[cause] = int((entering & mask).sum())  # each contact gets the first cause that applies
-    result["model_error"] = result["new_contacts"] - sum(result[c] for c in CAUSES[:3])
+    pushed = pushed_agents(state, geometry)
+    sorted_already = torch.zeros_like(entering)
+    for cause, mask in (("contact_force", pushed[..., i[upper]] | pushed[..., j[upper]]), ("infeasible", infeasible),
+                        ("slack", slacked), ("disturbance", disturbed)):
+        result[cause] = int((entering & mask & ~sorted_already).sum())  # each contact: the first cause that applies
+        sorted_already |= mask
+    result["model_error"] = result["new_contacts"] - sum(result[c] for c in CAUSES[:-1])
     near = distance < constraint.margin + 0.1
     error = (executed_pred - next_distance)[near]
     if error.numel():
@@ -150,7 +159,9 @@ def sort_static_contacts(cfg, rollout, static, model, offset: int, within: float
     contact = radii[rows.agent]  # [K]: a row's agent is in at clearance < this
     slack = flat(rollout[keys.SLACK])[:, offset: offset + static.num_constraints]
     infeasible = flat(rollout[keys.INFEASIBLE]).reshape(-1, 1).expand_as(entering)
-    causes = {"no_row": ~per_contact(torch.ones_like(slack, dtype=torch.bool)), "infeasible": infeasible,
+    pushed = pushed_agents(state, geometry).repeat_interleave(entities, -1)  # [BT, N * E]
+    causes = {"no_row": ~per_contact(torch.ones_like(slack, dtype=torch.bool)), "contact_force": pushed,
+              "infeasible": infeasible,
               "slack": per_contact(slack > SLACK_TOL),
               "disturbance": per_contact((safe_clearance >= contact) & (executed_clearance < contact))}
     result = {"test_collisions_total": int((after & counted).sum()), "new_contacts": int(entering.sum())}
@@ -169,6 +180,18 @@ def sort_static_contacts(cfg, rollout, static, model, offset: int, within: float
             "rows": int(error.numel()), "mean": float(error.mean()), "std": float(error.std()),
             "overestimate_p99": float(error.quantile(0.99)), "overestimate_max": float(error.max())}
     return result
+
+
+def pushed_agents(state: torch.Tensor, geometry) -> torch.Tensor:
+    """[*B, N] bool: the agents a contact force moves at this step: touching another agent, or
+    faster than their own control can make them go (:func:`~safe_torchrl.envs.world.top_speed`,
+    with 0.1% for rounding), having been pushed at an earlier step."""
+    radii = torch.tensor(geometry.radii, dtype=state.dtype)
+    gap = torch.cdist(state[..., :2], state[..., :2]) - (radii[:, None] + radii[None, :])
+    gap = gap + torch.diag(torch.full_like(radii, float("inf")))  # an agent does not touch itself
+    top = torch.tensor([float("inf") if (v := top_speed(geometry, a)) is None else v
+                        for a in range(geometry.n_agents)], dtype=state.dtype)
+    return (gap < 0).any(-1) | (state[..., 2:4].norm(dim=-1) > top * 1.001)
 
 
 def _line(r: dict, unit: str, causes) -> str:

@@ -182,18 +182,25 @@ def braking_share(geometry: WorldGeometry) -> float:
     return share
 
 
+def top_speed(geometry: WorldGeometry, i: int) -> float | None:
+    """The fastest agent i's own control can make it go: the least of its speed caps
+    (:func:`_top_speeds`); None where nothing bounds it. Only a contact force (a collision's
+    push) moves an agent faster."""
+    caps = _top_speeds(geometry, i)
+    return min(caps) if caps else None
+
+
 def one_step_reach(geometry: WorldGeometry) -> float:
-    """The farthest any agent can move in one step, from the world's constants: dt times its top
-    speed, the least of its speed caps (:func:`_top_speeds`). A task with neither a cap nor drag
-    has no bound: refused."""
+    """The farthest any agent can move in one step, from the world's constants: dt times its
+    :func:`top_speed`. A task with neither a cap nor drag has no bound: refused."""
     reach = 0.0
     for i in range(geometry.n_agents):
-        caps = _top_speeds(geometry, i)
-        if not caps:
+        speed = top_speed(geometry, i)
+        if speed is None:
             raise ValueError("one_step_reach: an agent has no speed cap and the world no drag, so one step's reach "
                              "is unbounded; set the margins explicitly (safety.margin, safety.obstacle_margin, "
                              "safety.arena_margin).")
-        reach = max(reach, min(caps) * geometry.dt)
+        reach = max(reach, speed * geometry.dt)
     return reach
 
 
