@@ -234,3 +234,73 @@ def test_a_new_algorithm_is_its_module_one_registry_line_and_its_yaml(tmp_path, 
     monkeypatch.setattr(trainer_module.Trainer, "count_projection_faults", real)
     resumed = train(cfg(*overrides), tmp_path / "cut", resume=True)
     assert _run_metrics(resumed) == _run_metrics(full)
+
+
+POISONED_LOSS = {"maddpg": "loss_value", "masac": "loss_qvalue", "mappo": "loss_critic"}
+
+
+def _update_with_a_nan_step(algo: str, sync_free: bool, monkeypatch) -> tuple[list, list, object, dict]:
+    """One update of ``algo`` whose second gradient step has a NaN loss (NaN gradients too); returns
+    the learner's state at the start of every step, the Update, and the final state."""
+    from safe_torchrl.algorithms import common
+    from safe_torchrl.builders import build_env
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    monkeypatch.setattr(common, "SYNC_FREE_DEVICES", ("cpu",) if sync_free else ("cuda",))
+    torch.manual_seed(0)
+    cfg = _cfg(f"algo={algo}", *(["algo.updates_per_iteration=4", "algo.batch_size=16"] if algo != "mappo" else
+                                 ["algo.epochs=1", "algo.minibatch_size=20"]))
+    spec = LearnerSpec(n_agents=3, observation_dim=10, action_dim=2, device="cpu", iterations=2, frames_per_batch=80,
+                       episode_steps=20)
+    learner = build_learner(cfg.algo, spec)
+    assert learner.steps.on_device == sync_free
+    assert all(o.defaults["fused"] == (True if sync_free else None) for o in learner.steps.optimizers)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        batch = build_env(cfg, num_envs=4, seed=0).rollout(20, learner.collection_policy(None),
+                                                           break_when_any_done=False)
+    states, calls, name = [], [0], POISONED_LOSS[algo]
+
+    def snapshot():
+        tensors = [t.detach().clone() for t in learner.loss.state_dict().values()]
+        tensors += [t.clone() for o in learner.steps.optimizers for s in o.state.values() for t in s.values()]
+        return tensors
+
+    if algo == "maddpg":
+        original = learner.loss.loss_value
+
+        def poisoned(sample):
+            states.append(snapshot())
+            calls[0] += 1
+            value, info = original(sample)
+            return (value * float("nan"), info) if calls[0] == 2 else (value, info)
+        monkeypatch.setattr(learner.loss, "loss_value", poisoned)
+    else:
+        original = learner.loss.forward
+
+        def poisoned(sample):
+            states.append(snapshot())
+            calls[0] += 1
+            out = original(sample)
+            return out.set(name, out.get(name) * float("nan")) if calls[0] == 2 else out
+        monkeypatch.setattr(learner.loss, "forward", poisoned)
+    update = learner.update(batch, 0)
+    return states, update, snapshot()
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "masac", "mappo"])
+def test_a_non_finite_loss_skips_its_step_without_a_host_read(algo, monkeypatch):
+    """The CUDA path, forced on the CPU (fused Adam's found_inf, the Polyak rate masked to 0): the
+    NaN step leaves every parameter, Adam moment, step count and target as it was, bit for bit, is
+    counted, and adds nothing to the logged losses; the finite steps are the host-read path's to
+    float rounding (fused against foreach Adam)."""
+    states, update, final = _update_with_a_nan_step(algo, True, monkeypatch)
+    assert len(states) >= 3 and update.nonfinite == 1
+    assert all(torch.equal(a, b) for a, b in zip(states[1], states[2]))  # the NaN step changed nothing
+    assert not all(torch.equal(a, b) for a, b in zip(states[0], states[1]))  # a finite step did
+    assert all(math.isfinite(v) for v in update.logs.values() if isinstance(v, float))
+    host_states, host_update, host_final = _update_with_a_nan_step(algo, False, monkeypatch)
+    assert host_update.nonfinite == 1 and len(host_states) == len(states)
+    for a, b in zip(final, host_final):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+    for key, value in host_update.logs.items():
+        assert update.logs[key] == pytest.approx(value, rel=1e-4, abs=1e-6)

@@ -3,6 +3,8 @@ gradient clipping, the actor loss of a deterministic policy scored by a (detache
 off-policy learner's replay of executed transitions."""
 from __future__ import annotations
 
+import logging
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
@@ -16,6 +18,7 @@ from safe_torchrl import keys
 from safe_torchrl.config import as_str, check_value
 from safe_torchrl.envs import per_agent_flags
 
+log = logging.getLogger(__name__)
 STATE_ACTION_VALUE = (keys.AGENTS, "state_action_value")
 
 
@@ -122,9 +125,11 @@ class LossSums:
     def __init__(self, names, device):
         self.sums = {name: torch.zeros((), dtype=torch.float64, device=device) for name in names}
 
-    def add(self, values: dict[str, Tensor]) -> None:
+    def add(self, values: dict[str, Tensor], ok: Tensor | bool = True) -> None:
+        """``ok`` (a device bool): a skipped step's values (maybe NaN) add nothing."""
         for name in self.sums:
-            self.sums[name] += values[name].detach().double()
+            value = values[name].detach().double()
+            self.sums[name] += value if ok is True else torch.where(ok, value, 0.0)
 
     def means(self, steps: int) -> dict[str, float]:
         return {name: float(total) / max(steps, 1) for name, total in self.sums.items()}
@@ -164,3 +169,74 @@ def check_no_ou_noise(algo, explores_by: str) -> None:
     check_value(algo.noise is None, "algo.noise", algo.noise,
                 f"algo={algo.name} explores by {explores_by}; drop algo.noise (it places maddpg's and iddpg's OU "
                 "noise)")
+
+
+SYNC_FREE_DEVICES = ("cuda",)  # where a non-finite loss is skipped without a host read (GuardedSteps)
+
+
+class GuardedSteps:
+    """A learner's optimizer steps, each skipped when its loss is not finite.
+
+    On the CPU the check is a host read per step (the step is skipped before its backward). On a
+    device of ``SYNC_FREE_DEVICES`` it stays on the device: the optimizers are fused Adam, whose
+    kernel skips a step (moments, step count, parameters) where ``found_inf`` is set, the Polyak
+    update's rate is masked to 0 there, and the counts are read once an iteration
+    (:meth:`counts`). A skipped step leaves every parameter, moment and target bit for bit.
+    """
+
+    def __init__(self, device):
+        self.device = torch.device(device)
+        self.on_device = self.device.type in SYNC_FREE_DEVICES
+        self.optimizers: list[torch.optim.Adam] = []  # every optimizer made by :meth:`adam`
+        self.done = torch.zeros((), dtype=torch.long, device=self.device) if self.on_device else 0
+        self.skipped = torch.zeros((), dtype=torch.long, device=self.device) if self.on_device else 0
+
+    def adam(self, params, lr: float) -> torch.optim.Adam:
+        """Adam over ``params``, fused where the skip stays on the device."""
+        optim = torch.optim.Adam(params, lr=lr, fused=True if self.on_device else None)
+        self.optimizers.append(optim)
+        return optim
+
+    def check(self, *losses: Tensor) -> Tensor | bool:
+        """Whether this step goes ahead: a device bool tensor off the CPU, else a Python bool
+        (False: the step is counted as skipped and the caller skips its backward)."""
+        ok = torch.stack([torch.isfinite(loss.detach()).all() for loss in losses]).all()
+        if self.on_device:
+            return ok
+        if not bool(ok):
+            self.skipped += 1
+            log.warning("non-finite loss (%s): update skipped", ", ".join(f"{float(x.detach()):.4g}" for x in losses))
+            return False
+        return True
+
+    def step(self, ok: Tensor | bool, optimizers, target_update=None) -> None:
+        """Step the optimizers (and the Polyak update), where ``ok``."""
+        if ok is True:
+            for optim in optimizers:
+                optim.step()
+            if target_update is not None:
+                target_update.step()
+            self.done += 1
+            return
+        bad = (~ok).float()
+        for optim in optimizers:
+            optim.grad_scale, optim.found_inf = None, bad  # fused Adam's own skip
+            optim.step()
+        if target_update is not None:
+            rate = 1 - target_update.eps
+            target_update.eps = 1 - rate * ok.float()  # lerp by 0 where skipped: the target unchanged
+            try:
+                target_update.step()
+            finally:
+                target_update.eps = 1 - rate
+        self.done += ok.long()
+        self.skipped += bad.long()
+
+    def counts(self) -> tuple[int, int]:
+        """(steps done, steps skipped), read once; resets them for the next update."""
+        done, skipped = int(self.done), int(self.skipped)
+        if self.on_device and skipped:
+            log.warning("%d non-finite losses this update: those steps skipped", skipped)
+        self.done = torch.zeros_like(self.done) if self.on_device else 0
+        self.skipped = torch.zeros_like(self.skipped) if self.on_device else 0
+        return done, skipped

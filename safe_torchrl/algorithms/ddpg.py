@@ -13,7 +13,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.objectives import DDPGLoss, SoftUpdate
 
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import (LossSums, check_network_settings, check_replay_settings,
+from safe_torchrl.algorithms.common import (GuardedSteps, LossSums, check_network_settings, check_replay_settings,
                                             clip_grad_norm_per_agent, executed_transitions, make_replay_buffer)
 from safe_torchrl.config import AlgoConfig, NoisePlacement, as_str, check_value
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
@@ -97,8 +97,9 @@ class DDPGLearner(Learner):
         self.exploration = OrnsteinUhlenbeckNoise(theta=algo.ou_theta, sigma_init=algo.ou_sigma_init,
                                                   sigma_end=algo.ou_sigma_end, annealing_steps=spec.iterations,
                                                   device=spec.device)
-        self.actor_optim = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
-        self.critic_optim = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=algo.critic_lr)
+        self.steps = GuardedSteps(spec.device)
+        self.actor_optim = self.steps.adam(loss.actor_network_params.flatten_keys().values(), algo.actor_lr)
+        self.critic_optim = self.steps.adam(loss.value_network_params.flatten_keys().values(), algo.critic_lr)
         self.target_update = SoftUpdate(loss, tau=algo.tau)
         self.buffer = make_replay_buffer(algo, spec.device)
         self.device = torch.device(spec.device)
@@ -124,27 +125,22 @@ class DDPGLearner(Learner):
         self.buffer.extend(executed_transitions(batch))
         algo, loss = self.algo, self.loss
         sums = LossSums(("loss_actor", "loss_value"), self.device)
-        done = skipped = 0
         for _ in range(algo.updates_per_iteration):
             sample = self.buffer.sample().to(self.device)
             loss_value, _ = loss.loss_value(sample)
             loss_actor, _ = loss.loss_actor(sample)
-            if not (torch.isfinite(loss_value) and torch.isfinite(loss_actor)):
-                skipped += 1
-                log.warning("non-finite loss (value %s, actor %s): update skipped", loss_value.item(),
-                            loss_actor.item())
+            ok = self.steps.check(loss_value, loss_actor)
+            if ok is False:
                 continue
             self.critic_optim.zero_grad(set_to_none=True)
             self.actor_optim.zero_grad(set_to_none=True)
             (loss_value + loss_actor).backward()  # disjoint parameters: the actor loss sees a detached critic
-            for optim, params in ((self.critic_optim, loss.value_network_params),
-                                  (self.actor_optim, loss.actor_network_params)):
-                if algo.max_grad_norm:  # each agent's actor and critic alone: one agent cannot shrink another's step
+            if algo.max_grad_norm:  # each agent's actor and critic alone: one agent cannot shrink another's step
+                for params in (loss.value_network_params, loss.actor_network_params):
                     clip_grad_norm_per_agent(params.flatten_keys().values(), algo.max_grad_norm)
-                optim.step()
-            self.target_update.step()
-            sums.add({"loss_actor": loss_actor, "loss_value": loss_value})
-            done += 1
+            self.steps.step(ok, (self.critic_optim, self.actor_optim), self.target_update)
+            sums.add({"loss_actor": loss_actor, "loss_value": loss_value}, ok)
+        done, skipped = self.steps.counts()
         sigma = self.exploration.sigma
         self.exploration.anneal(iteration + 1)  # sigma for the next batch
         return Update({"exploration_sigma": sigma, **sums.means(done)}, skipped)

@@ -8,7 +8,6 @@ what ran. The policy explores by sampling itself; the test phase runs its mode.
 """
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -19,13 +18,11 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, LossSums, check_network_settings, check_no_ou_noise,
+from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, GuardedSteps, LossSums, check_network_settings, check_no_ou_noise,
                                             check_replay_settings, clip_grad_norm_per_agent, executed_transitions,
                                             make_policy, make_replay_buffer)
 from safe_torchrl.algorithms.maddpg import make_critic
 from safe_torchrl.config import AlgoConfig, check_value
-
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -82,10 +79,10 @@ class MASACLearner(Learner):
         # SACLoss keeps the twin critics' parameters (both copies, stacked) apart from ``critic``: they
         # are what critic.pt and the checkpoint save
         self.critic = self.loss.qvalue_network_params
-        self.actor_optim = torch.optim.Adam(self.loss.actor_network_params.flatten_keys().values(), lr=algo.actor_lr)
-        self.critic_optim = torch.optim.Adam(self.loss.qvalue_network_params.flatten_keys().values(),
-                                             lr=algo.critic_lr)
-        self.alpha_optim = torch.optim.Adam([self.loss.log_alpha], lr=algo.alpha_lr)
+        self.steps = GuardedSteps(spec.device)
+        self.actor_optim = self.steps.adam(self.loss.actor_network_params.flatten_keys().values(), algo.actor_lr)
+        self.critic_optim = self.steps.adam(self.loss.qvalue_network_params.flatten_keys().values(), algo.critic_lr)
+        self.alpha_optim = self.steps.adam([self.loss.log_alpha], algo.alpha_lr)
         self.target_update = SoftUpdate(self.loss, tau=algo.tau)
         self.buffer = make_replay_buffer(algo, spec.device)
 
@@ -96,13 +93,11 @@ class MASACLearner(Learner):
         self.buffer.extend(executed_transitions(batch))
         algo = self.algo
         sums = LossSums(("loss_actor", "loss_qvalue", "loss_alpha", "alpha"), self.device)
-        done = skipped = 0
         for _ in range(algo.updates_per_iteration):
             out = self.loss(self.buffer.sample().to(self.device))
             total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-            if not torch.isfinite(total):
-                skipped += 1
-                log.warning("non-finite SAC loss (%s): update skipped", float(total))
+            ok = self.steps.check(total)
+            if ok is False:
                 continue
             optims = (self.actor_optim, self.critic_optim, self.alpha_optim)
             for optim in optims:
@@ -111,11 +106,9 @@ class MASACLearner(Learner):
             if algo.max_grad_norm:  # the policies' leading dim is the agent's, the critics' the twin's
                 for params in (self.loss.actor_network_params, self.loss.qvalue_network_params):
                     clip_grad_norm_per_agent(params.flatten_keys().values(), algo.max_grad_norm)
-            for optim in optims:
-                optim.step()
-            self.target_update.step()
-            sums.add(out)
-            done += 1
+            self.steps.step(ok, optims, self.target_update)
+            sums.add(out, ok)
+        done, skipped = self.steps.counts()
         return Update(sums.means(done), skipped)
 
     def state_dict(self) -> dict:

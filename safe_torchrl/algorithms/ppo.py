@@ -17,7 +17,6 @@ iteration's cost per episode and agent.
 """
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -31,12 +30,12 @@ from torchrl.objectives.value import GAE
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import LossSums, check_network_settings, check_no_ou_noise, make_policy
+from safe_torchrl.algorithms.common import (GuardedSteps, LossSums, check_network_settings, check_no_ou_noise,
+                                            make_policy)
 from safe_torchrl.config import AlgoConfig, check_value
 from safe_torchrl.envs import per_agent_flags
 from safe_torchrl.safety.layer import APPLIED_ACTION
 
-log = logging.getLogger(__name__)
 
 STATE_VALUE = (keys.AGENTS, "state_value")
 LOG_PROB = (keys.AGENTS, "action_log_prob")  # where ProbabilisticActor writes the sample's log-probability
@@ -187,8 +186,9 @@ class PPOLearner(Learner):
                                          value_target=COST_VALUE_TARGET, done=keys.DONE, terminated=keys.TERMINATED)
             self._networks.append(list(self.cost_critic.parameters()))
         self.multiplier = float(spec.lambda_init)
-        self.actor_optim = torch.optim.Adam(self._networks[0], lr=algo.actor_lr)
-        self.critic_optim = torch.optim.Adam([p for params in self._networks[1:] for p in params], lr=algo.critic_lr)
+        self.steps = GuardedSteps(spec.device)
+        self.actor_optim = self.steps.adam(self._networks[0], algo.actor_lr)
+        self.critic_optim = self.steps.adam([p for params in self._networks[1:] for p in params], algo.critic_lr)
 
     def collection_policy(self, layer):
         if layer is not None:
@@ -208,7 +208,6 @@ class PPOLearner(Learner):
                 logs.update(self._lagrangian(batch))
         flat = batch.reshape(-1)
         sums = LossSums(("loss_objective", "loss_critic", "loss_entropy", "clip_fraction", "kl_approx"), flat.device)
-        done = skipped = 0
         with torch.no_grad():  # the ratio before any step: 1 (log 0) when the batch holds the sampled actions
             first = flat[: algo.minibatch_size]
             log_ratio = self.actor.get_dist(first.clone(False)).log_prob(first.get(keys.ACTION)) \
@@ -225,9 +224,8 @@ class PPOLearner(Learner):
                 if self.cost_critic is not None:
                     cost_value = self.cost_critic(sample.select(keys.OBSERVATION).clone()).get(COST_VALUE)
                     total = total + (cost_value - sample.get(COST_VALUE_TARGET)).pow(2).mean()
-                if not torch.isfinite(total):
-                    skipped += 1
-                    log.warning("non-finite PPO loss (%s): update skipped", float(total))
+                ok = self.steps.check(total)
+                if ok is False:
                     continue
                 self.actor_optim.zero_grad(set_to_none=True)
                 self.critic_optim.zero_grad(set_to_none=True)
@@ -235,10 +233,9 @@ class PPOLearner(Learner):
                 if algo.max_grad_norm:
                     for params in self._networks:
                         torch.nn.utils.clip_grad_norm_(params, algo.max_grad_norm)
-                self.actor_optim.step()
-                self.critic_optim.step()
-                sums.add({name: out[name].detach().mean() for name in sums.sums})
-                done += 1
+                self.steps.step(ok, (self.actor_optim, self.critic_optim))
+                sums.add({name: out[name].detach().mean() for name in sums.sums}, ok)
+        done, skipped = self.steps.counts()
         logs.update(sums.means(done))
         return Update(logs, skipped)
 
