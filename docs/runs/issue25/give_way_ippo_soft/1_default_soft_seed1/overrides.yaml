@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- env=give_way
+- algo=ippo
+- safety=soft
+- seed=1
+- episodes=1000

@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- env=passage
+- algo=ippo
+- safety=none
+- seed=2
+- episodes=1000

@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- env=passage
+- algo=ippo
+- safety=hard
+- seed=0
+- episodes=1000

@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- env=passage
+- algo=ippo
+- safety=hard
+- seed=1
+- episodes=1000
