@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety=soft
+- env.disturbance=1.0
+- algo.target_projection=True
+- seed=61

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety=soft
+- env.init=unsafe
+- algo.target_projection=True
+- seed=61
