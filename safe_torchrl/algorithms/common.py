@@ -188,8 +188,8 @@ class GuardedSteps:
         self.device = torch.device(device)
         self.on_device = self.device.type in SYNC_FREE_DEVICES
         self.optimizers: list[torch.optim.Adam] = []  # every optimizer made by :meth:`adam`
-        self.done = torch.zeros((), dtype=torch.long, device=self.device) if self.on_device else 0
-        self.skipped = torch.zeros((), dtype=torch.long, device=self.device) if self.on_device else 0
+        self.done = torch.zeros((), dtype=torch.long, device=self.device)
+        self.skipped = torch.zeros((), dtype=torch.long, device=self.device)
 
     def adam(self, params, lr: float) -> torch.optim.Adam:
         """Adam over ``params``, fused where the skip stays on the device."""
@@ -237,6 +237,6 @@ class GuardedSteps:
         done, skipped = int(self.done), int(self.skipped)
         if self.on_device and skipped:
             log.warning("%d non-finite losses this update: those steps skipped", skipped)
-        self.done = torch.zeros_like(self.done) if self.on_device else 0
-        self.skipped = torch.zeros_like(self.skipped) if self.on_device else 0
+        self.done.zero_()
+        self.skipped.zero_()
         return done, skipped

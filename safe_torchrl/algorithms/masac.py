@@ -18,9 +18,9 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms import Learner, LearnerSpec, Update
-from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, GuardedSteps, LossSums, check_network_settings, check_no_ou_noise,
-                                            check_replay_settings, clip_grad_norm_per_agent, executed_transitions,
-                                            make_policy, make_replay_buffer)
+from safe_torchrl.algorithms.common import (STATE_ACTION_VALUE, GuardedSteps, LossSums, check_network_settings,
+                                            check_no_ou_noise, check_replay_settings, clip_grad_norm_per_agent,
+                                            executed_transitions, make_policy, make_replay_buffer)
 from safe_torchrl.algorithms.maddpg import make_critic
 from safe_torchrl.config import AlgoConfig, check_value
 
