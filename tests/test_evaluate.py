@@ -101,7 +101,7 @@ def test_the_scale_bench_times_the_layer_and_the_env_of_a_deployed_run(deployabl
     body = scale.main([str(deployable_run), "--sizes", "5", "9", "--steps", "2", "--warmup", "0"])
     rows = [line.split("|")[1:-1] for line in body.splitlines() if line.startswith("| 5 ") or line.startswith("| 9 ")]
     assert [int(r[0]) for r in rows] == [5, 9]
-    assert all(float(r[2]) > 0 and float(r[4]) > 0 for r in rows)  # VMAS's step and the layer both timed
+    assert all(float(r[2]) > 0 and float(r[4]) > 0 and float(r[7]) > 0 for r in rows)  # VMAS, layer, whole QP
     with pytest.raises(SystemExit):
         scale.main([str(deployable_run), "--sizes", "1"])
     assert "--sizes [1]" in capsys.readouterr().err

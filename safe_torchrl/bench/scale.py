@@ -8,13 +8,14 @@ Section "Deployment at scale": a deployable run (``env.observation=nearest``, a 
 rows, the training team's actors tiled), and stepped ``--steps`` times after ``--warmup`` steps.
 Per size, in milliseconds per env step (all ``--envs`` envs at once): VMAS's own step, the
 actors, and the layer; the layer's time per agent (constant where the layer's cost is linear in
-N) and its ratio to the env's step. The layer's rows are k per agent, so its few-row stage is
-linear in N; the QP's dense factor over 2N actions is not, and shows where N is large and many
-instances reach the solver.
+N) and its ratio to the env's step; and the layer on the same states with its QP solved whole,
+as one dense problem over the 2N actions (the solver's split into independent blocks turned off),
+whose factors grow as N^3 where the blocks grow as N.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shlex
 import sys
 import time
@@ -25,24 +26,37 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_torchrl.bench.constraint_model import _machine
 from safe_torchrl.bench.projection import publish
+from safe_torchrl.safety.solvers import batched
 
 TITLE = "Deployment at scale"
 SIZES = (8, 16, 32, 64, 128, 256, 512)
 
 
 def step_times(run: Path, n_agents: int, envs: int, steps: int, warmup: int) -> dict:
-    """Seconds per env step of VMAS, the actors and the soft layer, for ``run`` deployed at
-    ``n_agents`` with ``envs`` envs (means over ``steps`` steps after ``warmup``)."""
+    """Seconds per env step of VMAS, the actors and the soft layer, and of the layer with its QP
+    solved whole (no split into blocks, :mod:`safe_torchrl.safety.solvers.blocks`) on the same
+    states, for ``run`` deployed at ``n_agents`` with ``envs`` envs (means over ``steps`` steps
+    after ``warmup``)."""
     from safe_torchrl.builders import build_env
     from safe_torchrl.evaluate import deploy_loaded, load_run
     from safe_torchrl.seeding import test_seed
 
     cfg, actor, layer = deploy_loaded(*load_run(run, strategy="soft"), n_agents, envs)
     env = build_env(cfg, num_envs=envs, seed=test_seed(cfg.seed), device=cfg.device)
-    spent = {"env": 0.0, "actor": 0.0, "layer": 0.0}
+    spent = {"env": 0.0, "actor": 0.0, "layer": 0.0, "whole": 0.0}
+    split = batched.OPTIONS
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         for t in range(warmup + steps):
+            actor(td)
+            if t >= warmup:  # the same step's layer with the QP solved whole, for the side-by-side column
+                batched.OPTIONS = dataclasses.replace(split, blocks_min_n=0)
+                try:
+                    start = time.perf_counter()
+                    layer(td.clone())
+                    spent["whole"] += time.perf_counter() - start
+                finally:
+                    batched.OPTIONS = split
             marks = [time.perf_counter()]
             actor(td)
             marks.append(time.perf_counter())
@@ -58,14 +72,16 @@ def step_times(run: Path, n_agents: int, envs: int, steps: int, warmup: int) -> 
 
 
 def scale_table(args) -> str:
-    lines = ["| agents | envs | VMAS step (ms) | actors (ms) | layer (ms) | layer per agent (ms) | layer / VMAS step |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| agents | envs | VMAS step (ms) | actors (ms) | layer (ms) | layer per agent (ms) | layer / VMAS step "
+             "| layer, QP whole (ms) | whole / split |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for n in args.sizes:
         s = step_times(Path(args.run), n, args.envs, args.steps, args.warmup)
-        print(f"  {n} agents: env {1e3 * s['env']:.1f} ms, layer {1e3 * s['layer']:.1f} ms", file=sys.stderr,
-              flush=True)
+        print(f"  {n} agents: env {1e3 * s['env']:.1f} ms, layer {1e3 * s['layer']:.1f} ms "
+              f"(whole QP {1e3 * s['whole']:.1f} ms)", file=sys.stderr, flush=True)
         lines.append(f"| {n} | {args.envs} | {1e3 * s['env']:.1f} | {1e3 * s['actor']:.1f} | {1e3 * s['layer']:.1f} "
-                     f"| {1e3 * s['layer'] / n:.3f} | {s['layer'] / s['env']:.2f}x |")
+                     f"| {1e3 * s['layer'] / n:.3f} | {s['layer'] / s['env']:.2f}x | {1e3 * s['whole']:.1f} "
+                     f"| {s['whole'] / s['layer']:.1f}x |")
     command = "python -m safe_torchrl.bench.scale " + shlex.join(sys.argv[1:] if args.argv is None else args.argv)
     return (f"`{command}` (the run's own soft layer; {args.steps} steps after {args.warmup} of warm-up, "
             f"means per env step; {_machine()}):\n\n" + "\n".join(lines))

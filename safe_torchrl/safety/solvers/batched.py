@@ -14,14 +14,18 @@ instance, solved for the whole batch at once in float64 with no per-instance Pyt
    solves first (nearly every 3-agent instance, and 95% of give_way's, ends there; the interior
    point gets the rest);
 6. :mod:`.cascade`: strings these together, selecting the unfinished instances on the CPU and
-   running a fixed schedule without host-device syncs elsewhere.
+   running a fixed schedule without host-device syncs elsewhere;
+7. :mod:`.blocks`: on the CPU, a large action whose rows couple few coordinates (a team's pair
+   rows) is first split into independent blocks, each solved as an instance of its own.
 
 Every tuning value is a field of :class:`~.options.SolverOptions`.
 """
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
+from safe_torchrl.safety.solvers.blocks import solve_in_blocks
 from safe_torchrl.safety.solvers.cascade import solve_float64
 from safe_torchrl.safety.solvers.options import SolverOptions
 from safe_torchrl.safety.solvers.problem import Problem
@@ -41,6 +45,20 @@ def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, 
     not finite).
     """
     opt = OPTIONS if options is None else options
+    # Split only where G's gradient is not wanted: a block's rows leave out the zeros that couple
+    # it to other blocks, whose derivatives (not zero in general) would be lost.
+    if (opt.blocks_min_n and action.shape[1] >= opt.blocks_min_n and action.device.type == "cpu"
+            and low is not None and high is not None and not (torch.is_grad_enabled() and G.requires_grad)):
+        split = solve_in_blocks(lambda *part: _solve_whole(*part, soft=soft, rho=rho, opt=opt), action, G, h, low,
+                                high, soft=soft, max_share=opt.blocks_max_share)
+        if split is not None:
+            return split
+    return _solve_whole(action, G, h, low, high, soft=soft, rho=rho, opt=opt)
+
+
+def _solve_whole(action: Tensor, G: Tensor, h: Tensor, low, high, *, soft: bool, rho: float,
+                 opt: SolverOptions) -> Projection:
+    """:func:`solve` without splitting the batch into blocks."""
     prob = Problem.build(action, G, h, low, high, opt.tight_tol)
     safe, slack, status = solve_float64(prob, soft=soft, rho=2.0 * rho, opt=opt)  # the stages' rho: against ||.||^2
     infeasible = status == int(Status.INFEASIBLE)

@@ -18,6 +18,16 @@ class SolverOptions:
     on the host is free there). Elsewhere (CUDA) that selection would be a host-device sync, so
     every instance runs every stage and results are merged by mask (``()`` forces that path)."""
 
+    blocks_min_n: int = 16
+    """CPU, with a box: an action of at least this many coordinates is split into independent blocks
+    first (:mod:`.blocks`: rows the box cannot violate dropped, the rest's connected components
+    solved apart), where that pays (``blocks_max_share``); 0 turns it off. 3-agent actions (n = 6)
+    are never split: every pair's row couples them all anyway."""
+
+    blocks_max_share: float = 0.5
+    """The blocks are solved only where their padded size, blocks x n_b^3 (a factor's cost), is at
+    most this share of the batch's, B x n^3 (else the batch is solved whole)."""
+
     few_rows: int = 12
     """Up to this many rows the active-set rounds of :mod:`.few_rows` run first (each a K x K
     factor, cheap only while K is small), and the interior point gets the ``*_few_rows``
