@@ -19,7 +19,14 @@ from safe_torchrl.safety.solvers.blocks import find_blocks
 from safe_torchrl.safety.solvers.result import Status
 from test_batched_solver import RHO, _clarabel, instance_gradcheck
 
-WHOLE = dataclasses.replace(batched.OPTIONS, blocks_min_n=0)
+WHOLE = dataclasses.replace(batched.OPTIONS, blocks_min_work=0)
+SPLIT = dataclasses.replace(batched.OPTIONS, blocks_min_work=1)  # split whatever the batch's size
+
+
+@pytest.fixture
+def split(monkeypatch):
+    """The backend splitting every batch it can (the default splits large ones only)."""
+    monkeypatch.setattr(batched, "OPTIONS", SPLIT)
 
 
 def pair_problems(rng: np.random.Generator, batch: int, agents: int, k: int, *, infeasible: int = 0):
@@ -53,7 +60,7 @@ def _project(a0, G, h, low, high, soft, **kwargs):
 
 
 @pytest.mark.parametrize("soft", [False, True])
-def test_pair_rows_are_split_and_match_clarabel(soft):
+def test_pair_rows_are_split_and_match_clarabel(soft, split):
     """16 agents (n = 32), 48 pair rows: solved in blocks, each instance as CLARABEL solves it whole."""
     rng = np.random.default_rng(3 + soft)
     arrays = pair_problems(rng, 10, 16, 48, infeasible=0 if soft else 3)
@@ -80,7 +87,7 @@ def test_blocks_give_the_whole_solves_answer_and_gradients(soft, monkeypatch):
     a0.requires_grad_(), h.requires_grad_()
     weights = torch.randn(30, 24, dtype=torch.float64)
     results = []
-    for options in (batched.OPTIONS, WHOLE):
+    for options in (SPLIT, WHOLE):
         monkeypatch.setattr(batched, "OPTIONS", options)
         out = _project(a0, G, h, low, high, soft)
         results.append((out, torch.autograd.grad((out.action * weights).sum(), (a0, h))))
@@ -93,7 +100,7 @@ def test_blocks_give_the_whole_solves_answer_and_gradients(soft, monkeypatch):
 
 
 @pytest.mark.parametrize("soft", [False, True])
-def test_the_blocks_gradient_matches_finite_differences(soft):
+def test_the_blocks_gradient_matches_finite_differences(soft, split):
     rng = np.random.default_rng(21 + soft)
     a0, G, h, low, high = (torch.tensor(x) for x in pair_problems(rng, 3, 8, 16))
     assert find_blocks(a0, G, h, low, high, batched.OPTIONS.blocks_max_share)  # split, into some blocks
@@ -111,7 +118,7 @@ def test_a_wanted_gradient_of_G_is_the_whole_solves():
     rng = np.random.default_rng(5)
     a0, G, h, low, high = (torch.tensor(x) for x in pair_problems(rng, 6, 12, 30))
     grads = []
-    for options in (batched.OPTIONS, WHOLE):
+    for options in (SPLIT, WHOLE):
         Gx = G.clone().requires_grad_()
         out = batched.solve(a0, Gx, h, soft=True, rho=RHO / 2, low=low, high=high, options=options)
         grads.append(torch.autograd.grad(out.action.square().sum(), Gx)[0])
@@ -137,7 +144,7 @@ def test_only_the_unsafe_component_is_solved():
     assert blocks.instance.tolist() == [0]
     assert blocks.coords[blocks.coord_valid].tolist() == [0, 2]
     assert blocks.rows[blocks.row_valid].tolist() == [0]
-    out = batched.solve(a0, G, h, soft=False, rho=1.0, low=low, high=high)
+    out = batched.solve(a0, G, h, soft=False, rho=1.0, low=low, high=high, options=SPLIT)
     expected = a0.clone()
     expected[0, [0, 2]] = 0.1  # the projection onto a_0x + a_1x = 0.2
     torch.testing.assert_close(out.action, expected, rtol=0, atol=1e-12)
@@ -150,7 +157,7 @@ def test_one_infeasible_block_gives_the_whole_instance_the_fallback():
     h[0, 1] = -2.0  # a_2x <= -2: impossible in the box, in a block of its own
     (blocks,) = find_blocks(a0, G, h, low, high, max_share=1.0)
     assert blocks.instance.numel() == 2
-    out = batched.solve(a0, G, h, soft=False, rho=1.0, low=low, high=high)
+    out = batched.solve(a0, G, h, soft=False, rho=1.0, low=low, high=high, options=SPLIT)
     assert out.status.tolist() == [int(Status.INFEASIBLE)] and bool(out.infeasible[0])
     assert torch.equal(out.action, a0.clamp(-1, 1))  # the other block's projection is not executed either
 
@@ -160,5 +167,5 @@ def test_a_row_that_weighs_nothing_is_left_to_the_whole_solver():
     h[0, 2] = -1.0
     G[0, 2] = 0.0  # 0 <= -1
     assert find_blocks(a0, G, h, low, high, max_share=1.0) is None
-    out = batched.solve(a0, G, h, soft=False, rho=1.0, low=low, high=high)
+    out = batched.solve(a0, G, h, soft=False, rho=1.0, low=low, high=high, options=SPLIT)
     assert out.status.tolist() == [int(Status.INFEASIBLE)]

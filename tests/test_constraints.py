@@ -151,3 +151,14 @@ def test_neighbour_rows_follow_each_env_of_a_batch():
     rows = c.rows(torch.stack([LINE, flipped]))
     assert set(_pairs(rows, 0)) == {(0, 1), (1, 0), (2, 1), (3, 2), (4, 3)}
     assert set(_pairs(rows, 1)) == {(0, 1), (1, 2), (2, 3), (3, 4), (4, 3)}
+
+
+@pytest.mark.parametrize("n,k", [(5, 2), (20, 4), (9, 8)])
+def test_k_nearest_rows_are_the_generic_selections_rows(n, k):
+    """The k-nearest ordered rows are built directly; the generic candidate selection (here forced
+    by a radius no pair reaches) gives the same rows in the same order."""
+    torch.manual_seed(n)
+    obs = torch.randn(6, n, 6) * 2
+    direct = CollisionAvoidance(n, 0.33, neighbours_k=k).rows(obs)
+    generic = CollisionAvoidance(n, 0.33, neighbours_k=k, neighbours_radius=1e9).rows(obs)
+    assert all(torch.equal(a, b) for a, b in zip(direct[:4], generic[:4])) and not direct.dense
