@@ -7,11 +7,13 @@
     python train.py resume=outputs/<date>/<time>_default_soft_seed0 [episodes=4000]
 
 Exit codes: 0 done; 2 refused (a setting, a checkpoint or a cache file; the message names it);
-3 some results could not be written (the message says where the metrics are). A sweep runs
+3 some results could not be written (the message says where the metrics are); 143 stopped by
+SIGTERM (recorded as failed, resumable from its last checkpoint). A sweep runs
 every job and exits 1 at the end if any failed, listing them (also in <sweep dir>/failed_jobs.txt).
 """
 import logging
 import os
+import signal
 import sys
 
 import hydra
@@ -30,7 +32,7 @@ _started = []  # set once the task function runs: an error before it is Hydra's 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float:
-    from safe_torchrl.errors import RunOutputError, SafeTorchRLError
+    from safe_torchrl.errors import RunOutputError, SafeTorchRLError, Terminated
 
     _started.append(True)
     try:
@@ -43,8 +45,13 @@ def main(cfg: DictConfig) -> float:
     from safe_torchrl.trainer import train
 
     tag_sweep_job()
+    stop_on_sigterm()
     try:
         metrics = train(cfg, cfg.resume or HydraConfig.get().runtime.output_dir, resume=bool(cfg.resume))
+    except Terminated as error:  # metrics.json says "failed" with the signal, the outputs are written
+        print(f"error: {error}; the run is recorded as failed and can be resumed from its last checkpoint",
+              file=sys.stderr)
+        sys.exit(128 + signal.SIGTERM)
     except RunOutputError as error:
         return fail(3, str(error))
     except SafeTorchRLError as error:
@@ -70,6 +77,21 @@ def fail(code: int, message: str) -> float:
 
     record_failed_job(config.sweep.dir, config.job.num, config.job.override_dirname or "defaults", code, message)
     return float("nan")
+
+
+def stop_on_sigterm() -> None:
+    """SIGTERM raises :class:`~safe_torchrl.errors.Terminated` in the run, so that it ends as a
+    failure it records (metrics.json "failed", its outputs written, its directory's lock released)
+    instead of vanishing at "started" with its lock left behind."""
+    from safe_torchrl.errors import Terminated
+
+    def terminate(signum, frame):
+        raise Terminated(f"terminated by signal {signal.Signals(signum).name}")
+
+    try:
+        signal.signal(signal.SIGTERM, terminate)
+    except ValueError:  # not the main thread (a launcher's worker thread): the default stays
+        pass
 
 
 _record_factory = logging.getLogRecordFactory()

@@ -38,8 +38,12 @@ class ValidateOnStart(Callback):
                 hold(Path(str(config.resume)), resume=True)
             else:
                 claim_run_dir(config)
-        except (ValueError, OSError) as error:  # Hydra would turn any other exception into a warning
+        except ValueError as error:  # Hydra would turn any other exception into a warning
             _refuse(str(error))
+        except OSError as error:  # creating or locking the run's directory
+            key = "resume" if config.resume else "hydra.run.dir"
+            _refuse(f"{key}: the run's directory cannot be created or written ({error.strerror or error}: "
+                    f"{error.filename or ''}); give {key} a directory this user can create and write")
 
     def on_multirun_start(self, config: DictConfig, config_name: str | None = None, **kwargs: Any) -> None:
         from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
@@ -53,6 +57,7 @@ class ValidateOnStart(Callback):
             _refuse(str(error))
         named_dir = _named_sweep_dir(config)
         job_dirs: dict[str, str] = {}  # a job's subdirectory -> the point that has it
+        resumes: dict[str, str] = {}  # a resumed run's directory -> the point that resumes it
         hydra = GlobalHydra.instance().hydra
         arguments = [f"{k}={v}" for k, v in (OmegaConf.select(config, "hydra.sweeper.params") or {}).items()]
         arguments += list(config.hydra.overrides.task)
@@ -68,6 +73,11 @@ class ValidateOnStart(Callback):
                 check_cache_dir(job)
                 if job.resume:  # a sweep of resumes: every checkpoint before the first job
                     validate(resume_config(job, list(point)))
+                    resumed = str(Path(str(job.resume)).resolve())
+                    if resumed in resumes:
+                        raise ValueError(f"resume={job.resume} is resumed by point {resumes[resumed]} too: two jobs "
+                                         "would continue one run; resume each run directory in one point only")
+                    resumes[resumed] = " ".join(point)
                 else:
                     check_job_dir(job, named_dir, num, job_dirs, " ".join(point))
             except ValueError as error:
@@ -145,10 +155,19 @@ def claim_run_dir(config: DictConfig) -> None:
         if run_dir.is_dir() and (found := held_run(run_dir)):
             raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({found}); choose another directory, "
                               f"or continue that run with resume={run_dir}")
+        if run_dir.is_dir() and (other := sorted(p.name for p in run_dir.iterdir() if not _hydras_own(p.name))):
+            raise RunDirError(f"hydra.run.dir={run_dir} holds other files ({', '.join(other[:3])}"
+                              f"{', ...' if len(other) > 3 else ''}): it is not a run's directory, and a run would "
+                              "write its files among them; name a new or empty directory")
         hold(run_dir, resume=False)  # a second command naming it now is refused before Hydra writes there
         return
     with read_write(config.hydra), open_dict(config.hydra):
         config.hydra.run.dir = str(unique_run_dir(run_dir))
+
+
+def _hydras_own(name: str) -> bool:
+    """What a run that stopped before its first result leaves: Hydra's record and log, our lock."""
+    return name in (".hydra", "run.lock") or name.endswith(".log")
 
 
 def claim_sweep_dir(config: DictConfig) -> Path:

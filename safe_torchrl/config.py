@@ -351,6 +351,9 @@ def check_run_memory(cfg, n_agents: int, parts_of: tuple[str, ...] | None = None
     parts = {k: v for k, v in parts.items() if parts_of is None or k in parts_of}
     if sum(parts.values()) > 0.8 * have:
         key = max(parts, key=parts.get)
+        if key in ("env.num_envs", "test_episodes", "test_episodes_periodic") and \
+                cfg.env.max_steps > OmegaConf.select(cfg, key):  # that part is this count x env.max_steps
+            key = "env.max_steps"
         _check(False, key, OmegaConf.select(cfg, key), f"the run would need about {sum(parts.values()) / 2**30:.1f} GiB "
                f"({', '.join(f'{k}: {v / 2**30:.1f}' for k, v in parts.items())} GiB; "
                f"safe_torchrl.config.run_memory_bytes), this machine has {have / 2**30:.1f} GiB; lower {key}")
@@ -439,8 +442,10 @@ def _check_navigation(env, safety) -> None:
     _check(env.goal_tolerance >= 0, "env.goal_tolerance", env.goal_tolerance, "use a tolerance >= 0 (0.02)")
     width = _spawn_half_width(env)
     _check(width <= 0 or env.goal_tolerance < 2 * math.sqrt(2) * width, "env.goal_tolerance", env.goal_tolerance,
-           f"a tolerance as large as the spawn square's diagonal ({2 * math.sqrt(2) * width:.3g}) counts every agent "
-           "as arrived at its first step, so every episode ends there; use a tolerance well below it (0.02)")
+           f"a tolerance as large as the spawn square's diagonal ({2 * math.sqrt(2) * width:.3g}, from "
+           f"env.spawn_half_width={env.spawn_half_width}) counts every agent as arrived at its first step, so every "
+           "episode ends there; use a tolerance well below the diagonal, or a larger env.spawn_half_width (null: "
+           "the paper's density)")
     _check(env.collision_penalty >= 0, "env.collision_penalty", env.collision_penalty, "use a penalty >= 0")
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
     _check(env.goal_separation >= 0, "env.goal_separation", env.goal_separation,
@@ -558,7 +563,8 @@ def _check_safety(cfg: DictConfig, n_agents: int, navigation: bool) -> None:
            "set safety.model.kind=pairwise to fit on another team size, or fit_agents=null")
     for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "pairwise_hidden", "batch_size", "epochs"):
         _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
-    _check(model.lr > 0, "safety.model.lr", model.lr, "a learning rate must be > 0 (the paper uses 5e-4)")
+    _check(0 < model.lr <= 1, "safety.model.lr", model.lr, "use a learning rate in (0, 1] (the paper uses 5e-4; Adam "
+           "above 1 diverges on the first steps, after the fit's data are collected)")
     _check(str(model.cache_dir).strip() != "", "safety.model.cache_dir", model.cache_dir,
            "an empty cache directory would put the models in the working directory; set safety.model.cache_dir "
            "(or SAFE_TORCHRL_CACHE, if it is set but empty) to a directory, or unset it for ~/.cache/safe_torchrl")

@@ -6,6 +6,16 @@ class SafeTorchRLError(Exception):
     """Base of the errors whose message is the whole story."""
 
 
+class TrainingDiverged(SafeTorchRLError, RuntimeError):
+    """Most of a run's gradient steps were skipped for non-finite losses."""
+
+
+class Terminated(BaseException):
+    """The process was asked to stop (SIGTERM: ``kill``, ``timeout``, a cluster's scheduler). A
+    ``BaseException``, as ``KeyboardInterrupt`` is: the run records itself as failed, writes what it
+    has and releases its directory on the way out; nothing should catch it as an error to go on from."""
+
+
 class RunOutputError(SafeTorchRLError, OSError):
     """A run's results could not be written (a full disk, a read-only directory); the message
     says where they can be read instead."""

@@ -100,6 +100,7 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
                            f"{str(error).splitlines()[0]})") from None
     if device is not None:
         cfg.device = device
+    trained_with_layer = as_str(cfg.safety.strategy) in ("hard", "soft")
     if strategy is not None:
         cfg.safety.strategy = Strategy(strategy)
     for key, value in (layer_settings or {}).items():
@@ -112,6 +113,10 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
         saved = [run_dir / ("constraint_model.pt" if k == "agent_agent" else f"constraint_model_{k}.pt") for k in kinds]
         if all(path.exists() for path in saved):
             loaded = [load_constraint_model(path)[0].to(cfg.device) for path in saved]
+        elif trained_with_layer:  # its own model was deleted or moved: another model is not the run's layer
+            missing = [path.name for path in saved if not path.exists()]
+            raise RunFileError(f"{run_dir} was trained with the {as_str(cfg.safety.strategy)} layer, but its "
+                               f"{', '.join(missing)} is missing: restore it, or evaluate with --safety none")
         else:
             log.info("%s has no constraint models (trained without a layer): using the ones its config fits", run_dir)
             fitted = iter(static_models(cfg))

@@ -47,6 +47,11 @@ def _task_key(cfg: DictConfig) -> dict:
     """The task settings that shape the dynamics a model learns."""
     if as_str(cfg.env.task) == "navigation":
         env = {k: cfg.env.get(k) for k in _DYNAMICS_KEYS}
+        # What a per-pair model reads is the observation: another observation is another model. Keyed
+        # only where it is not the paper's, so that the keys (and caches) of paper-observation runs stay.
+        if as_str(cfg.env.get("observation", "paper")) != "paper":
+            env["observation"] = as_str(cfg.env.observation)
+            env["observe_k"] = int(cfg.env.get("observe_k", 4))
     else:
         env = {"task": "vmas", "scenario": cfg.env.scenario,
                "scenario_kwargs": OmegaConf.to_container(cfg.env.scenario_kwargs, resolve=True)}

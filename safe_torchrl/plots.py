@@ -29,13 +29,20 @@ def count_axis(ax, top: float) -> None:
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
 
 
-def plot_training(history: list[dict], run_dir: str | Path, title: str = "", window: int = 3) -> None:
+PLOTS = ("reward.png", "collisions.png")
+
+
+def plot_training(history: list[dict], run_dir: str | Path, title: str = "", window: int = 3,
+                  names: tuple[str, ...] = PLOTS) -> None:
     """reward.png (raw per iteration, a ``window``-iteration moving average, and the periodic
-    test) and collisions.png (cumulative), both titled with ``title`` (the run's identity)."""
+    test) and collisions.png (cumulative), both titled with ``title`` (the run's identity);
+    ``names``: only those."""
     run_dir = Path(run_dir)
     episodes = [row["train/episodes_cumulative"] for row in history]
     for name, key, ylabel in (("reward.png", "train/reward_mean", "mean episode reward"),
                               ("collisions.png", "train/collisions_cumulative", "collision pair-steps so far (cumulative)")):
+        if name not in names:
+            continue
         rows = [(e, row[key]) for e, row in zip(episodes, history) if key in row]
         x, y = [e for e, _ in rows], [v for _, v in rows]
         fig, ax = plt.subplots(figsize=(6.4, 4.2))

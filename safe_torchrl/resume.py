@@ -5,8 +5,10 @@ run directory exactly as it was (Hydra's callback calls :func:`resume_config` be
 creates its own files there).
 
 - :func:`check_checkpoint`: the payload holds every part a run is restored from, its counters
-  fit its own config (``0 < iterations_done <= its iterations``, one history row per iteration)
-  and its weights are finite.
+  fit its own config (``0 < iterations_done <= its iterations``, one history row per iteration),
+  its weights, moments, env state, history and buffer rows are finite, its counts are integers
+  >= 0, its buffer's length fits its storage, and its random streams can be restored;
+  :func:`check_belongs`: it is this directory's run's (run id and config, from metrics.json).
 - :func:`check_resumable`: the command changes nothing that changes the run's meaning, and
   ``episodes`` is not lowered.
 - :func:`resume_config`: the stored config with the command's overrides, both checked.
@@ -59,7 +61,8 @@ def check_checkpoint(payload: dict, path: str | Path) -> None:
     if len(payload["history"]) != done:
         raise CheckpointError(f"{path} has {len(payload['history'])} history rows for iterations_done={done}; it is "
                               "damaged; it was not resumed from")
-    for part in ("modules", "optimizers"):  # every weight, the loss's targets, every optimizer moment
+    # every weight, the loss's targets, every optimizer moment, the env's state, the history and rates
+    for part in ("modules", "optimizers", "env", "history", "train_rates"):
         bad = non_finite(payload[part], part)
         if bad:
             raise CheckpointError(f"{path} holds non-finite values in {', '.join(bad[:3])}: the run diverged or the "
@@ -67,6 +70,58 @@ def check_checkpoint(payload: dict, path: str | Path) -> None:
                                   "algo.max_grad_norm=1.0)")
     check_episodes(payload["episodes"], path)
     check_tracker(payload["tracker"], int(config["env"]["num_envs"]), path)
+    check_buffer(payload["buffer"], path)
+    check_counters(payload, path)
+    check_rng(payload["rng"], path)
+
+
+def check_buffer(buffer: dict, path: str | Path) -> None:
+    """A replay buffer's storage: its length within its capacity and its cursor, its written rows
+    finite (an on-policy learner's empty buffer passes)."""
+    storage = buffer.get("_storage")
+    if not isinstance(storage, dict) or not isinstance(storage.get("_storage"), dict):
+        return  # no tensor storage (nothing stored yet, or the learner keeps none): restoring says the rest
+    tensors = [t for t in storage["_storage"].values() if torch.is_tensor(t)]
+    capacity = min((t.shape[0] for t in tensors), default=0)
+    length = storage.get("_len")
+    writer = buffer.get("_writer", {})
+    count = writer.get("_write_count") if isinstance(writer, dict) else None
+    ok = isinstance(length, int) and not isinstance(length, bool) and 0 <= length <= capacity
+    if ok and isinstance(count, int):
+        ok = length == min(count, capacity)
+    if not ok:
+        raise CheckpointError(f"{path}: its replay buffer says {length!r} rows (written {count!r}) in a storage of "
+                              f"{capacity}; it is damaged; it was not resumed from")
+    bad = [name for name, t in storage["_storage"].items()
+           if torch.is_tensor(t) and t.is_floating_point() and not torch.isfinite(t[:length]).all()]
+    if bad:
+        raise CheckpointError(f"{path} holds non-finite values in buffer.{', buffer.'.join(bad[:3])}: the file is "
+                              "damaged; it was not resumed from")
+
+
+def check_counters(payload: dict, path: str | Path) -> None:
+    """The fault counters and the training rates' counts: integers >= 0."""
+    counts = {f"faults.{k}": v for k, v in payload["faults"].items()}
+    counts |= {f"train_rates.{k}": payload["train_rates"].get(k) for k in ("steps", "intervened", "infeasible")
+               if k in payload["train_rates"]}
+    bad = [f"{k}={v!r}" for k, v in counts.items() if not isinstance(v, int) or isinstance(v, bool) or v < 0]
+    if bad:
+        raise CheckpointError(f"{path} holds counts that are not integers >= 0 ({', '.join(bad[:3])}); it is damaged; "
+                              "it was not resumed from")
+
+
+def check_rng(rng: dict, path: str | Path) -> None:
+    """The random streams can be restored: they are, then put back as they were."""
+    from safe_torchrl.checkpoint import rng_from_tensors
+    from safe_torchrl.seeding import rng_preserved, set_rng_state
+
+    try:
+        with rng_preserved():
+            set_rng_state(rng_from_tensors(rng))
+    except Exception as error:  # noqa: BLE001 - any malformed state: torch, numpy and random raise their own
+        raise CheckpointError(f"{path}: its random-stream state (rng) cannot be restored "
+                              f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}); it is "
+                              "damaged; it was not resumed from") from None
 
 
 def non_finite(node, prefix: str) -> list[str]:
@@ -133,15 +188,31 @@ def run_status(run_dir: str | Path) -> str | None:
 
 
 def check_belongs(payload: dict, run_dir: str | Path) -> None:
-    """Refuse a checkpoint that another run wrote: its ``run_id`` differs from metrics.json's."""
+    """Refuse a checkpoint that cannot be shown to be this directory's run's: metrics.json (which a
+    run writes before its first checkpoint) missing or unreadable, either run id missing, the ids
+    differing, or the checkpoint's config not the one metrics.json records for the run."""
+    where = Path(run_dir) / CHECKPOINT
     try:
-        metrics_id = json.loads((Path(run_dir) / "metrics.json").read_text()).get("run_id")
+        metrics = json.loads((Path(run_dir) / "metrics.json").read_text())
+        metrics_id = metrics.get("run_id")
     except (OSError, ValueError, AttributeError):
-        return
-    if metrics_id and payload.get("run_id") and metrics_id != payload["run_id"]:
-        raise CheckpointError(f"{Path(run_dir) / CHECKPOINT} belongs to run {payload['run_id']}, but {run_dir}'s "
+        raise CheckpointError(f"{run_dir}/metrics.json is missing or unreadable, so nothing shows that {where} is "
+                              "this directory's run (a run writes metrics.json before its first checkpoint); it was "
+                              "not resumed from") from None
+    if not metrics_id or not payload.get("run_id"):
+        raise CheckpointError(f"{where} or {run_dir}/metrics.json carries no run id, so nothing shows that the "
+                              "checkpoint is this directory's run; it was not resumed from")
+    if metrics_id != payload["run_id"]:
+        raise CheckpointError(f"{where} belongs to run {payload['run_id']}, but {run_dir}'s "
                               f"metrics.json is run {metrics_id}'s: the checkpoint was copied from another run's "
                               "directory; it was not resumed from")
+    recorded = metrics.get("config")
+    if isinstance(recorded, dict):
+        before, now = flatten(with_defaults(recorded)), flatten(with_defaults(payload["config"]))
+        changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
+        if changed:
+            raise CheckpointError(f"{where} holds a config that differs from the one {run_dir}/metrics.json records "
+                                  f"for the run ({', '.join(changed[:3])}); it is damaged; it was not resumed from")
 
 
 def load_resumable(run_dir: str | Path) -> dict:

@@ -35,11 +35,11 @@ from safe_torchrl.builders import build_contact_counter, build_env, build_parts,
 from safe_torchrl.rundir import LOCK, RunClaim
 from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError, rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, ignored_safety_keys, validate
-from safe_torchrl.errors import RunOutputError, SafeTorchRLError
+from safe_torchrl.errors import RunOutputError, SafeTorchRLError, TrainingDiverged
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.obstacles import STATIC_KINDS
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
-from safe_torchrl.plots import plot_training
+from safe_torchrl.plots import PLOTS, plot_training
 from safe_torchrl.resume import check_resumable, load_resumable
 from safe_torchrl.safety.store import save_constraint_model
 from safe_torchrl.seeding import get_rng_state, rng_preserved, seed_everything, set_rng_state, test_seed
@@ -140,6 +140,7 @@ class Trainer:
                 self.count_projection_faults()
                 update = self.learner.update(batch, iteration)  # the algorithm's whole update
                 self.faults["nonfinite_updates"] += update.nonfinite
+                self.faults["updates_done"] = self.faults.get("updates_done", 0) + update.steps
                 row = {"iteration": iteration, "frames": (iteration + 1) * self.frames_per_batch,
                        **summarize(episodes, "train"), **{f"train/{k}": v for k, v in rates.rates().items()},
                        "train/collisions_cumulative": sum(self.all_episodes.collisions),
@@ -222,19 +223,24 @@ class Trainer:
         return self.test(self.cfg.test_episodes_periodic)
 
     # -- outputs ---------------------------------------------------------------
-    def save_weights(self) -> None:
+    def weight_savers(self) -> dict:
+        """Each weights file's name and what writes it (each tried on its own: one failing write
+        does not keep the others from being written, or from being named)."""
+        savers = {}
         for name, module in (("actor.pt", self.learner.actor), ("critic.pt", self.learner.critic)):
-            state = module.state_dict()
-            atomic_write(self.run_dir / name, lambda f, state=state: torch.save(state, f))
+            savers[name] = lambda name=name, state=module.state_dict(): atomic_write(
+                self.run_dir / name, lambda f: torch.save(state, f))
         layer = self.safety_layer
         if layer is not None and layer.model is not None:
-            save_constraint_model(self.run_dir / "constraint_model.pt", layer.model,
-                                  constraint_model_config(self.cfg), self.fit_report)
+            savers["constraint_model.pt"] = lambda: save_constraint_model(
+                self.run_dir / "constraint_model.pt", layer.model, constraint_model_config(self.cfg), self.fit_report)
         if layer is not None:
             for constraint, model, fitted in zip(layer.static_constraints, layer.static_models,
                                                  self.parts.safety.static):
-                save_constraint_model(self.run_dir / f"constraint_model_{constraint.kind}.pt", model,
-                                      constraint_model_config(self.cfg, constraint.kind), fitted.report)
+                name = f"constraint_model_{constraint.kind}.pt"
+                savers[name] = lambda name=name, model=model, kind=constraint.kind, report=fitted.report: \
+                    save_constraint_model(self.run_dir / name, model, constraint_model_config(self.cfg, kind), report)
+        return savers
 
 
 ITERATION_LOG = "safe_torchrl.iterations"
@@ -305,7 +311,7 @@ def summary_lines(metrics: dict, run_dir: Path) -> list[str]:
     split = ", ".join(f"{k.removesuffix('_s')} {v:.1f}s" for k, v in timing.items())
     files = sorted(p.name + ("/" if p.is_dir() else "") for p in run_dir.iterdir()
                    if not p.name.startswith(".") and p.name != LOCK)
-    faults = {k: v for k, v in metrics.get("faults", {}).items() if v}
+    faults = {k: v for k, v in metrics.get("faults", {}).items() if v and k != "updates_done"}
     lines = [f"done in {metrics['wall_time_s']:.1f}s ({split})", phase("training"), phase("test")]
     if faults:
         lines.append(f"{'faults':9s}" + ", ".join(f"{k} {v}" for k, v in faults.items()) + " (see train.log)")
@@ -424,6 +430,7 @@ def _train_claimed(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, star
         metrics.update({f"train/{k}": v for k, v in trainer.train_rates.rates().items()})
         if trainer.fit_report is not None:
             metrics["constraint_model"] = {"path": str(trainer.model_path), **trainer.fit_report.as_dict()}
+        check_updates(trainer.faults)
         metrics["status"] = "completed"
     except BaseException as error:  # noqa: BLE001 - recorded, then re-raised
         metrics["status"] = "failed"
@@ -447,6 +454,16 @@ def _train_claimed(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, star
     return metrics
 
 
+def check_updates(faults: dict) -> None:
+    """A run that skipped most of its gradient steps for non-finite losses did not train: it fails
+    (its metrics and outputs are written all the same), where it used to say "completed"."""
+    skipped, done = faults.get("nonfinite_updates", 0), faults.get("updates_done", 0)
+    if skipped > done:
+        raise TrainingDiverged(f"{skipped} of {skipped + done} gradient steps were skipped for non-finite losses "
+                               "(faults.nonfinite_updates): the run did not train; lower the learning rates (algo.*_lr) "
+                               "or set algo.max_grad_norm (train.log names the losses)")
+
+
 def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: DictConfig) -> None:
     """metrics.json, then the weights and plots, then metrics.json again. A failure to save the
     weights or plots is recorded in metrics.json (``save_errors``; the first write holds a
@@ -464,9 +481,10 @@ def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: Di
         log.error("writing %s failed (%s); the run's metrics: %s", run_dir / "metrics.json", error,
                   json.dumps({k: v for k, v in metrics.items() if k != "iterations"}, default=float))
     if trainer is not None:
-        savers = {"weights": trainer.save_weights}
+        savers = trainer.weight_savers()
         if trainer.history:
-            savers["plots"] = lambda: plot_training(trainer.history, run_dir, run_title(cfg))
+            for plot in PLOTS:
+                savers[plot] = lambda plot=plot: plot_training(trainer.history, run_dir, run_title(cfg), names=(plot,))
         save_errors = {}
         for name, save in savers.items():
             try:

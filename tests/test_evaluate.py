@@ -105,6 +105,11 @@ def test_the_scale_bench_times_the_layer_and_the_env_of_a_deployed_run(deployabl
     with pytest.raises(SystemExit):
         scale.main([str(deployable_run), "--sizes", "1"])
     assert "--sizes [1]" in capsys.readouterr().err
+    for not_deployable in (deployable_run.parent / "no_such_run", deployable_run / ".hydra"):  # one line, exit 2
+        with pytest.raises(SystemExit) as exit_:
+            scale.main([str(not_deployable), "--sizes", "5"])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and err.startswith("error: ") and err.count("\n") == 1, err
 
 
 def test_the_tiled_actor_gives_agent_i_the_training_actor_i_mod_n():

@@ -45,7 +45,9 @@ def _copy(finished_run, tmp_path) -> Path:
 
 @pytest.mark.parametrize("damage", ["no modules", "no buffer", "format only", "iterations -5", "iterations 99",
                                     "nan actor", "history short", "nan loss target", "nan adam moment",
-                                    "tracker for 3 envs", "episodes lengths", "buffer storage"])
+                                    "tracker for 3 envs", "episodes lengths", "buffer storage", "rng torch short",
+                                    "rng numpy missing", "train rates str", "nan buffer row", "buffer length 1e9",
+                                    "nan env state", "nan history", "negative faults", "config strategy none"])
 def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_as_it_was(damage, finished_run,
                                                                                           tmp_path):
     from safe_torchrl.trainer import train
@@ -78,6 +80,24 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
         payload["episodes"]["collisions"] = payload["episodes"]["collisions"][:-1]
     elif damage == "buffer storage":
         del payload["buffer"]["_storage"]["_storage"]
+    elif damage == "rng torch short":
+        payload["rng"]["torch"] = payload["rng"]["torch"][:100]
+    elif damage == "rng numpy missing":
+        del payload["rng"]["numpy"]
+    elif damage == "train rates str":
+        payload["train_rates"]["steps"] = "160"
+    elif damage == "nan buffer row":
+        payload["buffer"]["_storage"]["_storage"]["agents.observation"][3].fill_(float("nan"))
+    elif damage == "buffer length 1e9":
+        payload["buffer"]["_storage"]["_len"] = 10 ** 9
+    elif damage == "nan env state":
+        payload["env"]["carried"]["agents"]["observation"].fill_(float("nan"))
+    elif damage == "nan history":
+        payload["history"][0]["train/reward_mean"] = float("nan")
+    elif damage == "negative faults":
+        payload["faults"]["checkpoint_failures"] = -5
+    elif damage == "config strategy none":
+        payload["config"]["safety"]["strategy"] = "none"
     else:
         payload["history"] = payload["history"][:-1]
     torch.save(payload, path)
@@ -88,7 +108,12 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
                 "nan loss target": "non-finite values in modules.loss.target_",
                 "nan adam moment": "non-finite values in optimizers.critic.state.0.exp_avg_sq",
                 "tracker for 3 envs": "episode tracker", "episodes lengths": "episode record",
-                "buffer storage": "could not be restored"}[damage]
+                "buffer storage": "could not be restored", "rng torch short": "random-stream state",
+                "rng numpy missing": "random-stream state", "train rates str": "not integers",
+                "nan buffer row": "non-finite values in buffer.agents.observation",
+                "buffer length 1e9": "replay buffer says 1000000000 rows", "nan env state": "non-finite values in env",
+                "nan history": "non-finite values in history", "negative faults": "checkpoint_failures=-5",
+                "config strategy none": "differs from the one"}[damage]
     with pytest.raises(CheckpointError, match=expected):
         train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
     assert _files(run) == before  # metrics.json, actor.pt, critic.pt: byte for byte
@@ -224,6 +249,23 @@ def test_a_checkpoint_from_another_run_and_a_finished_run_are_not_resumed(finish
     assert _files(run) == before
 
 
+@pytest.mark.parametrize("damage", ["metrics.json missing", "metrics.json truncated", "checkpoint without run id"])
+def test_a_checkpoint_that_cannot_be_shown_to_be_the_directorys_is_not_resumed(damage, finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    if damage == "metrics.json missing":
+        (run / "metrics.json").unlink()
+    elif damage == "metrics.json truncated":
+        (run / "metrics.json").write_bytes((run / "metrics.json").read_bytes()[:50])
+    else:
+        payload = torch.load(run / CHECKPOINT, weights_only=True)
+        payload["run_id"] = None
+        torch.save(payload, run / CHECKPOINT)
+    before = _files(run)
+    with pytest.raises(CheckpointError, match="missing or unreadable|no run id"):
+        train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
+    assert _files(run) == before
+
+
 def test_a_full_disk_at_the_final_write_keeps_the_metrics_readable_and_says_so(tmp_path, monkeypatch, caplog):
     """The last metrics.json write fails (ENOSPC): the metrics are logged, no partial file is left,
     the weights are still saved, and RunOutputError (exit code 3 on the command line) names it."""
@@ -283,7 +325,9 @@ def test_a_file_size_limit_leaves_no_truncated_file_and_the_command_says_so(tmp_
     assert "critic.pt" in out.stderr and "save_errors" in out.stderr
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["status"] == "completed" and metrics["faults"]["checkpoint_failures"] >= 1
-    assert set(metrics["save_errors"]) == {"weights", "plots", "checkpoint"}
+    assert {"critic.pt", "reward.png", "checkpoint"} <= set(metrics["save_errors"])
+    for name in ("actor.pt", "critic.pt", "reward.png", "collisions.png"):  # each written, or named as not
+        assert (run / name).is_file() or name in metrics["save_errors"], name
     assert not [p.name for p in run.iterdir() if ".tmp" in p.name]
     assert not (run / CHECKPOINT).exists() and not (run / "critic.pt").exists() and not (run / "reward.png").exists()
     assert torch.load(run / "actor.pt", weights_only=True)  # what is there is whole
@@ -370,6 +414,20 @@ def test_paths_that_escape_or_are_empty_are_refused_before_anything_is_written(a
     assert sorted(p.name for p in work.iterdir()) == [] and sorted(p.name for p in elsewhere.iterdir()) == ["x.yaml"]
 
 
+def test_a_named_directory_with_other_files_or_that_cannot_be_made_is_refused_with_the_key(tmp_path):
+    """``hydra.run.dir=.`` wrote a run among a repository's files; a path under a regular file gave
+    a bare OSError."""
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "notes.txt").write_text("mine")
+    out = _refused("experiment=smoke", "hydra.run.dir=.", cwd=work, cache=tmp_path / "cache")
+    assert out.returncode == 2 and "hydra.run.dir=. holds other files (notes.txt)" in out.stderr, out.stderr[-800:]
+    assert sorted(p.name for p in work.iterdir()) == ["notes.txt"]
+    out = _refused("experiment=smoke", f"hydra.run.dir={work / 'notes.txt' / 'run'}", cwd=work, cache=tmp_path / "cache")
+    assert out.returncode == 2 and out.stderr.startswith("error: hydra.run.dir: the run's directory cannot be created")
+    assert "give hydra.run.dir a directory this user can create and write" in out.stderr
+
+
 def test_a_sweep_whose_default_directory_is_taken_gets_a_number(tmp_path):
     """Two sweeps started in the same second used to share ``multirun/<date>/<time>``: Hydra
     recomposes each job's config, so renaming it in the callback did not reach the jobs. Every
@@ -428,16 +486,43 @@ def test_job_directories_that_leave_the_sweep_or_collide_are_refused_before_any_
 
 
 def test_a_failing_sweep_job_is_recorded_and_the_others_run(tmp_path):
-    """A fit that diverges fails job 1 at run time (its learning rate passes the rules); the sweep
-    used to end there. Job 0 runs; the sweep exits 1 and lists job 1."""
-    sweep = tmp_path / "sweep"
-    out = _cli("-m", "experiment=smoke", "safety=soft", "safety.model.lr=2e-3,1e15", f"hydra.sweep.dir={sweep}",
-               cwd=tmp_path, cache=tmp_path / "cache")
+    """Job 1 fails at run time: its model cache's lock is held by another process for longer than
+    its wait (every setting passes the rules); the sweep used to end there. Job 0 runs; the sweep
+    exits 1 and lists job 1."""
+    from safe_torchrl.fitting import constraint_model_config
+    from safe_torchrl.safety.store import cache_entry, config_key
+
+    sweep, free, locked = tmp_path / "sweep", tmp_path / "free", tmp_path / "locked"
+    locked.mkdir()
+    key = config_key(cache_entry(constraint_model_config(_cfg("safety=soft", "safety.model.lock_timeout_s=1"))))
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, time\n"
+        f"f = open({str(locked / f'constraint_model-{key}.lock')!r}, 'a+'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+        "print('held', flush=True); time.sleep(300)")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        out = _cli("-m", "experiment=smoke", "safety=soft", "safety.model.lock_timeout_s=1",
+                   f"safety.model.cache_dir={free},{locked}", f"hydra.sweep.dir={sweep}", cwd=tmp_path,
+                   cache=tmp_path / "cache")
+    finally:
+        holder.kill()
+        holder.wait()
     assert out.returncode == 1, out.stderr[-2000:]
-    assert "1 sweep job(s) failed" in out.stderr and "job 1 (" in out.stderr and "diverged" in out.stderr
+    assert "1 sweep job(s) failed" in out.stderr and "job 1 (" in out.stderr and "lock" in out.stderr
     assert (sweep / "failed_jobs.txt").read_text().count("\n") == 1
     statuses = sorted(json.loads(m.read_text())["status"] for m in sweep.glob("*/metrics.json"))
     assert statuses == ["completed", "failed"]
+
+
+@pytest.mark.parametrize("points", [["resume={run},{run}", "episodes=16"], ["resume={run}", "episodes=16,24"]])
+def test_a_sweep_that_resumes_one_run_twice_is_refused_before_any_job(points, finished_run, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    before = _files(run)
+    out = _refused("-m", *(p.format(run=run) for p in points), "hydra.sweep.dir=" + str(tmp_path / "sweep"),
+                   cwd=tmp_path, cache=finished_run[1])
+    assert out.returncode == 2 and "no job started" in out.stderr and "is resumed by point" in out.stderr, \
+        out.stderr[-800:]
+    assert _files(run) == before and not (tmp_path / "sweep").exists()
 
 
 def test_a_refused_resume_creates_nothing(finished_run, tmp_path):
@@ -493,6 +578,10 @@ def test_settings_that_would_hang_or_exhaust_memory_are_refused_at_start_up(over
     (["algo.buffer_size=1000000000000"], "algo.buffer_size=1000000000000 is invalid: the run would need"),
     (["algo.actor_hidden=[1000000,1000000]"], r"algo.actor_hidden=\[1000000, 1000000\] is invalid: the run"),
     (["algo=mappo", "env.num_envs=100000000"], "env.num_envs=100000000 is invalid: the run would need"),
+    (["env.max_steps=99999999999"], "env.max_steps=99999999999 is invalid: the run would need"),  # named num_envs
+    (["env.spawn_half_width=1e-5"], "from env.spawn_half_width=1e-05"),  # blamed the untouched tolerance only
+    (["safety.model.lr=1e10"], "safety.model.lr=10000000000.0 is invalid"),  # diverged after the data were collected
+    (["algo=mappo", "algo.minibatch_size=1"], "algo.minibatch_size=1 is invalid"),  # every update skipped
 ])
 def test_values_that_failed_late_are_refused_at_start_up(overrides, key):
     with pytest.raises(ValueError, match=key):
@@ -546,10 +635,51 @@ def test_a_diverging_fit_is_refused_with_the_learning_rate_to_lower(tmp_path):
     from safe_torchrl.safety.fit import FitDiverged
 
     cfg = _cfg("safety=soft", "safety.model.lr=1e15", "safety.model.patience=2", cache=tmp_path / "cache")
-    validate(cfg)
+    with pytest.raises(ValueError, match=r"safety\.model\.lr=\S+ is invalid: use a learning rate in \(0, 1\]"):
+        validate(cfg)  # refused at start-up; the library's own fit still says it diverged
     with pytest.raises(FitDiverged, match=r"diverged at epoch \d+: .*safety\.model\.lr"):
         constraint_model(cfg)
     assert not list((tmp_path / "cache").glob("*.pt"))  # nothing stored
+
+
+def test_a_run_stopped_by_sigterm_records_itself_as_failed_and_releases_its_directory(tmp_path):
+    """``timeout`` or a scheduler's SIGTERM used to leave metrics.json at "started" and run.lock
+    behind, a live run to every later reader."""
+    import signal
+    import time
+
+    from safe_torchrl.checkpoint import load_checkpoint
+    from safe_torchrl.resume import load_resumable
+
+    run = tmp_path / "run"
+    env = {**os.environ, "SAFE_TORCHRL_CACHE": str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)}
+    victim = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "experiment=smoke", "safety=none", "threads=1",
+                               "episodes=400", "progress=false", f"hydra.run.dir={run}"], cwd=tmp_path, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not ((run / CHECKPOINT).exists() and load_checkpoint(run)["iterations_done"] >= 2):
+        time.sleep(0.05)
+    victim.send_signal(signal.SIGTERM)
+    _, stderr = victim.communicate(timeout=60)
+    assert victim.returncode == 143, stderr[-2000:]
+    assert "terminated by signal SIGTERM" in stderr and "Traceback" not in stderr
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["status"] == "failed" and "SIGTERM" in metrics["error"] and metrics["iterations"]
+    assert not (run / "run.lock").exists() and (run / "actor.pt").is_file()
+    load_resumable(run)  # and it can be resumed from its last checkpoint
+
+
+def test_a_run_that_skipped_most_of_its_updates_fails_and_keeps_what_it_wrote(tmp_path):
+    """algo.critic_lr=1e10: 99 of 100 critic steps non-finite, and the run said "completed"."""
+    from safe_torchrl.errors import TrainingDiverged
+
+    run = tmp_path / "run"
+    with pytest.raises(TrainingDiverged, match=r"of \d+ gradient steps were skipped .*algo\.\*_lr"):
+        train(_cfg("safety=none", "algo.critic_lr=1e10", "algo.updates_per_iteration=10", cache=tmp_path / "c"), run)
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["status"] == "failed" and "TrainingDiverged" in metrics["error"]
+    assert metrics["faults"]["nonfinite_updates"] > metrics["faults"]["updates_done"]
+    assert "test/reward_mean" in metrics and (run / "actor.pt").is_file()  # measured and written all the same
 
 
 def test_the_fit_refuses_non_finite_data():
@@ -721,6 +851,7 @@ def test_report_skips_each_bad_metrics_file_with_its_reason(finished_run, tmp_pa
 @pytest.mark.parametrize("damage, message", [
     ("truncated metrics", "cannot be read"), ("no config", "holds no run config"),
     ("unknown key", "does not read"), ("failed run", "status 'failed'"), ("truncated actor", "actor.pt cannot be loaded"),
+    ("no constraint model", "trained with the soft layer, but its constraint_model.pt is missing"),
 ])
 def test_evaluate_refuses_a_damaged_run_in_one_line(damage, message, finished_run, tmp_path):
     run = _copy(finished_run, tmp_path)
@@ -736,6 +867,8 @@ def test_evaluate_refuses_a_damaged_run_in_one_line(damage, message, finished_ru
     elif damage == "failed run":
         metrics["status"] = "failed"
         metrics_path.write_text(json.dumps(metrics))
+    elif damage == "no constraint model":  # evaluate said "trained without a layer" and fitted another model
+        (run / "constraint_model.pt").unlink()
     else:
         data = (run / "actor.pt").read_bytes()
         (run / "actor.pt").write_bytes(data[: len(data) // 3])

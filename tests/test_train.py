@@ -87,7 +87,8 @@ def test_a_failing_weight_save_keeps_metrics_and_plots(tmp_path, monkeypatch):
     metrics = train(_cfg("safety=none", cache=tmp_path / "cache"), tmp_path / "run")
     stored = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert stored["status"] == "completed" and "train/reward_mean" in stored
-    assert "disk full" in stored["save_errors"]["weights"] and metrics["save_errors"] == stored["save_errors"]
+    assert all("disk full" in stored["save_errors"][name] for name in ("actor.pt", "critic.pt"))  # each tried
+    assert metrics["save_errors"] == stored["save_errors"] and (tmp_path / "run" / "reward.png").is_file()
     assert stored["faults"]["checkpoint_failures"] == 2  # both iterations' checkpoints failed; the run went on
     assert not list((tmp_path / "run").glob("checkpoint.pt*"))  # and left no partial file
     assert (tmp_path / "run" / "reward.png").exists()  # the plots were still written

@@ -98,11 +98,12 @@ class LearnerSpec:
 
 @dataclass
 class Update:
-    """One iteration's update: the scalars to log (as ``train/<name>``) and how many gradient
-    steps were skipped for a non-finite loss (counted in the run's faults)."""
+    """One iteration's update: the scalars to log (as ``train/<name>``), how many gradient steps
+    were skipped for a non-finite loss (counted in the run's faults) and how many were taken."""
 
     logs: dict[str, float] = field(default_factory=dict)
     nonfinite: int = 0
+    steps: int = 0
 
 
 class Learner(abc.ABC):

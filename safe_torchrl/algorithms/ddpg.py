@@ -143,7 +143,7 @@ class DDPGLearner(Learner):
         done, skipped = self.steps.counts()
         sigma = self.exploration.sigma
         self.exploration.anneal(iteration + 1)  # sigma for the next batch
-        return Update({"exploration_sigma": sigma, **sums.means(done)}, skipped)
+        return Update({"exploration_sigma": sigma, **sums.means(done)}, skipped, done)
 
     def state_dict(self) -> dict:
         return {"modules": {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),

@@ -109,7 +109,7 @@ class MASACLearner(Learner):
             self.steps.step(ok, optims, self.target_update)
             sums.add(out, ok)
         done, skipped = self.steps.counts()
-        return Update(sums.means(done), skipped)
+        return Update(sums.means(done), skipped, done)
 
     def state_dict(self) -> dict:
         return {"modules": {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),

@@ -95,7 +95,10 @@ def check_config(cfg) -> None:
     check(algo.clip_epsilon > 0, "algo.clip_epsilon", algo.clip_epsilon, "the ratio clip must be > 0 (0.2)")
     check(algo.entropy_coeff >= 0, "algo.entropy_coeff", algo.entropy_coeff, "use a weight >= 0")
     check(algo.epochs >= 1, "algo.epochs", algo.epochs, "it must be >= 1")
-    check(algo.minibatch_size >= 1, "algo.minibatch_size", algo.minibatch_size, "it must be >= 1")
+    smallest = 2 if algo.normalize_advantage else 1
+    check(algo.minibatch_size >= smallest, "algo.minibatch_size", algo.minibatch_size,
+          f"it must be >= {smallest}" + (" with algo.normalize_advantage (one sample's advantage has no standard "
+                                        "deviation: every update would be skipped)" if smallest == 2 else ""))
 
 
 def check_sampled_actions(td: TensorDictBase) -> None:
@@ -217,8 +220,11 @@ class PPOLearner(Learner):
             logs["ppo_first_outside_clip"] = float(outside.float().mean())  # share of agent-steps
         for _ in range(algo.epochs):
             order = torch.randperm(flat.shape[0], device=flat.device)
-            for start in range(0, flat.shape[0], algo.minibatch_size):
-                sample = flat[order[start:start + algo.minibatch_size]]
+            bounds = [*range(0, flat.shape[0], algo.minibatch_size), flat.shape[0]]
+            if len(bounds) > 2 and bounds[-1] - bounds[-2] == 1:  # a 1-sample remainder joins the minibatch before
+                del bounds[-2]
+            for start, end in zip(bounds, bounds[1:]):
+                sample = flat[order[start:end]]
                 out = self.loss(sample)
                 total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
                 if self.cost_critic is not None:
@@ -237,7 +243,7 @@ class PPOLearner(Learner):
                 sums.add({name: out[name].detach().mean() for name in sums.sums}, ok)
         done, skipped = self.steps.counts()
         logs.update(sums.means(done))
-        return Update(logs, skipped)
+        return Update(logs, skipped, done)
 
     def _lagrangian(self, batch: TensorDictBase) -> dict[str, float]:
         """The cost's GAE, the multiplier's dual-ascent step on this iteration's episode cost,

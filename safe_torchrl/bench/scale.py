@@ -26,6 +26,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_torchrl.bench.constraint_model import _machine
 from safe_torchrl.bench.projection import publish
+from safe_torchrl.errors import SafeTorchRLError
 from safe_torchrl.safety.solvers import batched
 
 TITLE = "Deployment at scale"
@@ -103,7 +104,11 @@ def main(argv: list[str] | None = None) -> str:
         parser.error(f"--sizes {args.sizes}, --envs {args.envs}, --steps {args.steps}, --warmup {args.warmup}: "
                      "use sizes >= 2, at least 1 env and 1 step, and warmup >= 0")
     torch.set_num_threads(args.threads)
-    body = scale_table(args)
+    try:
+        body = scale_table(args)
+    except (SafeTorchRLError, ValueError) as error:  # not a run, not deployable, a size it refuses
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
     publish(TITLE, body, args.write)
     return body
 
