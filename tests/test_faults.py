@@ -750,11 +750,12 @@ def test_an_unusable_cache_directory_is_refused_before_the_run_directory_is_writ
 
 
 def test_a_refusal_inside_the_run_prints_its_message_not_a_traceback(tmp_path):
-    """A diverging fit is refused after the run started (its lr passes the rules): the message
-    names the fix, and no traceback reaches the console (they did, for every such refusal)."""
-    out = _cli("experiment=smoke", "safety.model.lr=1e15", f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path,
-               cache=tmp_path / "cache")
-    assert out.returncode == 2 and "Lower the learning rate" in out.stderr, out.stderr[-2000:]
+    """A run that did not train is refused after it ran (its critic's learning rate passes the
+    rules, its updates are non-finite): the message names the fix, and no traceback reaches the
+    console (they did, for every such refusal)."""
+    out = _cli("experiment=smoke", "safety=none", "algo.critic_lr=1e10", f"hydra.run.dir={tmp_path / 'run'}",
+               cwd=tmp_path, cache=tmp_path / "cache")
+    assert out.returncode == 2 and "lower the learning rates (algo.*_lr)" in out.stderr, out.stderr[-2000:]
     assert "Traceback" not in out.stderr
 
 

@@ -22,6 +22,7 @@ layer inside the loss (``safety.differentiable=true``) against one without.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import platform
@@ -282,6 +283,7 @@ def many_agent_collector(args) -> tuple[str, str]:
     from safe_torchrl.safety.data import collect_random_transitions
     from safe_torchrl.safety.fit import fit_constraint_model
     from safe_torchrl.safety.layer import SafetyLayer
+    from safe_torchrl.safety.solvers import batched
 
     n_agents, num_envs = 20, 100
     steps = 5 if args.quick else 20
@@ -289,13 +291,20 @@ def many_agent_collector(args) -> tuple[str, str]:
     model, _ = fit_constraint_model(data, CollisionAvoidance(3, 0.33), kind="pairwise", hidden=64, drift=True,
                                     epochs=2, threads=None, progress=False)
     variants = [("every ordered pair", {}), ("4 nearest", {"neighbours_k": 4}),
+                ("4 nearest, QP solved whole (no blocks)", {"neighbours_k": 4}),
                 ("4 nearest, unordered", {"neighbours_k": 4, "unordered": True})]
     none, _ = _collector_fps(num_envs, None, steps, n_agents=n_agents)
     rows = []
+    split = batched.OPTIONS
     for name, kwargs in variants:
         constraint = CollisionAvoidance(n_agents, 0.33, agent_radius=0.15, **kwargs)
         layer = SafetyLayer(model, constraint, soft=True, decay=0.5, error_margin=0.02)
-        fps, changed = _collector_fps(num_envs, layer, steps, n_agents=n_agents)
+        if "no blocks" in name:  # the solver's split into independent blocks off, side by side
+            batched.OPTIONS = dataclasses.replace(split, blocks_min_work=0)
+        try:
+            fps, changed = _collector_fps(num_envs, layer, steps, n_agents=n_agents)
+        finally:
+            batched.OPTIONS = split
         rows.append((name, constraint.num_constraints, fps, changed))
         print(f"  collector {n_agents} agents, {name} (K={constraint.num_constraints}): {fps:.0f} frames/s "
               f"(none {none:.0f}), {changed:.1%} of actions changed", file=sys.stderr, flush=True)
