@@ -19,8 +19,8 @@ from safe_torchrl.safety.solvers.blocks import find_blocks
 from safe_torchrl.safety.solvers.result import Status
 from test_batched_solver import RHO, _clarabel, instance_gradcheck
 
-WHOLE = dataclasses.replace(batched.OPTIONS, blocks_min_work=0)
-SPLIT = dataclasses.replace(batched.OPTIONS, blocks_min_work=1)  # split whatever the batch's size
+WHOLE = dataclasses.replace(batched.OPTIONS, blocks_min_n=0)
+SPLIT = dataclasses.replace(batched.OPTIONS, blocks_min_n=1)  # split whatever the batch's size
 
 
 @pytest.fixture

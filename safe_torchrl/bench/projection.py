@@ -300,7 +300,7 @@ def many_agent_collector(args) -> tuple[str, str]:
         constraint = CollisionAvoidance(n_agents, 0.33, agent_radius=0.15, **kwargs)
         layer = SafetyLayer(model, constraint, soft=True, decay=0.5, error_margin=0.02)
         if "no blocks" in name:  # the solver's split into independent blocks off, side by side
-            batched.OPTIONS = dataclasses.replace(split, blocks_min_work=0)
+            batched.OPTIONS = dataclasses.replace(split, blocks_min_n=0)
         try:
             fps, changed = _collector_fps(num_envs, layer, steps, n_agents=n_agents)
         finally:

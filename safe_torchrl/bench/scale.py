@@ -51,7 +51,7 @@ def step_times(run: Path, n_agents: int, envs: int, steps: int, warmup: int) -> 
         for t in range(warmup + steps):
             actor(td)
             if t >= warmup:  # the same step's layer with the QP solved whole, for the side-by-side column
-                batched.OPTIONS = dataclasses.replace(split, blocks_min_work=0)
+                batched.OPTIONS = dataclasses.replace(split, blocks_min_n=0)
                 try:
                     start = time.perf_counter()
                     layer(td.clone())

@@ -47,8 +47,7 @@ def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, 
     opt = OPTIONS if options is None else options
     # Split only where G's gradient is not wanted: a block's rows leave out the zeros that couple
     # it to other blocks, whose derivatives (not zero in general) would be lost.
-    batch, n = action.shape
-    if (opt.blocks_min_work and batch * n ** 3 >= opt.blocks_min_work and action.device.type == "cpu"
+    if (opt.blocks_min_n and action.shape[1] >= opt.blocks_min_n and action.device.type == "cpu"
             and low is not None and high is not None and not (torch.is_grad_enabled() and G.requires_grad)):
         split = solve_in_blocks(lambda *part: _solve_whole(*part, soft=soft, rho=rho, opt=opt), action, G, h, low,
                                 high, soft=soft, max_share=opt.blocks_max_share)

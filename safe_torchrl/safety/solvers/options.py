@@ -18,13 +18,14 @@ class SolverOptions:
     on the host is free there). Elsewhere (CUDA) that selection would be a host-device sync, so
     every instance runs every stage and results are merged by mask (``()`` forces that path)."""
 
-    blocks_min_work: int = 1_000_000
-    """CPU, with a box: a batch of B instances of n coordinates with ``B n^3`` (its dense factors'
-    work) at least this is split into independent blocks first (:mod:`.blocks`: rows the box
-    cannot violate dropped, the rest's connected components solved apart), where that pays
-    (``blocks_max_share``); 0 turns it off. Below it the split's own ~50 ops cost more than the
-    smaller factors save (measured with ``python -m safe_torchrl.bench.scale``: no gain at 8 to 32
-    agents in one env, 1.3x at 64, 3x at 128, 9x at 256). 3-agent actions (n = 6) never reach it."""
+    blocks_min_n: int = 128
+    """CPU, with a box: an action of at least this many coordinates (64 agents of 2) is split into
+    independent blocks first (:mod:`.blocks`: rows the box cannot violate dropped, the rest's
+    connected components solved apart), where that pays (``blocks_max_share``); 0 turns it off.
+    What the split saves is the dense factors of a large action; below this the few-row rounds
+    already end nearly every instance and the split's ~50 ops only add (measured side by side:
+    no gain at 8 to 32 agents in one env, nor at 20 agents x 100 envs in the collector; 1.3x at
+    64 agents, 3.4x at 128, 10x at 256, 43x at 512; docs/BENCHMARKS.md)."""
 
     blocks_max_share: float = 0.5
     """The blocks are solved only where their padded size, blocks x n_b^3 (a factor's cost), is at
