@@ -47,11 +47,14 @@ def main(cfg: DictConfig) -> float:
     tag_sweep_job()
     stop_on_sigterm()
     try:
-        metrics = train(cfg, cfg.resume or HydraConfig.get().runtime.output_dir, resume=bool(cfg.resume))
-    except Terminated as error:  # metrics.json says "failed" with the signal, the outputs are written
-        print(f"error: {error}; the run is recorded as failed and can be resumed from its last checkpoint",
-              file=sys.stderr)
-        sys.exit(128 + signal.SIGTERM)
+        try:
+            metrics = train(cfg, cfg.resume or HydraConfig.get().runtime.output_dir, resume=bool(cfg.resume))
+        except BaseException:  # noqa: BLE001 - a SIGTERM, however library code passed it on
+            if Terminated.received is None:
+                raise
+            print(f"error: terminated by signal {Terminated.received}; the run is recorded as failed and can be "
+                  "resumed from its last checkpoint", file=sys.stderr)
+            sys.exit(128 + signal.SIGTERM)
     except RunOutputError as error:
         return fail(3, str(error))
     except SafeTorchRLError as error:
@@ -86,7 +89,8 @@ def stop_on_sigterm() -> None:
     from safe_torchrl.errors import Terminated
 
     def terminate(signum, frame):
-        raise Terminated(f"terminated by signal {signal.Signals(signum).name}")
+        Terminated.received = signal.Signals(signum).name
+        raise Terminated(f"terminated by signal {Terminated.received}")
 
     try:
         signal.signal(signal.SIGTERM, terminate)

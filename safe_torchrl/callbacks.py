@@ -153,6 +153,9 @@ def claim_run_dir(config: DictConfig) -> None:
     if _named(config, "hydra.run.dir"):
         check_writable(run_dir, directory=True)
         if run_dir.is_dir() and (found := held_run(run_dir)):
+            if not (run_dir / "checkpoint.pt").exists():  # it stopped before its first checkpoint: nothing to resume
+                raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({found}) that wrote no checkpoint, "
+                                  f"so it cannot be resumed either; choose another directory, or delete {run_dir}")
             raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({found}); choose another directory, "
                               f"or continue that run with resume={run_dir}")
         if run_dir.is_dir() and (other := sorted(p.name for p in run_dir.iterdir() if not _hydras_own(p.name))):

@@ -154,8 +154,12 @@ def load_checkpoint(run_dir: str | Path) -> dict:
     """The checkpoint of ``run_dir``, or :class:`CheckpointError` naming the path and the reason."""
     path = Path(run_dir) / CHECKPOINT
     if not path.exists():
+        if not (Path(run_dir) / "metrics.json").exists():
+            raise CheckpointError(f"{run_dir} is not a run directory (no metrics.json, no {CHECKPOINT}); give the "
+                                  "directory of a run that wrote checkpoint.pt")
         raise CheckpointError(f"{path} does not exist: the run wrote no checkpoint (checkpoint_every=0, or it "
-                              f"stopped before its first iteration ended); start it again instead")
+                              f"stopped before its first iteration ended): there is nothing to resume; start it "
+                              f"again in a new directory (or delete {run_dir} and start it there)")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # noqa: BLE001 - every unreadable file is refused the same way

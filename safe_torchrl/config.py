@@ -454,6 +454,9 @@ def _check_navigation(env, safety) -> None:
            env.spawn_half_width, "use a half width in (0, 1e9] (squared distances across a larger arena leave "
            "float32's range: the fit diverged at 1e19), or null for the paper's density")
     _check(env.observe_k >= 1, "env.observe_k", env.observe_k, "each agent must see at least 1 neighbour")
+    _check(env.observe_k == 4 or as_str(env.observation) == "nearest", "env.observe_k", env.observe_k,
+           "it sets the neighbours of env.observation=nearest, and the paper's observation (the default) sees "
+           "every agent: set env.observation=nearest too, or drop env.observe_k")
     _check_placement(env, safety)
 
 
@@ -563,8 +566,9 @@ def _check_safety(cfg: DictConfig, n_agents: int, navigation: bool) -> None:
            "set safety.model.kind=pairwise to fit on another team size, or fit_agents=null")
     for key in ("episodes", "steps_per_episode", "num_envs", "hidden", "pairwise_hidden", "batch_size", "epochs"):
         _check(model[key] >= 1, f"safety.model.{key}", model[key], "it must be >= 1")
-    _check(0 < model.lr <= 1, "safety.model.lr", model.lr, "use a learning rate in (0, 1] (the paper uses 5e-4; Adam "
-           "above 1 diverges on the first steps, after the fit's data are collected)")
+    _check(0 < model.lr <= 0.1, "safety.model.lr", model.lr, "use a learning rate in (0, 0.1] (the paper uses 5e-4; "
+           "Adam at 1 gave a validation loss of 8199 against 0.86, and above it diverges, after the fit's data are "
+           "collected)")
     _check(str(model.cache_dir).strip() != "", "safety.model.cache_dir", model.cache_dir,
            "an empty cache directory would put the models in the working directory; set safety.model.cache_dir "
            "(or SAFE_TORCHRL_CACHE, if it is set but empty) to a directory, or unset it for ~/.cache/safe_torchrl")

@@ -13,7 +13,11 @@ class TrainingDiverged(SafeTorchRLError, RuntimeError):
 class Terminated(BaseException):
     """The process was asked to stop (SIGTERM: ``kill``, ``timeout``, a cluster's scheduler). A
     ``BaseException``, as ``KeyboardInterrupt`` is: the run records itself as failed, writes what it
-    has and releases its directory on the way out; nothing should catch it as an error to go on from."""
+    has and releases its directory on the way out; nothing should catch it as an error to go on from.
+    ``received`` holds the signal's name once one came: raised inside library code, the exception
+    can come out as another one (tensordict's ``__bool__`` turns it into a RuntimeError)."""
+
+    received: str | None = None
 
 
 class RunOutputError(SafeTorchRLError, OSError):

@@ -87,8 +87,13 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
         raise RunFileError(f"{metrics_path} holds no run config: it is not a run's metrics file")
     status = metrics.get("status")
     if status != "completed" and not allow_incomplete:
-        raise RunFileError(f"{run_dir} is a run with status {status!r}, not 'completed': its weights are not a "
-                           "finished run's (resume it first, or pass --allow-incomplete to evaluate them anyway)")
+        error = metrics.get("error")
+        fix = ("train it again with the fix its error names" if error and "TrainingDiverged" in str(error)
+               else "resume it first")  # a run that did not train fails again on resume: its settings stay
+        raise RunFileError(f"{run_dir} is a run with status {status!r}"
+                           f"{f' ({str(error).splitlines()[0][:200]})' if error else ''}, not 'completed': its "
+                           f"weights are not a finished run's ({fix}, or pass --allow-incomplete to evaluate them "
+                           "anyway)")
     stored = metrics["config"]
     stored.setdefault("safety", {})
     for key, before_it_existed in PRE_ISSUE9_SAFETY.items():

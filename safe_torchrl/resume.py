@@ -86,12 +86,13 @@ def check_buffer(buffer: dict, path: str | Path) -> None:
     length = storage.get("_len")
     writer = buffer.get("_writer", {})
     count = writer.get("_write_count") if isinstance(writer, dict) else None
+    cursor = writer.get("_cursor") if isinstance(writer, dict) else None
     ok = isinstance(length, int) and not isinstance(length, bool) and 0 <= length <= capacity
     if ok and isinstance(count, int):
-        ok = length == min(count, capacity)
+        ok = length == min(count, capacity) and (cursor is None or capacity == 0 or cursor == count % capacity)
     if not ok:
-        raise CheckpointError(f"{path}: its replay buffer says {length!r} rows (written {count!r}) in a storage of "
-                              f"{capacity}; it is damaged; it was not resumed from")
+        raise CheckpointError(f"{path}: its replay buffer says {length!r} rows (written {count!r}, cursor "
+                              f"{cursor!r}) in a storage of {capacity}; it is damaged; it was not resumed from")
     bad = [name for name, t in storage["_storage"].items()
            if torch.is_tensor(t) and t.is_floating_point() and not torch.isfinite(t[:length]).all()]
     if bad:
@@ -105,9 +106,19 @@ def check_counters(payload: dict, path: str | Path) -> None:
     counts |= {f"train_rates.{k}": payload["train_rates"].get(k) for k in ("steps", "intervened", "infeasible")
                if k in payload["train_rates"]}
     bad = [f"{k}={v!r}" for k, v in counts.items() if not isinstance(v, int) or isinstance(v, bool) or v < 0]
+    rates = payload["train_rates"]
+    steps = rates.get("steps") if isinstance(rates.get("steps"), int) else None
+    if steps is not None:  # what a step can be counted as at most once, and sums that cannot be negative
+        bad += [f"train_rates.{k}={rates[k]!r} > steps={steps}" for k in ("intervened", "infeasible")
+                if isinstance(rates.get(k), int) and rates[k] > steps]
+        bad += [f"train_rates.{k}={rates[k]!r}" for k in ("intervention", "slack")
+                if isinstance(rates.get(k), (int, float)) and rates[k] < 0]
+    episodes = payload["episodes"]
+    bad += [f"episodes.{k} holds a negative count" for k in ("collisions", "collisions_inherited", "infeasible_steps")
+            if isinstance(episodes.get(k), list) and any(isinstance(x, (int, float)) and x < 0 for x in episodes[k])]
     if bad:
-        raise CheckpointError(f"{path} holds counts that are not integers >= 0 ({', '.join(bad[:3])}); it is damaged; "
-                              "it was not resumed from")
+        raise CheckpointError(f"{path} holds counts that cannot be ({', '.join(bad[:3])}: counts are integers >= 0, "
+                              "a step counted once); it is damaged; it was not resumed from")
 
 
 def check_rng(rng: dict, path: str | Path) -> None:

@@ -35,7 +35,7 @@ from safe_torchrl.builders import build_contact_counter, build_env, build_parts,
 from safe_torchrl.rundir import LOCK, RunClaim
 from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError, rng_from_tensors, rng_to_tensors, save_checkpoint
 from safe_torchrl.config import as_str, flatten, ignored_safety_keys, validate
-from safe_torchrl.errors import RunOutputError, SafeTorchRLError, TrainingDiverged
+from safe_torchrl.errors import RunOutputError, SafeTorchRLError, Terminated, TrainingDiverged
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.obstacles import STATIC_KINDS
 from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
@@ -84,6 +84,7 @@ class Trainer:
         self.tracker = EpisodeTracker(env_cfg.num_envs, contacts=build_contact_counter(cfg))
         self.all_episodes = Episodes()
         self.start_iteration = 0  # > 0 once restored from a checkpoint
+        self.faults_at_start: dict = {}  # the counts restored from a checkpoint (this process's are the rest)
         self._resumed: dict | None = None  # what train() restores once its collector exists
 
     def count_projection_faults(self) -> None:
@@ -191,6 +192,7 @@ class Trainer:
         self.all_episodes = Episodes(**payload["episodes"])
         self.train_rates = StepRates(**payload["train_rates"])
         self.history, self.faults = list(payload["history"]), dict(payload["faults"])
+        self.faults_at_start = dict(self.faults)
         self.start_iteration = payload["iterations_done"]
         self._resumed = {"rng": payload["rng"], "learner": learner_state}
 
@@ -430,12 +432,14 @@ def _train_claimed(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, star
         metrics.update({f"train/{k}": v for k, v in trainer.train_rates.rates().items()})
         if trainer.fit_report is not None:
             metrics["constraint_model"] = {"path": str(trainer.model_path), **trainer.fit_report.as_dict()}
-        check_updates(trainer.faults)
+        check_updates(trainer.faults, trainer.faults_at_start)
         metrics["status"] = "completed"
     except BaseException as error:  # noqa: BLE001 - recorded, then re-raised
         metrics["status"] = "failed"
+        if Terminated.received is not None:  # a SIGTERM, whatever library code turned it into
+            error = Terminated(f"terminated by signal {Terminated.received}")
         metrics["error"] = "".join(traceback.format_exception_only(type(error), error)).strip()
-        if isinstance(error, SafeTorchRLError):  # a refusal that names its fix: the message is the news
+        if isinstance(error, (SafeTorchRLError, Terminated)):  # a refusal or a stop: the message is the news
             log.error("run failed: %s", metrics["error"])
         else:
             log.error("run failed: %s\n%s", metrics["error"], traceback.format_exc())
@@ -454,10 +458,13 @@ def _train_claimed(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, star
     return metrics
 
 
-def check_updates(faults: dict) -> None:
+def check_updates(faults: dict, at_start: dict) -> None:
     """A run that skipped most of its gradient steps for non-finite losses did not train: it fails
-    (its metrics and outputs are written all the same), where it used to say "completed"."""
-    skipped, done = faults.get("nonfinite_updates", 0), faults.get("updates_done", 0)
+    (its metrics and outputs are written all the same), where it used to say "completed". Counted
+    over this process's steps (``at_start``: the counts a resume restored), so that a resumed run
+    whose every new step was skipped is not hidden by the steps its first part took."""
+    count = lambda key: faults.get(key, 0) - at_start.get(key, 0)  # noqa: E731
+    skipped, done = count("nonfinite_updates"), count("updates_done")
     if skipped > done:
         raise TrainingDiverged(f"{skipped} of {skipped + done} gradient steps were skipped for non-finite losses "
                                "(faults.nonfinite_updates): the run did not train; lower the learning rates (algo.*_lr) "

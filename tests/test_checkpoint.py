@@ -78,8 +78,12 @@ def test_a_damaged_checkpoint_is_refused_with_its_path_and_reason(damage, tmp_pa
     with pytest.raises(CheckpointError, match=str(path).replace(".", r"\.")) as error:
         load_checkpoint(tmp_path)
     assert "not resumed from" in str(error.value)
-    with pytest.raises(CheckpointError, match="does not exist"):
+    with pytest.raises(CheckpointError, match="is not a run directory"):
         load_checkpoint(tmp_path / "elsewhere")
+    (tmp_path / "metrics.json").write_text("{}")
+    path.unlink()
+    with pytest.raises(CheckpointError, match="does not exist: the run wrote no checkpoint"):
+        load_checkpoint(tmp_path)
 
 
 def test_resume_refuses_changed_settings_by_name_and_may_extend_the_run(tmp_path):

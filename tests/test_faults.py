@@ -47,7 +47,8 @@ def _copy(finished_run, tmp_path) -> Path:
                                     "nan actor", "history short", "nan loss target", "nan adam moment",
                                     "tracker for 3 envs", "episodes lengths", "buffer storage", "rng torch short",
                                     "rng numpy missing", "train rates str", "nan buffer row", "buffer length 1e9",
-                                    "nan env state", "nan history", "negative faults", "config strategy none"])
+                                    "nan env state", "nan history", "negative faults", "config strategy none",
+                                    "intervened beyond steps", "negative episode collisions", "buffer cursor"])
 def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_as_it_was(damage, finished_run,
                                                                                           tmp_path):
     from safe_torchrl.trainer import train
@@ -98,6 +99,12 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
         payload["faults"]["checkpoint_failures"] = -5
     elif damage == "config strategy none":
         payload["config"]["safety"]["strategy"] = "none"
+    elif damage == "intervened beyond steps":  # an intervention rate of 3125
+        payload["train_rates"]["intervened"] = payload["train_rates"]["steps"] * 5000
+    elif damage == "negative episode collisions":
+        payload["episodes"]["collisions"][0] = -800
+    elif damage == "buffer cursor":
+        payload["buffer"]["_writer"]["_cursor"] = 10 ** 9
     else:
         payload["history"] = payload["history"][:-1]
     torch.save(payload, path)
@@ -109,11 +116,13 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
                 "nan adam moment": "non-finite values in optimizers.critic.state.0.exp_avg_sq",
                 "tracker for 3 envs": "episode tracker", "episodes lengths": "episode record",
                 "buffer storage": "could not be restored", "rng torch short": "random-stream state",
-                "rng numpy missing": "random-stream state", "train rates str": "not integers",
+                "rng numpy missing": "random-stream state", "train rates str": "counts that cannot be",
                 "nan buffer row": "non-finite values in buffer.agents.observation",
                 "buffer length 1e9": "replay buffer says 1000000000 rows", "nan env state": "non-finite values in env",
                 "nan history": "non-finite values in history", "negative faults": "checkpoint_failures=-5",
-                "config strategy none": "differs from the one"}[damage]
+                "config strategy none": "differs from the one", "intervened beyond steps": "> steps=",
+                "negative episode collisions": "episodes.collisions holds a negative count",
+                "buffer cursor": "cursor 1000000000"}[damage]
     with pytest.raises(CheckpointError, match=expected):
         train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
     assert _files(run) == before  # metrics.json, actor.pt, critic.pt: byte for byte
@@ -582,6 +591,7 @@ def test_settings_that_would_hang_or_exhaust_memory_are_refused_at_start_up(over
     (["env.spawn_half_width=1e-5"], "from env.spawn_half_width=1e-05"),  # blamed the untouched tolerance only
     (["safety.model.lr=1e10"], "safety.model.lr=10000000000.0 is invalid"),  # diverged after the data were collected
     (["algo=mappo", "algo.minibatch_size=1"], "algo.minibatch_size=1 is invalid"),  # every update skipped
+    (["env.observe_k=2"], "env.observe_k=2 is invalid"),  # ignored by the paper's observation, yet recorded
 ])
 def test_values_that_failed_late_are_refused_at_start_up(overrides, key):
     with pytest.raises(ValueError, match=key):
@@ -635,7 +645,7 @@ def test_a_diverging_fit_is_refused_with_the_learning_rate_to_lower(tmp_path):
     from safe_torchrl.safety.fit import FitDiverged
 
     cfg = _cfg("safety=soft", "safety.model.lr=1e15", "safety.model.patience=2", cache=tmp_path / "cache")
-    with pytest.raises(ValueError, match=r"safety\.model\.lr=\S+ is invalid: use a learning rate in \(0, 1\]"):
+    with pytest.raises(ValueError, match=r"safety\.model\.lr=\S+ is invalid: use a learning rate in \(0, 0\.1\]"):
         validate(cfg)  # refused at start-up; the library's own fit still says it diverged
     with pytest.raises(FitDiverged, match=r"diverged at epoch \d+: .*safety\.model\.lr"):
         constraint_model(cfg)
@@ -667,6 +677,36 @@ def test_a_run_stopped_by_sigterm_records_itself_as_failed_and_releases_its_dire
     assert metrics["status"] == "failed" and "SIGTERM" in metrics["error"] and metrics["iterations"]
     assert not (run / "run.lock").exists() and (run / "actor.pt").is_file()
     load_resumable(run)  # and it can be resumed from its last checkpoint
+
+
+def test_a_resumed_run_whose_new_updates_were_all_skipped_fails():
+    """Counted over this process's steps: a resume that skipped every new step used to pass, the
+    first part's 100 good steps hiding it."""
+    from safe_torchrl.errors import TrainingDiverged
+    from safe_torchrl.trainer import check_updates
+
+    with pytest.raises(TrainingDiverged, match="100 of 100 gradient steps"):
+        check_updates({"nonfinite_updates": 100, "updates_done": 100}, {"nonfinite_updates": 0, "updates_done": 100})
+    check_updates({"nonfinite_updates": 100, "updates_done": 250}, {"nonfinite_updates": 90, "updates_done": 100})
+
+
+def test_a_directory_that_is_no_run_or_a_run_without_a_checkpoint_says_what_to_do(finished_run, tmp_path):
+    """A run that failed before its first checkpoint: a new run there was told to resume it, and the
+    resume to start it again there (a circle); a directory that is no run was told it wrote no
+    checkpoint."""
+    failed = tmp_path / "failed"
+    failed.mkdir()
+    (failed / "metrics.json").write_text(json.dumps({"status": "failed", "run_id": "0" * 32}))
+    out = _refused("experiment=smoke", f"hydra.run.dir={failed}", cwd=tmp_path, cache=finished_run[1])
+    assert out.returncode == 2 and "wrote no checkpoint, so it cannot be resumed either" in out.stderr
+    assert f"delete {failed}" in out.stderr
+    out = _refused(f"resume={failed}", cwd=tmp_path, cache=finished_run[1])
+    assert out.returncode == 2 and "there is nothing to resume" in out.stderr and "new directory" in out.stderr
+    not_a_run = tmp_path / "configs"  # e.g. a run's .hydra folder
+    not_a_run.mkdir()
+    (not_a_run / "config.yaml").write_text("seed: 0\n")
+    out = _refused(f"resume={not_a_run}", cwd=tmp_path, cache=finished_run[1])
+    assert out.returncode == 2 and "is not a run directory" in out.stderr, out.stderr
 
 
 def test_a_run_that_skipped_most_of_its_updates_fails_and_keeps_what_it_wrote(tmp_path):
