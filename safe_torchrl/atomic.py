@@ -9,6 +9,7 @@ whatever the write raises, the temporary file is removed and :class:`SaveError` 
 """
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import IO, Callable
@@ -55,3 +56,9 @@ def check_writable(path: str | os.PathLike, *, directory: bool = False) -> None:
     if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
         raise SaveError(f"{path} cannot be written ({existing or folder} is not a writable directory); choose "
                         "another output path")
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes (hex): what a run records of its weights, so that a file
+    copied in from another run is told apart."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -38,7 +38,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from safe_torchrl.atomic import SaveError, atomic_write, check_writable
+from safe_torchrl.atomic import SaveError, atomic_write, check_writable, file_sha256
 from safe_torchrl import keys
 from safe_torchrl.builders import build_actor, build_safety_layer, constraint_model
 from safe_torchrl.fitting import static_models
@@ -138,6 +138,11 @@ def load_run(run_dir: str | Path, *, device: str | None = None, strategy: str | 
     except Exception as error:  # noqa: BLE001 - missing, truncated or of another shape: named, not a traceback
         raise RunFileError(f"{run_dir / 'actor.pt'} cannot be loaded ({type(error).__name__}): it is missing, "
                            "truncated or of another run") from None
+    recorded = (metrics.get("weights_sha256") or {}).get("actor.pt")  # runs before it was recorded: not checked
+    if recorded and file_sha256(run_dir / "actor.pt") != recorded:
+        raise RunFileError(f"{run_dir / 'actor.pt'} is not the file this run saved (its SHA-256 differs from "
+                           "metrics.json's weights_sha256): it was copied from another run or changed; restore the "
+                           "run's own actor.pt")
     bad = [k for k, v in actor.state_dict().items() if not torch.isfinite(v).all()]
     if bad:
         raise RunFileError(f"{run_dir / 'actor.pt'} holds non-finite weights ({', '.join(bad[:3])})")

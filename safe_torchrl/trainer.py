@@ -29,7 +29,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
-from safe_torchrl.atomic import atomic_write
+from safe_torchrl.atomic import atomic_write, file_sha256
 from safe_torchrl.algorithms import display_name
 from safe_torchrl.builders import build_contact_counter, build_env, build_parts, constraint_model_config
 from safe_torchrl.rundir import LOCK, RunClaim
@@ -499,6 +499,9 @@ def write_outputs(metrics: dict, run_dir: Path, trainer: Trainer | None, cfg: Di
             except Exception as error:  # noqa: BLE001 - recorded in metrics.json, the run's numbers stay
                 save_errors[name] = "".join(traceback.format_exception_only(type(error), error)).strip()
                 log.error("saving %s failed: %s", name, save_errors[name])
+        # what evaluate checks a run's weights against: a file copied in from another run differs
+        metrics["weights_sha256"] = {name: file_sha256(run_dir / name) for name in ("actor.pt", "critic.pt")
+                                     if name not in save_errors and (run_dir / name).is_file()}
         if failed := trainer.faults.get("checkpoint_failures"):  # the run cannot be resumed or extended from its end
             save_errors["checkpoint"] = (f"{failed} checkpoint write(s) failed (faults.checkpoint_failures); "
                                          f"{run_dir / CHECKPOINT} holds the last one written, if any")

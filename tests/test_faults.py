@@ -893,6 +893,7 @@ def test_report_skips_each_bad_metrics_file_with_its_reason(finished_run, tmp_pa
     ("truncated metrics", "cannot be read"), ("no config", "holds no run config"),
     ("unknown key", "does not read"), ("failed run", "status 'failed'"), ("truncated actor", "actor.pt cannot be loaded"),
     ("no constraint model", "trained with the soft layer, but its constraint_model.pt is missing"),
+    ("foreign actor", "is not the file this run saved"),
 ])
 def test_evaluate_refuses_a_damaged_run_in_one_line(damage, message, finished_run, tmp_path):
     run = _copy(finished_run, tmp_path)
@@ -910,6 +911,9 @@ def test_evaluate_refuses_a_damaged_run_in_one_line(damage, message, finished_ru
         metrics_path.write_text(json.dumps(metrics))
     elif damage == "no constraint model":  # evaluate said "trained without a layer" and fitted another model
         (run / "constraint_model.pt").unlink()
+    elif damage == "foreign actor":  # another run's weights of the same shapes: scored as this run's
+        state = torch.load(run / "actor.pt", weights_only=True)
+        torch.save({k: v + 0.01 for k, v in state.items()}, run / "actor.pt")
     else:
         data = (run / "actor.pt").read_bytes()
         (run / "actor.pt").write_bytes(data[: len(data) // 3])
