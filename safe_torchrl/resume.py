@@ -73,6 +73,19 @@ def check_checkpoint(payload: dict, path: str | Path) -> None:
     check_buffer(payload["buffer"], path)
     check_counters(payload, path)
     check_rng(payload["rng"], path)
+    check_learning_rates(payload["optimizers"], config, path)
+
+
+def check_learning_rates(optimizers: dict, config: dict, path: str | Path) -> None:
+    """Every optimizer's learning rate is one of its config's (``algo.*_lr``): every learner here
+    makes its optimizers with them, and a rate changed in the file would be trained with silently."""
+    rates = {float(v) for k, v in flatten(config.get("algo", {})).items() if k.endswith("lr")
+             and isinstance(v, (int, float)) and not isinstance(v, bool)}
+    bad = [f"optimizers.{name} lr={group.get('lr')!r}" for name, state in optimizers.items() if isinstance(state, dict)
+           for group in state.get("param_groups", []) if isinstance(group, dict) and group.get("lr") not in rates]
+    if bad:
+        raise CheckpointError(f"{path} holds learning rates its config does not ({', '.join(bad[:3])}; the config's: "
+                              f"{sorted(rates)}); it is damaged; it was not resumed from")
 
 
 def check_buffer(buffer: dict, path: str | Path) -> None:

@@ -48,7 +48,8 @@ def _copy(finished_run, tmp_path) -> Path:
                                     "tracker for 3 envs", "episodes lengths", "buffer storage", "rng torch short",
                                     "rng numpy missing", "train rates str", "nan buffer row", "buffer length 1e9",
                                     "nan env state", "nan history", "negative faults", "config strategy none",
-                                    "intervened beyond steps", "negative episode collisions", "buffer cursor"])
+                                    "intervened beyond steps", "negative episode collisions", "buffer cursor",
+                                    "optimizer lr"])
 def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_as_it_was(damage, finished_run,
                                                                                           tmp_path):
     from safe_torchrl.trainer import train
@@ -105,6 +106,8 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
         payload["episodes"]["collisions"][0] = -800
     elif damage == "buffer cursor":
         payload["buffer"]["_writer"]["_cursor"] = 10 ** 9
+    elif damage == "optimizer lr":  # trained at 1e10 after the resume, the config saying 1e-3
+        payload["optimizers"]["critic"]["param_groups"][0]["lr"] = 1e10
     else:
         payload["history"] = payload["history"][:-1]
     torch.save(payload, path)
@@ -122,7 +125,7 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
                 "nan history": "non-finite values in history", "negative faults": "checkpoint_failures=-5",
                 "config strategy none": "differs from the one", "intervened beyond steps": "> steps=",
                 "negative episode collisions": "episodes.collisions holds a negative count",
-                "buffer cursor": "cursor 1000000000"}[damage]
+                "buffer cursor": "cursor 1000000000", "optimizer lr": "optimizers.critic lr=10000000000.0"}[damage]
     with pytest.raises(CheckpointError, match=expected):
         train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
     assert _files(run) == before  # metrics.json, actor.pt, critic.pt: byte for byte
