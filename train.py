@@ -52,8 +52,8 @@ def main(cfg: DictConfig) -> float:
         except BaseException:  # noqa: BLE001 - a SIGTERM, however library code passed it on
             if Terminated.received is None:
                 raise
-            print(f"error: terminated by signal {Terminated.received}; the run is recorded as failed and can be "
-                  "resumed from its last checkpoint", file=sys.stderr)
+            print(f"error: {Terminated.from_received()}; the run is recorded as failed and can be resumed from its "
+                  "last checkpoint", file=sys.stderr)
             sys.exit(128 + signal.SIGTERM)
     except RunOutputError as error:
         return fail(3, str(error))
@@ -90,7 +90,7 @@ def stop_on_sigterm() -> None:
 
     def terminate(signum, frame):
         Terminated.received = signal.Signals(signum).name
-        raise Terminated(f"terminated by signal {Terminated.received}")
+        raise Terminated.from_received()
 
     try:
         signal.signal(signal.SIGTERM, terminate)

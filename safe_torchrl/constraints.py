@@ -172,12 +172,12 @@ class CollisionAvoidance:
         i, j, index = dense.i, dense.j, dense.index
         positions = self.positions(observation)
         distance = torch.cdist(positions, positions)  # [*B, N, N]
-        if self.neighbours_radius is None and not self.unordered:
-            return self._k_nearest_rows(distance)
         keep = torch.ones_like(distance, dtype=torch.bool)
         if self.neighbours_k is not None:
             own = torch.eye(n, dtype=torch.bool, device=device)
             nearest = distance.masked_fill(own, torch.inf).topk(self.neighbours_k, dim=-1, largest=False).indices
+            if self.neighbours_radius is None and not self.unordered:
+                return self._k_nearest_rows(nearest)
             keep = torch.zeros_like(keep).scatter_(-1, nearest, True)
             if self.unordered:  # a pair is in when either agent has the other among its k nearest
                 keep = keep | keep.transpose(-1, -2)
@@ -189,14 +189,13 @@ class CollisionAvoidance:
         active = candidate.gather(-1, order)
         return PairRows(i[order], j[order], active, index[order], False)
 
-    def _k_nearest_rows(self, distance: Tensor) -> PairRows:
-        """Each agent's k nearest, ordered: built directly (N k rows, all active) in the order the
-        candidate selection of :meth:`rows` gives them (by i, then j), without sorting all N(N-1)
-        candidates."""
-        n, k = self.n_agents, self.neighbours_k
-        own = torch.eye(n, dtype=torch.bool, device=distance.device)
-        j = distance.masked_fill(own, torch.inf).topk(k, dim=-1, largest=False).indices.sort(-1).values  # [*B, N, k]
-        i = torch.arange(n, device=distance.device)[:, None].expand_as(j)
+    def _k_nearest_rows(self, nearest: Tensor) -> PairRows:
+        """Each agent's k nearest (``nearest`` [*B, N, k], their indices), ordered: built directly
+        (N k rows, all active) in the order the candidate selection of :meth:`rows` gives them (by
+        i, then j), without sorting all N(N-1) candidates."""
+        n = self.n_agents
+        j = nearest.sort(-1).values
+        i = torch.arange(n, device=nearest.device)[:, None].expand_as(j)
         i, j = i.flatten(-2), j.flatten(-2)
         index = i * (n - 1) + j - (j > i).long()
         return PairRows(i, j, torch.ones_like(i, dtype=torch.bool), index, False)

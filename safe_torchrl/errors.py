@@ -19,6 +19,11 @@ class Terminated(BaseException):
 
     received: str | None = None
 
+    @classmethod
+    def from_received(cls) -> "Terminated":
+        """The exception for the signal that came (:attr:`received`)."""
+        return cls(f"terminated by signal {cls.received}")
+
 
 class RunOutputError(SafeTorchRLError, OSError):
     """A run's results could not be written (a full disk, a read-only directory); the message

@@ -22,8 +22,9 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError, load_checkpoint
+from safe_torchrl.checkpoint import CHECKPOINT, CheckpointError, load_checkpoint, rng_from_tensors
 from safe_torchrl.config import flatten, run_schema
+from safe_torchrl.seeding import rng_preserved, set_rng_state
 
 # Settings a resumed run may change: they do not change what the run computes (``episodes``
 # may be raised, to extend the run).
@@ -114,12 +115,12 @@ def check_buffer(buffer: dict, path: str | Path) -> None:
 
 
 def check_counters(payload: dict, path: str | Path) -> None:
-    """The fault counters and the training rates' counts: integers >= 0."""
-    counts = {f"faults.{k}": v for k, v in payload["faults"].items()}
-    counts |= {f"train_rates.{k}": payload["train_rates"].get(k) for k in ("steps", "intervened", "infeasible")
-               if k in payload["train_rates"]}
-    bad = [f"{k}={v!r}" for k, v in counts.items() if not isinstance(v, int) or isinstance(v, bool) or v < 0]
+    """The fault counters and the training rates' counts: integers >= 0, no more interventions or
+    infeasible steps than steps, no negative sum or episode count."""
     rates = payload["train_rates"]
+    counts = {f"faults.{k}": v for k, v in payload["faults"].items()}
+    counts |= {f"train_rates.{k}": rates[k] for k in ("steps", "intervened", "infeasible") if k in rates}
+    bad = [f"{k}={v!r}" for k, v in counts.items() if not isinstance(v, int) or isinstance(v, bool) or v < 0]
     steps = rates.get("steps") if isinstance(rates.get("steps"), int) else None
     if steps is not None:  # what a step can be counted as at most once, and sums that cannot be negative
         bad += [f"train_rates.{k}={rates[k]!r} > steps={steps}" for k in ("intervened", "infeasible")
@@ -136,9 +137,6 @@ def check_counters(payload: dict, path: str | Path) -> None:
 
 def check_rng(rng: dict, path: str | Path) -> None:
     """The random streams can be restored: they are, then put back as they were."""
-    from safe_torchrl.checkpoint import rng_from_tensors
-    from safe_torchrl.seeding import rng_preserved, set_rng_state
-
     try:
         with rng_preserved():
             set_rng_state(rng_from_tensors(rng))
@@ -181,6 +179,11 @@ def check_tracker(tracker: dict, num_envs: int, path: str | Path) -> None:
                               "it was not resumed from")
 
 
+def changed_settings(before: dict, now: dict) -> list[str]:
+    """The keys of two flat configs whose values differ, except those a resume may change."""
+    return sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
+
+
 def check_resumable(stored: dict, requested: dict, iterations_done: int, num_envs: int,
                     run_dir: str | Path | None = None) -> None:
     """Refuse, by name, a setting that differs from the checkpointed run's and would change
@@ -188,7 +191,7 @@ def check_resumable(stored: dict, requested: dict, iterations_done: int, num_env
     that ``requested`` does not extend (it would only rewrite the run's timing). A key the code
     added since the run was written counts at its default: a run of an older version resumes."""
     before, now = flatten(with_defaults(stored)), flatten(requested)
-    changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
+    changed = changed_settings(before, now)
     if changed:
         detail = ", ".join(f"{k}={now.get(k)!r} (the run has {before.get(k)!r})" for k in changed)
         raise CheckpointError(f"cannot resume with changed settings: {detail}; drop these overrides "
@@ -232,8 +235,7 @@ def check_belongs(payload: dict, run_dir: str | Path) -> None:
                               "directory; it was not resumed from")
     recorded = metrics.get("config")
     if isinstance(recorded, dict):
-        before, now = flatten(with_defaults(recorded)), flatten(with_defaults(payload["config"]))
-        changed = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k) and k not in RESUMABLE_CHANGES)
+        changed = changed_settings(flatten(with_defaults(recorded)), flatten(with_defaults(payload["config"])))
         if changed:
             raise CheckpointError(f"{where} holds a config that differs from the one {run_dir}/metrics.json records "
                                   f"for the run ({', '.join(changed[:3])}); it is damaged; it was not resumed from")

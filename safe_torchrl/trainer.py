@@ -437,7 +437,7 @@ def _train_claimed(cfg: DictConfig, run_dir: Path, checkpoint: dict | None, star
     except BaseException as error:  # noqa: BLE001 - recorded, then re-raised
         metrics["status"] = "failed"
         if Terminated.received is not None:  # a SIGTERM, whatever library code turned it into
-            error = Terminated(f"terminated by signal {Terminated.received}")
+            error = Terminated.from_received()
         metrics["error"] = "".join(traceback.format_exception_only(type(error), error)).strip()
         if isinstance(error, (SafeTorchRLError, Terminated)):  # a refusal or a stop: the message is the news
             log.error("run failed: %s", metrics["error"])

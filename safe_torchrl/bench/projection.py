@@ -22,7 +22,7 @@ layer inside the loss (``safety.differentiable=true``) against one without.
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import contextlib
 import datetime
 import os
 import platform
@@ -295,16 +295,12 @@ def many_agent_collector(args) -> tuple[str, str]:
                 ("4 nearest, unordered", {"neighbours_k": 4, "unordered": True})]
     none, _ = _collector_fps(num_envs, None, steps, n_agents=n_agents)
     rows = []
-    split = batched.OPTIONS
     for name, kwargs in variants:
         constraint = CollisionAvoidance(n_agents, 0.33, agent_radius=0.15, **kwargs)
         layer = SafetyLayer(model, constraint, soft=True, decay=0.5, error_margin=0.02)
-        if "no blocks" in name:  # the solver's split into independent blocks off, side by side
-            batched.OPTIONS = dataclasses.replace(split, blocks_min_n=0)
-        try:
+        # "no blocks": the solver's split into independent blocks off, side by side
+        with batched.solved_whole() if "no blocks" in name else contextlib.nullcontext():
             fps, changed = _collector_fps(num_envs, layer, steps, n_agents=n_agents)
-        finally:
-            batched.OPTIONS = split
         rows.append((name, constraint.num_constraints, fps, changed))
         print(f"  collector {n_agents} agents, {name} (K={constraint.num_constraints}): {fps:.0f} frames/s "
               f"(none {none:.0f}), {changed:.1%} of actions changed", file=sys.stderr, flush=True)

@@ -15,7 +15,6 @@ whose factors grow as N^3 where the blocks grow as N.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shlex
 import sys
 import time
@@ -45,19 +44,15 @@ def step_times(run: Path, n_agents: int, envs: int, steps: int, warmup: int) -> 
     cfg, actor, layer = deploy_loaded(*load_run(run, strategy="soft"), n_agents, envs)
     env = build_env(cfg, num_envs=envs, seed=test_seed(cfg.seed), device=cfg.device)
     spent = {"env": 0.0, "actor": 0.0, "layer": 0.0, "whole": 0.0}
-    split = batched.OPTIONS
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         for t in range(warmup + steps):
-            actor(td)
             if t >= warmup:  # the same step's layer with the QP solved whole, for the side-by-side column
-                batched.OPTIONS = dataclasses.replace(split, blocks_min_n=0)
-                try:
+                actor(td)
+                with batched.solved_whole():
                     start = time.perf_counter()
                     layer(td.clone())
                     spent["whole"] += time.perf_counter() - start
-                finally:
-                    batched.OPTIONS = split
             marks = [time.perf_counter()]
             actor(td)
             marks.append(time.perf_counter())

@@ -22,6 +22,10 @@ Every tuning value is a field of :class:`~.options.SolverOptions`.
 """
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+from typing import Iterator
+
 import torch
 from torch import Tensor
 
@@ -32,6 +36,18 @@ from safe_torchrl.safety.solvers.problem import Problem
 from safe_torchrl.safety.solvers.result import Projection, Status
 
 OPTIONS = SolverOptions()  # what solve() uses when given none
+
+
+@contextlib.contextmanager
+def solved_whole() -> Iterator[None]:
+    """Inside the block, :func:`solve` never splits a batch into blocks (for side-by-side timings)."""
+    global OPTIONS
+    kept = OPTIONS
+    OPTIONS = dataclasses.replace(kept, blocks_min_n=0)
+    try:
+        yield
+    finally:
+        OPTIONS = kept
 
 
 def solve(action: Tensor, G: Tensor, h: Tensor, *, soft: bool, rho: float, low, high,

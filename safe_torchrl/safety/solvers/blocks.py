@@ -14,8 +14,9 @@ bind at all: solving the whole team as one dense QP makes each interior-point it
 3. A component whose clipped action meets its rows strictly is its own projection (the clip),
    as an instance is in :func:`safe_torchrl.safety.projection._solve_unsafe_only`.
 
-The components left are solved as one batch padded to the largest (padding coordinates: 0 in
-[-1, 1] with no row; padding rows: ``0 <= 1``), and the answers are put back in place. Gathering
+The components left are solved in batches by size class (up to 8 coordinates, 16, 32, ...),
+each padded to its widest (padding coordinates: 0 in [-1, 1] with no row; padding rows:
+``0 <= 1``), and the answers are put back in place. Gathering
 and putting back are indexing ops on the caller's tensors, so the gradient is each block's. An
 instance's status is its worst block's; a hard instance that a block leaves infeasible or
 unsolved gets the whole fallback (its clipped action), as it would unsplit.
