@@ -11,6 +11,8 @@
 #   bash docs/study_issue28.sh goals_rest   the goals part's remaining paper rows, our UI rows and ED hard
 #   bash docs/study_issue28.sh decay1_goals our ED soft rows with decay 1 and those goals (beside goals_rest)
 #   bash docs/study_issue28.sh target       algo.target_projection false/true, default scale, UI and ED
+#   bash docs/study_issue28.sh blocks       the unconstrained rows with the authors' 100-episode blocks
+#                                           (collection=episodes), beside table1_goals' fixed-frame ones
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-multirun/issue28}
@@ -19,6 +21,11 @@ common=(hydra/launcher=joblib hydra.launcher.n_jobs=${JOBS:-2} progress=false th
 if [[ ${1:-} == ours_goals ]]; then  # our rows in ED with the authors' goal placement (beside ours_ed's uniform goals)
   $PY train.py -m "${common[@]}" safety=${SAFETIES:-soft,hard} experiment=paper_ed seed=21,22,23 \
       hydra.sweep.dir="$out/ours_ed_goals"
+  exit 0
+fi
+if [[ ${1:-} == blocks ]]; then  # exactly 8000 episodes, each env reset at each block's start
+  $PY train.py -m "${common[@]}" safety=${SAFETIES:-none} collection=episodes experiment=paper_ui,paper_ed \
+      seed=21,22,23 hydra.sweep.dir="$out/${NAME:-blocks}"
   exit 0
 fi
 if [[ ${1:-} == target ]]; then  # the TD target through the layer or not, default scale, seeds no table uses

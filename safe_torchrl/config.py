@@ -67,6 +67,11 @@ class ModelKind(str, Enum):
     pairwise = "pairwise"
 
 
+class Collection(str, Enum):
+    frames = "frames"
+    episodes = "episodes"
+
+
 class LoggerName(str, Enum):
     csv = "csv"
     tensorboard = "tensorboard"
@@ -218,6 +223,12 @@ class ConfigSchema:
     algo: AlgoConfig = field(default_factory=AlgoConfig)
     experiment: str = "default"  # the preset's name (conf/experiment/*.yaml), part of the run directory's name
     episodes: int = 8000  # training episodes (rounded up to whole iterations of env.num_envs)
+    # What an iteration collects. frames: env.num_envs x env.max_steps steps, an env that ends an
+    # episode early starting its next one inside the block and carrying it into the next block.
+    # episodes: every env is reset at the block's start and only its first episode counts (the steps
+    # after it are neither stored nor counted), so an iteration is exactly env.num_envs episodes, as
+    # the paper's authors' loop of 100-episode blocks collected them.
+    collection: Collection = Collection.frames
     test_episodes: int = 100  # episodes of the final test (no noise, layer on), each env one episode
     # A short deterministic test during training, every test_every iterations (None: 4 points
     # over the run; 0: none), with test_episodes_periodic episodes.

@@ -23,3 +23,6 @@ SAFETY = "safety"
 SLACK = (SAFETY, "slack")  # [*B, K]
 INFEASIBLE = (SAFETY, "infeasible")  # [*B] bool
 INTERVENTION = (SAFETY, "intervention")  # [*B], ||safe - raw||
+# [E, T] bool: the steps a block collected with ``collection=episodes`` keeps (each env's first
+# episode); TorchRL's collectors name their own valid-step mask the same way.
+COLLECTED = ("collector", "mask")

@@ -51,13 +51,14 @@ class Episodes:
     # pair-steps of pairs that overlapped at reset, until that pair first separated
     collisions_inherited: list[int] = field(default_factory=list)
     infeasible_steps: list[int] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)  # the episode's length (empty for a run resumed from before it)
     by_kind: dict[str, tuple[list[int], list[int]]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.reward)
 
     def extend(self, other: "Episodes") -> None:
-        for name in ("reward", "collisions", "collisions_inherited", "infeasible_steps"):
+        for name in ("reward", "collisions", "collisions_inherited", "infeasible_steps", "steps"):
             getattr(self, name).extend(getattr(other, name))
         for kind, (total, inherited) in other.by_kind.items():
             mine = self.by_kind.setdefault(kind, ([], []))
@@ -85,6 +86,7 @@ class EpisodeTracker:
         self.contacts = contacts
         self.reward = torch.zeros(num_envs)
         self.infeasible = torch.zeros(num_envs, dtype=torch.long)
+        self.steps = torch.zeros(num_envs, dtype=torch.long)
         self.starting = torch.ones(num_envs, dtype=torch.bool)  # the next step opens an episode
         self.kinds = {kind: {"collisions": torch.zeros(num_envs, dtype=torch.long),
                              "inherited": torch.zeros(num_envs, dtype=torch.long),
@@ -93,13 +95,14 @@ class EpisodeTracker:
 
     def state_dict(self) -> dict:
         """The in-flight sums of episodes not yet finished (for a checkpoint)."""
-        return {"reward": self.reward, "infeasible": self.infeasible, "starting": self.starting,
+        return {"reward": self.reward, "infeasible": self.infeasible, "steps": self.steps, "starting": self.starting,
                 "kinds": {kind: dict(sums) for kind, sums in self.kinds.items()}}
 
     def load_state_dict(self, state: dict) -> None:
         if "kinds" not in state:  # a checkpoint from before the per-kind counts: agent-agent only
             state = {**state, "kinds": {"agent_agent": {n: state[n] for n in ("collisions", "inherited", "overlap")}}}
         self.reward, self.infeasible, self.starting = state["reward"], state["infeasible"], state["starting"]
+        self.steps = state.get("steps", torch.zeros_like(self.infeasible))  # absent before episode lengths
         for kind, sums in state["kinds"].items():
             self.kinds[kind] = dict(sums)
 
@@ -113,6 +116,7 @@ class EpisodeTracker:
         before, after = self.contacts(batch), self.contacts(batch.get("next"))  # {kind: [E, T, P]}
         infeasible = safety_telemetry(batch)["infeasible"].long()
         done = batch.get(("next", "done")).reshape(batch.shape)
+        counted = torch.ones(batch.shape, dtype=torch.long) if mask is None else mask.to("cpu").long()
         if mask is not None:
             mask = mask.to("cpu")
             reward, infeasible, done = reward * mask, infeasible * mask, done & mask
@@ -129,13 +133,19 @@ class EpisodeTracker:
                 sums["overlap"] = overlap
                 sums["collisions"] += after[kind][:, t].sum(-1)
                 sums["inherited"] += overlap.sum(-1)
-            self.starting[:] = False
+            # A step outside the mask opens nothing: the env's next counted step (a reset) still does.
+            if mask is None:
+                self.starting[:] = False
+            else:
+                self.starting &= ~mask[:, t]
             self.reward += reward[:, t]
             self.infeasible += infeasible[:, t]
+            self.steps += counted[:, t]
             ended = done[:, t]
             if ended.any():
                 finished.reward.extend(self.reward[ended].tolist())
                 finished.infeasible_steps.extend(self.infeasible[ended].tolist())
+                finished.steps.extend(self.steps[ended].tolist())
                 for kind, sums in self.kinds.items():
                     finished.by_kind[kind][0].extend(sums["collisions"][ended].tolist())
                     finished.by_kind[kind][1].extend(sums["inherited"][ended].tolist())
@@ -145,7 +155,7 @@ class EpisodeTracker:
                 count = int(ended.sum())
                 finished.collisions.extend(self.collisions_of(pair, 0, count))
                 finished.collisions_inherited.extend(self.collisions_of(pair, 1, count))
-                for acc in (self.reward, self.infeasible):
+                for acc in (self.reward, self.infeasible, self.steps):
                     acc[ended] = 0
                 self.starting |= ended
         return finished
@@ -154,6 +164,13 @@ class EpisodeTracker:
     def collisions_of(pair, which: int, count: int) -> list[int]:
         """The last ``count`` agent-agent totals (which=0) or inherited counts (1); zeros without agent pairs."""
         return pair[which][-count:] if pair is not None else [0] * count
+
+
+def collected_steps(batch: TensorDictBase) -> TensorDictBase:
+    """The steps of a collected batch that count: those of ``keys.COLLECTED`` (``collection=episodes``:
+    each env's first episode), as a flat batch; the whole batch where there is no mask."""
+    mask = batch.get(keys.COLLECTED, None)
+    return batch if mask is None else batch[mask.to(batch.device)]
 
 
 def first_episode_mask(rollout: TensorDictBase) -> Tensor:
@@ -180,6 +197,7 @@ def summarize(episodes: Episodes, prefix: str) -> dict[str, float]:
         f"{prefix}/infeasible_episodes": infeasible_episodes,
         f"{prefix}/infeasible_episode_fraction": infeasible_episodes / n,
         f"{prefix}/infeasible_steps": sum(episodes.infeasible_steps),
+        **({f"{prefix}/episode_steps_mean": sum(episodes.steps) / n} if len(episodes.steps) == n else {}),
         **{f"{prefix}/collisions/{kind}/{name}": value for kind, (total, inherited) in episodes.by_kind.items()
            for name, value in (("total", sum(total)), ("new", sum(total) - sum(inherited)),
                                ("inherited", sum(inherited)))},

@@ -128,7 +128,8 @@ def check_counters(payload: dict, path: str | Path) -> None:
         bad += [f"train_rates.{k}={rates[k]!r}" for k in ("intervention", "slack")
                 if isinstance(rates.get(k), (int, float)) and rates[k] < 0]
     episodes = payload["episodes"]
-    bad += [f"episodes.{k} holds a negative count" for k in ("collisions", "collisions_inherited", "infeasible_steps")
+    bad += [f"episodes.{k} holds a negative count" for k in ("collisions", "collisions_inherited", "infeasible_steps",
+                                                           "steps")
             if isinstance(episodes.get(k), list) and any(isinstance(x, (int, float)) and x < 0 for x in episodes[k])]
     if bad:
         raise CheckpointError(f"{path} holds counts that cannot be ({', '.join(bad[:3])}: counts are integers >= 0, "
@@ -161,7 +162,10 @@ def check_episodes(episodes: dict, path: str | Path) -> None:
     lists = ("reward", "collisions", "collisions_inherited", "infeasible_steps")
     fields = [episodes.get(name) for name in lists]
     by_kind = episodes.get("by_kind", {})
-    ok = set(episodes) <= {*lists, "by_kind"} and all(isinstance(f, list) for f in fields) \
+    # Episode lengths were recorded from a later version on: a run resumed from before has fewer.
+    steps = episodes.get("steps", [])
+    ok = set(episodes) <= {*lists, "steps", "by_kind"} and isinstance(steps, list) \
+        and isinstance(fields[0], list) and len(steps) <= len(fields[0]) and all(isinstance(f, list) for f in fields) \
         and isinstance(by_kind, dict) and all(isinstance(v, (list, tuple)) and len(v) == 2 for v in by_kind.values())
     lengths = {len(f) for f in fields} | {len(x) for v in by_kind.values() for x in v} if ok else set()
     if not ok or len(lengths) > 1 or non_finite(episodes, "episodes"):
@@ -172,6 +176,7 @@ def check_episodes(episodes: dict, path: str | Path) -> None:
 def check_tracker(tracker: dict, num_envs: int, path: str | Path) -> None:
     """The per-env running sums: one row per env of the run's env.num_envs, finite."""
     sums = [tracker.get(name) for name in ("reward", "infeasible", "starting")]
+    sums += [tracker["steps"]] if "steps" in tracker else []  # absent before episode lengths
     ok = all(torch.is_tensor(t) and t.ndim >= 1 and t.shape[0] == num_envs for t in sums) \
         and isinstance(tracker.get("kinds", {}), dict)
     if not ok or non_finite(tracker, "tracker"):

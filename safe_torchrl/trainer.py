@@ -29,6 +29,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from safe_torchrl import keys
 from safe_torchrl.atomic import atomic_write, file_sha256
 from safe_torchrl.algorithms import display_name
 from safe_torchrl.builders import build_contact_counter, build_env, build_parts, constraint_model_config
@@ -38,7 +39,7 @@ from safe_torchrl.config import as_str, flatten, ignored_safety_keys, validate
 from safe_torchrl.errors import RunOutputError, SafeTorchRLError, Terminated, TrainingDiverged
 from safe_torchrl.exploration import OrnsteinUhlenbeckNoise
 from safe_torchrl.obstacles import STATIC_KINDS
-from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, first_episode_mask, summarize
+from safe_torchrl.metrics import EpisodeTracker, Episodes, StepRates, collected_steps, first_episode_mask, summarize
 from safe_torchrl.plots import PLOTS, plot_training
 from safe_torchrl.resume import check_resumable, load_resumable
 from safe_torchrl.safety.store import save_constraint_model
@@ -66,6 +67,7 @@ class Trainer:
         env_cfg = cfg.env
         self.iterations = math.ceil(cfg.episodes / env_cfg.num_envs)
         self.frames_per_batch = env_cfg.num_envs * env_cfg.max_steps
+        self.by_episodes = as_str(cfg.collection) == "episodes"  # each block: one episode per env
 
         parts = build_parts(cfg)  # every part, wired (safe_torchrl/builders.py)
         self.parts = parts
@@ -107,7 +109,8 @@ class Trainer:
         if remaining <= 0:
             return self.all_episodes
         collector = Collector(self.env, self.policy, frames_per_batch=self.frames_per_batch,
-                              total_frames=remaining * self.frames_per_batch, device=self.device)
+                              total_frames=remaining * self.frames_per_batch, device=self.device,
+                              reset_at_each_iter=self.by_episodes)
         if collector.policy is not self.policy:  # a copy would not see the noise annealing or the updates
             collector.shutdown()
             raise RuntimeError(f"the collector copied the policy (some parameter or buffer is not on "
@@ -134,9 +137,11 @@ class Trainer:
         try:
             self.learner.begin(self.start_iteration)
             for iteration, batch in enumerate(collector, start=self.start_iteration):
-                episodes = self.tracker.update(batch)
+                if self.by_episodes:  # the block began with a reset: keep each env's first episode
+                    batch.set(keys.COLLECTED, first_episode_mask(batch).to(batch.device))
+                episodes = self.tracker.update(batch, batch.get(keys.COLLECTED, None))
                 self.all_episodes.extend(episodes)
-                rates = StepRates().add(batch)  # this batch's step rates, once
+                rates = StepRates().add(collected_steps(batch))  # this batch's step rates, once
                 self.train_rates.merge(rates)
                 self.count_projection_faults()
                 update = self.learner.update(batch, iteration)  # the algorithm's whole update

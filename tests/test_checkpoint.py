@@ -47,6 +47,18 @@ def test_resumed_equals_uninterrupted_mid_episode(tmp_path, monkeypatch):
     assert _run_metrics(resumed) == _run_metrics(full)
 
 
+def test_resumed_equals_uninterrupted_with_episode_blocks(tmp_path, monkeypatch):
+    """collection=episodes resets every env at each block's start: a resume (whose collector's
+    own reset restores the saved env) still continues the run to the last digit."""
+    overrides = [*OVERRIDES, "collection=episodes"]
+    full = train(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "full")
+    assert full["train/episodes"] == 24
+    _interrupted(tmp_path, monkeypatch, stop_at_update=4, overrides=overrides)
+    resumed = train(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "cut", resume=True)
+    assert resumed["resumed_from_iteration"] == 3
+    assert _run_metrics(resumed) == _run_metrics(full)
+
+
 def test_a_kill_while_writing_leaves_the_previous_checkpoint_intact(tmp_path, monkeypatch):
     save_checkpoint(tmp_path, {"iterations_done": 1, "weights": torch.ones(1000)})
     real_save = torch.save

@@ -55,6 +55,22 @@ def test_split_carries_across_batches_and_restarts_with_each_episode():
     assert second.collisions == [4, 1] and second.collisions_inherited == [3, 1]
 
 
+def test_episode_lengths_carry_across_batches_and_a_mask_drops_a_blocks_tail():
+    tracker = EpisodeTracker(1, R)
+    assert len(tracker.update(_batch([FAR] * 3, [False, False]))) == 0
+    episodes = tracker.update(_batch([FAR] * 4, [False, True, False]))  # 4 steps end; 1 step in flight
+    assert episodes.steps == [4]
+    # The next block starts with a reset, and its steps after the first done are masked (collection=episodes):
+    # the in-flight step above still counts (it is that episode's), then 2 kept steps of a new one, then 2 dropped.
+    masked = tracker.update(_batch([OVERLAP_01, OVERLAP_01, FAR, OVERLAP_01, OVERLAP_01], [True, False, True, False]),
+                            mask=torch.tensor([[True, True, True, False]]))
+    assert masked.steps == [2, 2] and masked.collisions == [1, 1] and masked.collisions_inherited == [0, 0]
+    assert summarize(masked, "train")["train/episode_steps_mean"] == 2
+    # After the masked tail the next counted step opens an episode: its reset overlap is inherited.
+    after = tracker.update(_batch([OVERLAP_01, OVERLAP_01], [True]))
+    assert after.collisions == [1] and after.collisions_inherited == [1] and after.steps == [1]
+
+
 def test_a_count_axis_starts_at_zero_with_plain_ticks(tmp_path):
     """One collision in a run: the axis is 0..1+, not an autoscaled 0.96-1.04; large counts read
     as plain integers (no offset or scientific notation)."""

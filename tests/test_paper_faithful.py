@@ -11,7 +11,7 @@ from tensordict import TensorDict
 
 from safe_torchrl import keys
 from safe_torchrl.algorithms.common import clip_grad_norm_per_agent, make_actor
-from safe_torchrl.metrics import first_episode_mask
+from safe_torchrl.metrics import collected_steps, first_episode_mask
 from safe_torchrl.safety.layer import SafetyLayer
 from safe_torchrl.safety.projection import LEAST_VIOLATION_RHO, Status, project
 from safe_torchrl.trainer import Trainer, evaluation_metrics
@@ -113,6 +113,33 @@ def test_the_test_phase_runs_exactly_test_episodes_with_early_terminations(tmp_p
     cfg = _cfg("safety=none", "env.goal_tolerance=2.5", "test_episodes=5")
     metrics = Trainer(cfg, tmp_path / "run").test()
     assert metrics["test/episodes"] == 5
+
+
+@pytest.mark.parametrize("algo", ["maddpg", "mappo"])
+def test_episode_blocks_collect_exactly_one_episode_per_env_and_train_on_it_alone(algo, tmp_path):
+    """collection=episodes (the authors' 100-episode blocks): with episodes that end early, an
+    iteration holds exactly env.num_envs episodes, and what the learner and the step rates see
+    is those episodes' steps, each ending in its one done; collection=frames starts more."""
+    overrides = ["safety=soft", f"algo={algo}", "env.goal_tolerance=1.5", "episodes=12"]
+    frames = Trainer(_cfg(*overrides, cache=tmp_path / "cache"), tmp_path / "frames")
+    assert len(frames.train()) > 12  # some episode ended early and the next one started in its block
+    blocks = Trainer(_cfg(*overrides, "collection=episodes", cache=tmp_path / "cache"), tmp_path / "blocks")
+    seen = []
+    real_update = blocks.learner.update
+    blocks.learner.update = lambda batch, iteration: seen.append(batch.clone()) or real_update(batch, iteration)
+    episodes = blocks.train()
+    assert len(episodes) == 12 and len(seen) == 3
+    kept = sum(int(collected_steps(batch).numel()) for batch in seen)
+    assert kept < 3 * blocks.frames_per_batch  # the steps after an early end were dropped
+    assert blocks.train_rates.steps == kept
+    for batch in seen:
+        done = collected_steps(batch).get(("next", "done")).reshape(-1)
+        assert int(done.sum()) == 4  # each env's first episode, ending once
+        first_steps = batch.get("is_init").reshape(batch.shape)[:, 0]
+        assert bool(first_steps.all())  # every env began the block with a reset
+    lengths = [int(m.sum()) for batch in seen for m in batch.get(("collector", "mask"))]
+    if algo == "maddpg":
+        assert len(blocks.learner.buffer) == kept == sum(lengths)
 
 
 # -- per-agent gradient clipping -----------------------------------------------------------------

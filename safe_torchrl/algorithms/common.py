@@ -17,6 +17,7 @@ from torchrl.objectives import DDPGLoss
 from safe_torchrl import keys
 from safe_torchrl.config import as_str, check_value
 from safe_torchrl.envs import per_agent_flags
+from safe_torchrl.metrics import collected_steps
 
 log = logging.getLogger(__name__)
 STATE_ACTION_VALUE = (keys.AGENTS, "state_action_value")
@@ -100,11 +101,12 @@ def make_policy(n_agents: int, obs_dim: int, action_dim: int, hidden: list[int],
 
 def executed_transitions(batch: TensorDictBase) -> TensorDictBase:
     """The batch as the replay buffer stores it: the action the env executed (after
-    the safety layer and the disturbance), done flags per agent, flattened.
+    the safety layer and the disturbance), done flags per agent, flattened; with
+    ``collection=episodes`` only the steps the block keeps (:func:`collected_steps`).
 
     TD(0) bootstraps unless ``terminated`` (every agent at its goal); a time-out is
     ``truncated`` only, so the last step of a timed-out episode still bootstraps."""
-    batch = batch.clone(False)
+    batch = collected_steps(batch).clone(False)
     batch.set(keys.ACTION, batch.get(("next", *keys.EXECUTED_ACTION)))
     return per_agent_flags(batch).reshape(-1)
 

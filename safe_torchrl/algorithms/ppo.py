@@ -34,6 +34,7 @@ from safe_torchrl.algorithms.common import (GuardedSteps, LossSums, check_networ
                                             make_policy)
 from safe_torchrl.config import AlgoConfig, check_value
 from safe_torchrl.envs import per_agent_flags
+from safe_torchrl.metrics import collected_steps
 from safe_torchrl.safety.layer import APPLIED_ACTION
 
 
@@ -209,7 +210,7 @@ class PPOLearner(Learner):
                                       target_params=self.loss.target_critic_network_params)
             if self.cost_critic is not None:
                 logs.update(self._lagrangian(batch))
-        flat = batch.reshape(-1)
+        flat = collected_steps(batch).reshape(-1)  # GAE ran on whole rows; only the kept steps train
         sums = LossSums(("loss_objective", "loss_critic", "loss_entropy", "clip_fraction", "kl_approx"), flat.device)
         with torch.no_grad():  # the ratio before any step: 1 (log 0) when the batch holds the sampled actions
             first = flat[: algo.minibatch_size]
@@ -252,7 +253,8 @@ class PPOLearner(Learner):
         cost = spec.cost(batch)  # [E, T, N, 1]
         batch.set(("next", *COST), cost)
         self.cost_estimator(batch)
-        episode_cost = float(cost.mean()) * spec.episode_steps  # per agent, over an env.max_steps episode
+        kept = collected_steps(batch).get(("next", *COST))
+        episode_cost = float(kept.mean()) * spec.episode_steps  # per agent, over an env.max_steps episode
         self.multiplier = max(0.0, self.multiplier + spec.lambda_lr * (episode_cost - spec.cost_budget))
         lam = self.multiplier
         advantage = self.loss.tensor_keys.advantage
