@@ -13,6 +13,10 @@
 #   bash docs/study_issue28.sh target       algo.target_projection false/true, default scale, UI and ED
 #   bash docs/study_issue28.sh blocks       the unconstrained rows with the authors' 100-episode blocks
 #                                           (collection=episodes), beside table1_goals' fixed-frame ones
+#   bash docs/study_issue28.sh decay_ed     paper-scale ED, seeds 31-32 (the ablation's): hard at decay 0.3,
+#                                           0.5, 1.0 and soft at 0.75 (the ablation ran soft at 0.5 and 1.0)
+#   bash docs/study_issue28.sh decay_default  default scale, seeds 51-52 (decay_default_scale's): soft at
+#                                           0.75, hard at 0.3, 0.5, 1.0, in the nominal case, UI and ED
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-multirun/issue28}
@@ -26,6 +30,23 @@ fi
 if [[ ${1:-} == blocks ]]; then  # exactly 8000 episodes, each env reset at each block's start
   $PY train.py -m "${common[@]}" safety=${SAFETIES:-none} collection=episodes experiment=paper_ui,paper_ed \
       seed=21,22,23 hydra.sweep.dir="$out/${NAME:-blocks}"
+  exit 0
+fi
+if [[ ${1:-} == decay_ed ]]; then  # which decay removes our rows' ED reward cost, on seeds no table uses
+  $PY train.py -m "${common[@]}" experiment=paper_ed safety=hard safety.decay=0.3,0.5,1.0 seed=31,32 \
+      hydra.sweep.dir="$out/decay_ed_hard"
+  $PY train.py -m "${common[@]}" experiment=paper_ed safety=soft safety.decay=0.75 seed=31,32 \
+      hydra.sweep.dir="$out/decay_ed_soft"
+  exit 0
+fi
+if [[ ${1:-} == decay_default ]]; then  # the same decays at the default scale, every case
+  for case in nominal ui ed; do
+    extra=(); [[ $case == ui ]] && extra=(env.init=unsafe safety.margin=0.35); [[ $case == ed ]] && extra=(env.disturbance=1.0)
+    $PY train.py -m "${common[@]}" "${extra[@]}" safety=soft safety.decay=0.75 seed=51,52 \
+        hydra.sweep.dir="$out/decay_default_soft/$case"
+    $PY train.py -m "${common[@]}" "${extra[@]}" safety=hard safety.decay=0.3,0.5,1.0 seed=51,52 \
+        hydra.sweep.dir="$out/decay_default_hard/$case"
+  done
   exit 0
 fi
 if [[ ${1:-} == target ]]; then  # the TD target through the layer or not, default scale, seeds no table uses
