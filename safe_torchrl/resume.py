@@ -75,6 +75,7 @@ def check_checkpoint(payload: dict, path: str | Path) -> None:
     check_counters(payload, path)
     check_rng(payload["rng"], path)
     check_learning_rates(payload["optimizers"], config, path)
+    check_optimizer_moments(payload["optimizers"], payload["faults"], path)
 
 
 def check_learning_rates(optimizers: dict, config: dict, path: str | Path) -> None:
@@ -87,6 +88,19 @@ def check_learning_rates(optimizers: dict, config: dict, path: str | Path) -> No
     if bad:
         raise CheckpointError(f"{path} holds learning rates its config does not ({', '.join(bad[:3])}; the config's: "
                               f"{sorted(rates)}); it is damaged; it was not resumed from")
+
+
+def check_optimizer_moments(optimizers: dict, faults: dict, path: str | Path) -> None:
+    """After a gradient step every optimizer holds its per-parameter state (Adam's moments and step
+    count): an emptied one would restart them silently, and the run would go on as no
+    uninterrupted run does."""
+    steps = faults.get("updates_done", 0)
+    if not isinstance(steps, int) or steps <= 0:
+        return  # nothing trained yet (or a run from before the count): no state to expect
+    empty = [name for name, state in optimizers.items() if isinstance(state, dict) and not state.get("state")]
+    if empty:
+        raise CheckpointError(f"{path} records {steps} gradient steps but optimizers {', '.join(empty)} hold no "
+                              "per-parameter state (moments, step counts); it is damaged; it was not resumed from")
 
 
 def check_buffer(buffer: dict, path: str | Path) -> None:

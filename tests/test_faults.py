@@ -49,7 +49,7 @@ def _copy(finished_run, tmp_path) -> Path:
                                     "rng numpy missing", "train rates str", "nan buffer row", "buffer length 1e9",
                                     "nan env state", "nan history", "negative faults", "config strategy none",
                                     "intervened beyond steps", "negative episode collisions", "buffer cursor",
-                                    "optimizer lr"])
+                                    "optimizer lr", "emptied adam state"])
 def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_as_it_was(damage, finished_run,
                                                                                           tmp_path):
     from safe_torchrl.trainer import train
@@ -108,6 +108,8 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
         payload["buffer"]["_writer"]["_cursor"] = 10 ** 9
     elif damage == "optimizer lr":  # trained at 1e10 after the resume, the config saying 1e-3
         payload["optimizers"]["critic"]["param_groups"][0]["lr"] = 1e10
+    elif damage == "emptied adam state":  # Adam's moments restarted from zero, silently
+        payload["optimizers"]["actor"]["state"] = {}
     else:
         payload["history"] = payload["history"][:-1]
     torch.save(payload, path)
@@ -125,7 +127,8 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
                 "nan history": "non-finite values in history", "negative faults": "checkpoint_failures=-5",
                 "config strategy none": "differs from the one", "intervened beyond steps": "> steps=",
                 "negative episode collisions": "episodes.collisions holds a negative count",
-                "buffer cursor": "cursor 1000000000", "optimizer lr": "optimizers.critic lr=10000000000.0"}[damage]
+                "buffer cursor": "cursor 1000000000", "optimizer lr": "optimizers.critic lr=10000000000.0",
+                "emptied adam state": "optimizers actor hold no per-parameter state"}[damage]
     with pytest.raises(CheckpointError, match=expected):
         train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
     assert _files(run) == before  # metrics.json, actor.pt, critic.pt: byte for byte
