@@ -13,6 +13,7 @@
 #   bash docs/study_issue28.sh target       algo.target_projection false/true, default scale, UI and ED
 #   bash docs/study_issue28.sh blocks       the unconstrained rows with the authors' 100-episode blocks
 #                                           (collection=episodes), beside table1_goals' fixed-frame ones
+#   bash docs/study_issue28.sh blocks_paper the paper's rows with those blocks (paper_* set collection=episodes)
 #   bash docs/study_issue28.sh decay_ed     paper-scale ED, seeds 31-32 (the ablation's): hard at decay 0.3,
 #                                           0.5, 1.0 and soft at 0.75 (the ablation ran soft at 0.5 and 1.0)
 #   bash docs/study_issue28.sh decay_default  default scale, seeds 51-52 (decay_default_scale's): soft at
@@ -30,6 +31,11 @@ fi
 if [[ ${1:-} == blocks ]]; then  # exactly 8000 episodes, each env reset at each block's start
   $PY train.py -m "${common[@]}" safety=${SAFETIES:-none} collection=episodes experiment=paper_ui,paper_ed \
       seed=21,22,23 hydra.sweep.dir="$out/${NAME:-blocks}"
+  exit 0
+fi
+if [[ ${1:-} == blocks_paper ]]; then  # the paper's rows the same way (the paper_* experiments set it from here on)
+  $PY train.py -m "${common[@]}" safety=paper_hard,paper_soft experiment=paper_ui,paper_ed seed=21,22,23 \
+      hydra.sweep.dir="$out/blocks_paper"
   exit 0
 fi
 if [[ ${1:-} == decay_ed ]]; then  # which decay removes our rows' ED reward cost, on seeds no table uses

@@ -2,6 +2,7 @@
 # The paper's exogenous-disturbance case study at paper scale (8000 episodes).
 experiment: paper_ed
 episodes: 8000
+collection: episodes  # the authors' blocks: every env reset at each block's start, one episode each, 8000 exactly
 env:
   goal_separation: 0.51  # the authors' scenario resamples goals until every pair is 0.51 apart
   init: safe
