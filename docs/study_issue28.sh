@@ -14,8 +14,8 @@
 #   bash docs/study_issue28.sh blocks       the unconstrained rows with the authors' 100-episode blocks
 #                                           (collection=episodes), beside table1_goals' fixed-frame ones
 #   bash docs/study_issue28.sh blocks_paper the paper's rows with those blocks (paper_* set collection=episodes)
-#   bash docs/study_issue28.sh decay_ed     paper-scale ED, seeds 31-32 (the ablation's): hard at decay 0.3,
-#                                           0.5, 1.0 and soft at 0.75 (the ablation ran soft at 0.5 and 1.0)
+#   bash docs/study_issue28.sh decay_ed     paper-scale ED in the authors' blocks, seeds 31-32 (the ablation's):
+#                                           unconstrained, soft at decay 0.5, 0.75, 1.0, hard at 0.3, 0.5, 1.0
 #   bash docs/study_issue28.sh decay_default  default scale, seeds 51-52 (decay_default_scale's): soft at
 #                                           0.75, hard at 0.3, 0.5, 1.0, in the nominal case, UI and ED
 set -euo pipefail
@@ -39,10 +39,11 @@ if [[ ${1:-} == blocks_paper ]]; then  # the paper's rows the same way (the pape
   exit 0
 fi
 if [[ ${1:-} == decay_ed ]]; then  # which decay removes our rows' ED reward cost, on seeds no table uses
+  $PY train.py -m "${common[@]}" experiment=paper_ed safety=none seed=31,32 hydra.sweep.dir="$out/decay_ed_none"
+  $PY train.py -m "${common[@]}" experiment=paper_ed safety=soft safety.decay=0.5,0.75,1.0 seed=31,32 \
+      hydra.sweep.dir="$out/decay_ed_soft"
   $PY train.py -m "${common[@]}" experiment=paper_ed safety=hard safety.decay=0.3,0.5,1.0 seed=31,32 \
       hydra.sweep.dir="$out/decay_ed_hard"
-  $PY train.py -m "${common[@]}" experiment=paper_ed safety=soft safety.decay=0.75 seed=31,32 \
-      hydra.sweep.dir="$out/decay_ed_soft"
   exit 0
 fi
 if [[ ${1:-} == decay_default ]]; then  # the same decays at the default scale, every case
