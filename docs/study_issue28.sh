@@ -14,10 +14,10 @@
 #   bash docs/study_issue28.sh blocks       the unconstrained rows with the authors' 100-episode blocks
 #                                           (collection=episodes), beside table1_goals' fixed-frame ones
 #   bash docs/study_issue28.sh blocks_paper the paper's rows with those blocks (paper_* set collection=episodes)
-#   bash docs/study_issue28.sh decay_ed     paper-scale ED in the authors' blocks, seeds 31-32 (the ablation's):
-#                                           unconstrained, soft at decay 0.5, 0.75, 1.0, hard at 0.3, 0.5, 1.0
+#   bash docs/study_issue28.sh decay_ed     paper-scale ED, seeds 31-32, collected as the ablation's runs were
+#                                           (frames): soft at decay 0.75, hard at 0.3, 0.5, 1.0
 #   bash docs/study_issue28.sh decay_default  default scale, seeds 51-52 (decay_default_scale's): soft at
-#                                           0.75, hard at 0.3, 0.5, 1.0, in the nominal case, UI and ED
+#                                           0.75 in the nominal case, UI and ED (HARD=1: hard at 0.3, 0.5, 1.0)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-multirun/issue28}
@@ -39,11 +39,11 @@ if [[ ${1:-} == blocks_paper ]]; then  # the paper's rows the same way (the pape
   exit 0
 fi
 if [[ ${1:-} == decay_ed ]]; then  # which decay removes our rows' ED reward cost, on seeds no table uses
-  $PY train.py -m "${common[@]}" experiment=paper_ed safety=none seed=31,32 hydra.sweep.dir="$out/decay_ed_none"
-  $PY train.py -m "${common[@]}" experiment=paper_ed safety=soft safety.decay=0.5,0.75,1.0 seed=31,32 \
+  # collection=frames, as the ablation's runs (docs/runs/issue28/ablation: none, soft at 0.5 and 1.0) collected
+  $PY train.py -m "${common[@]}" experiment=paper_ed collection=frames safety=soft safety.decay=0.75 seed=31,32 \
       hydra.sweep.dir="$out/decay_ed_soft"
-  $PY train.py -m "${common[@]}" experiment=paper_ed safety=hard safety.decay=0.3,0.5,1.0 seed=31,32 \
-      hydra.sweep.dir="$out/decay_ed_hard"
+  $PY train.py -m "${common[@]}" experiment=paper_ed collection=frames safety=hard safety.decay=0.3,0.5,1.0 \
+      seed=31,32 hydra.sweep.dir="$out/decay_ed_hard"
   exit 0
 fi
 if [[ ${1:-} == decay_default ]]; then  # the same decays at the default scale, every case
@@ -51,8 +51,8 @@ if [[ ${1:-} == decay_default ]]; then  # the same decays at the default scale, 
     extra=(); [[ $case == ui ]] && extra=(env.init=unsafe safety.margin=0.35); [[ $case == ed ]] && extra=(env.disturbance=1.0)
     $PY train.py -m "${common[@]}" "${extra[@]}" safety=soft safety.decay=0.75 seed=51,52 \
         hydra.sweep.dir="$out/decay_default_soft/$case"
-    $PY train.py -m "${common[@]}" "${extra[@]}" safety=hard safety.decay=0.3,0.5,1.0 seed=51,52 \
-        hydra.sweep.dir="$out/decay_default_hard/$case"
+    [[ -n ${HARD:-} ]] && $PY train.py -m "${common[@]}" "${extra[@]}" safety=hard safety.decay=0.3,0.5,1.0 \
+        seed=51,52 hydra.sweep.dir="$out/decay_default_hard/$case"
   done
   exit 0
 fi
