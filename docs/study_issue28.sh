@@ -51,8 +51,10 @@ if [[ ${1:-} == decay_default ]]; then  # the same decays at the default scale, 
     extra=(); [[ $case == ui ]] && extra=(env.init=unsafe safety.margin=0.35); [[ $case == ed ]] && extra=(env.disturbance=1.0)
     $PY train.py -m "${common[@]}" "${extra[@]}" safety=soft safety.decay=0.75 seed=51,52 \
         hydra.sweep.dir="$out/decay_default_soft/$case"
-    [[ -n ${HARD:-} ]] && $PY train.py -m "${common[@]}" "${extra[@]}" safety=hard safety.decay=0.3,0.5,1.0 \
-        seed=51,52 hydra.sweep.dir="$out/decay_default_hard/$case"
+    if [[ -n ${HARD:-} ]]; then
+      $PY train.py -m "${common[@]}" "${extra[@]}" safety=hard safety.decay=0.3,0.5,1.0 seed=51,52 \
+          hydra.sweep.dir="$out/decay_default_hard/$case"
+    fi
   done
   exit 0
 fi
