@@ -16,7 +16,7 @@
 #   bash docs/study_issue28.sh blocks_paper the paper's rows with those blocks (paper_* set collection=episodes)
 #   bash docs/study_issue28.sh decay_ed     paper-scale ED, seeds 31-32, collected as the ablation's runs were
 #                                           (frames): soft at decay 0.75, hard at 0.3, 0.5, 1.0
-#   bash docs/study_issue28.sh decay_ed_ref the same seeds and goals: unconstrained, soft at 0.5 and 1.0
+#   bash docs/study_issue28.sh decay_ed_ref the same seeds and goals: unconstrained (REF_SOFT=1: soft at 0.5, 1.0)
 #   bash docs/study_issue28.sh decay_default  default scale, seeds 51-52 (decay_default_scale's): soft at
 #                                           0.75 in the nominal case, UI and ED (HARD=1: hard at 0.3, 0.5, 1.0)
 set -euo pipefail
@@ -50,8 +50,10 @@ fi
 if [[ ${1:-} == decay_ed_ref ]]; then  # decay_ed's references with the authors' goals (the ablation's goals were uniform)
   $PY train.py -m "${common[@]}" experiment=paper_ed collection=frames safety=none seed=31,32 \
       hydra.sweep.dir="$out/decay_ed_none"
-  $PY train.py -m "${common[@]}" experiment=paper_ed collection=frames safety=soft safety.decay=0.5,1.0 seed=31,32 \
-      hydra.sweep.dir="$out/decay_ed_soft_ref"
+  if [[ -n ${REF_SOFT:-} ]]; then
+    $PY train.py -m "${common[@]}" experiment=paper_ed collection=frames safety=soft safety.decay=0.5,1.0 \
+        seed=31,32 hydra.sweep.dir="$out/decay_ed_soft_ref"
+  fi
   exit 0
 fi
 if [[ ${1:-} == decay_default ]]; then  # the same decays at the default scale, every case
