@@ -27,13 +27,14 @@ hydra:
         algo=maddpg|iddpg|mappo|ippo|masac  the learner: MADDPG (default), independent DDPG, MAPPO, IPPO, MASAC
         experiment=default|smoke|paper_ui|paper_ed|scale
                                           default: 2000 episodes (<= 10 min on 2 cores); smoke: seconds;
-                                          paper_*: the paper's case studies at 8000 episodes;
+                                          paper_*: the paper's case studies, 8000 episodes in 100-episode blocks;
                                           scale: many agents (env.n_agents=10|20), a pairwise model
         hydra/launcher=joblib|submitit_local|submitit_slurm
                                           parallel local jobs, or a cluster (the cluster extra)
 
       Most used keys:
-        seed=3 episodes=2000 test_episodes=100 device=cpu|cuda threads=1 progress=false logger=csv|tensorboard|wandb
+        seed=3 episodes=2000 collection=frames|episodes test_episodes=100 device=cpu|cuda threads=1 progress=false
+        logger=csv|tensorboard|wandb
         env.init=safe|unsafe (UI)  env.disturbance=1.0 (ED)  env.n_agents=3  env.num_envs=100
         safety.constraints=[agent_agent,agent_obstacle,arena] safety.obstacle_margin=null (kinds of rows, margins)
         safety.margin=0.33 safety.rho=500 safety.decay=0.5 safety.robust=true safety.error_margin=0.02
