@@ -18,7 +18,7 @@
 #                                           (frames): soft at decay 0.75, hard at 0.3, 0.5, 1.0
 #   bash docs/study_issue28.sh decay_ed_ref the same seeds and goals: unconstrained (REF_SOFT=1: soft at 0.5, 1.0)
 #   bash docs/study_issue28.sh decay_default  default scale, seeds 51-52 (decay_default_scale's): soft at
-#                                           0.75 in the nominal case, UI and ED (HARD=1: hard at 0.3, 0.5, 1.0)
+#                                           0.75 in the nominal case, UI and ED (HARD=0.3,0.5: hard at those decays)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-multirun/issue28}
@@ -62,7 +62,7 @@ if [[ ${1:-} == decay_default ]]; then  # the same decays at the default scale, 
     $PY train.py -m "${common[@]}" "${extra[@]}" safety=soft safety.decay=0.75 seed=51,52 \
         hydra.sweep.dir="$out/decay_default_soft/$case"
     if [[ -n ${HARD:-} ]]; then
-      $PY train.py -m "${common[@]}" "${extra[@]}" safety=hard safety.decay=0.3,0.5,1.0 seed=51,52 \
+      $PY train.py -m "${common[@]}" "${extra[@]}" safety=hard safety.decay=$HARD seed=51,52 \
           hydra.sweep.dir="$out/decay_default_hard/$case"
     fi
   done
