@@ -5,6 +5,9 @@ defaults:
   - algo: maddpg  # before safety: the paper presets set algo.noise on the chosen learner's config
   - safety: soft
   - experiment: default
+  # A preset's values specialized to one experiment, where a study chose them (Hydra's "specializing
+  # configuration" pattern): conf/specialized/<experiment>_<safety>.yaml, applied when it exists.
+  - optional specialized: ${experiment}_${safety}
   - _self_
 
 hydra:

@@ -14,6 +14,8 @@
 #   bash docs/study_issue28.sh blocks       the unconstrained rows with the authors' 100-episode blocks
 #                                           (collection=episodes), beside table1_goals' fixed-frame ones
 #   bash docs/study_issue28.sh blocks_paper the paper's rows with those blocks (paper_* set collection=episodes)
+#   bash docs/study_issue28.sh blocks_ours  our rows in those blocks (CASES=paper_ed by default; paper_ed
+#                                           takes the decays conf/specialized/ sets for it)
 #   bash docs/study_issue28.sh decay_ed     paper-scale ED, seeds 31-32, collected as the ablation's runs were
 #                                           (frames): soft at decay 0.75, hard at 0.3, 0.5, 1.0
 #   bash docs/study_issue28.sh decay_ed_ref the same seeds and goals: unconstrained (REF_SOFT=1: soft at 0.5, 1.0)
@@ -37,6 +39,11 @@ fi
 if [[ ${1:-} == blocks_paper ]]; then  # the paper's rows the same way (the paper_* experiments set it from here on)
   $PY train.py -m "${common[@]}" safety=paper_hard,paper_soft experiment=paper_ui,paper_ed seed=21,22,23 \
       hydra.sweep.dir="$out/blocks_paper"
+  exit 0
+fi
+if [[ ${1:-} == blocks_ours ]]; then  # our rows in the same blocks, ED with its specialized decays (conf/specialized)
+  $PY train.py -m "${common[@]}" safety=${SAFETIES:-soft,hard} experiment=${CASES:-paper_ed} seed=21,22,23 \
+      hydra.sweep.dir="$out/blocks_ours"
   exit 0
 fi
 if [[ ${1:-} == decay_ed ]]; then  # which decay removes our rows' ED reward cost, on seeds no table uses

@@ -298,7 +298,7 @@ def test_help_describes_the_groups_presets_and_keys(tmp_path):
 
 
 def test_presets_compose_and_validate():
-    for preset, check in [("paper_ui", lambda c: c.env.init == "unsafe" and c.episodes == 8000),
+    for preset, check in [("paper_ui", lambda c: c.env.init == "unsafe" and c.episodes == 8000 and c.collection == "episodes"),
                           ("paper_ed", lambda c: c.env.disturbance == 1.0 and c.episodes == 8000),
                           ("default", lambda c: c.episodes <= 8000)]:
         with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
@@ -321,6 +321,21 @@ def test_safety_groups_give_our_rows_and_the_papers():
         assert s.strategy.value == group.removeprefix("paper_")
     schema = SafetyConfig()
     assert (schema.decay, schema.robust, schema.error_margin, schema.model.drift) == ours["soft"]
+
+
+def test_the_paper_scale_ed_case_specializes_our_decays_only():
+    """conf/specialized/paper_ed_{soft,hard}.yaml: our rows' decay in experiment=paper_ed (0.75 soft, 0.5
+    hard), not the paper's rows, not another experiment, and a decay given on the command line wins."""
+    def decay(*overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            return compose(config_name="config", overrides=list(overrides)).safety.decay
+
+    assert decay("experiment=paper_ed", "safety=soft") == 0.75
+    assert decay("experiment=paper_ed", "safety=hard") == 0.5
+    assert decay("experiment=paper_ed", "safety=paper_soft") == decay("experiment=paper_ed", "safety=paper_hard") == 1.0
+    assert decay("experiment=paper_ui", "safety=soft") == decay("safety=soft", "env.disturbance=1.0") == 0.5
+    assert decay("experiment=paper_ui", "safety=hard") == 0.3
+    assert decay("experiment=paper_ed", "safety=soft", "safety.decay=0.5") == 0.5
 
 
 def test_report_builds_the_table_and_plots_from_runs(tmp_path):

@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- safety=none
+- collection=episodes
+- experiment=paper_ui
+- seed=23
