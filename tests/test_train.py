@@ -324,13 +324,13 @@ def test_safety_groups_give_our_rows_and_the_papers():
 
 
 def test_the_paper_scale_ed_case_specializes_our_decays_only():
-    """conf/specialized/paper_ed_{soft,hard}.yaml: our rows' decay in experiment=paper_ed (0.75 soft, 0.5
+    """conf/specialized/paper_ed_{soft,hard}.yaml: our rows' decay in experiment=paper_ed (1.0 soft, 0.5
     hard), not the paper's rows, not another experiment, and a decay given on the command line wins."""
     def decay(*overrides):
         with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
             return compose(config_name="config", overrides=list(overrides)).safety.decay
 
-    assert decay("experiment=paper_ed", "safety=soft") == 0.75
+    assert decay("experiment=paper_ed", "safety=soft") == 1.0
     assert decay("experiment=paper_ed", "safety=hard") == 0.5
     assert decay("experiment=paper_ed", "safety=paper_soft") == decay("experiment=paper_ed", "safety=paper_hard") == 1.0
     assert decay("experiment=paper_ui", "safety=soft") == decay("safety=soft", "env.disturbance=1.0") == 0.5
