@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- experiment=paper_ed
+- collection=frames
+- safety=hard
+- safety.decay=0.5
+- seed=31

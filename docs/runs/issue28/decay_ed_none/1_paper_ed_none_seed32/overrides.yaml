@@ -1,0 +1,6 @@
+- progress=False
+- threads=1
+- experiment=paper_ed
+- collection=frames
+- safety=none
+- seed=32

@@ -1,0 +1,7 @@
+- progress=False
+- threads=1
+- experiment=paper_ed
+- collection=frames
+- safety=soft
+- safety.decay=0.75
+- seed=31
