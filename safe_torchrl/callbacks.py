@@ -34,6 +34,11 @@ class ValidateOnStart(Callback):
             validate(config)
             check_cache_dir(config)
             if config.resume:  # the checkpoint and the overrides, before Hydra writes into the run's directory
+                named = [o.partition("=")[2] for o in config.hydra.overrides.hydra if o.startswith("hydra.run.dir=")]
+                if named and Path(named[-1]).resolve() != Path(str(config.resume)).resolve():
+                    raise ValueError(f"resume={config.resume} with hydra.run.dir={named[-1]}: a resumed run continues "
+                                     "in its own directory (its log and Hydra's record would go elsewhere); drop "
+                                     "hydra.run.dir")
                 validate(resume_config(config, list(config.hydra.overrides.task)))
                 hold(Path(str(config.resume)), resume=True)
             else:

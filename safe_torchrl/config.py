@@ -461,9 +461,11 @@ def _check_navigation(env, safety) -> None:
     _check(env.safe_separation >= 0, "env.safe_separation", env.safe_separation, "use a separation >= 0")
     _check(env.goal_separation >= 0, "env.goal_separation", env.goal_separation,
            "use a separation >= 0 (0: uniform goals)")
-    _check(env.spawn_half_width is None or 0 < env.spawn_half_width <= 1e9, "env.spawn_half_width",
-           env.spawn_half_width, "use a half width in (0, 1e9] (squared distances across a larger arena leave "
-           "float32's range: the fit diverged at 1e19), or null for the paper's density")
+    # float32 positions: at 1e3 they still resolve 6e-5, 0.3% of one full-speed step (0.02); at 1e6 a
+    # step rounds away and the agents never move.
+    _check(env.spawn_half_width is None or 0 < env.spawn_half_width <= 1e3, "env.spawn_half_width",
+           env.spawn_half_width, "use a half width in (0, 1000] (float32 positions in a larger arena no longer "
+           "resolve one step's motion: at 1e6 the agents never move), or null for the paper's density")
     _check(env.observe_k >= 1, "env.observe_k", env.observe_k, "each agent must see at least 1 neighbour")
     _check(env.observe_k == 4 or as_str(env.observation) == "nearest", "env.observe_k", env.observe_k,
            "it sets the neighbours of env.observation=nearest, and the paper's observation (the default) sees "

@@ -51,7 +51,7 @@ class Episodes:
     # pair-steps of pairs that overlapped at reset, until that pair first separated
     collisions_inherited: list[int] = field(default_factory=list)
     infeasible_steps: list[int] = field(default_factory=list)
-    steps: list[int] = field(default_factory=list)  # the episode's length (empty for a run resumed from before it)
+    steps: list[int] = field(default_factory=list)  # the episode's length (< 0: unknown, from before they were kept)
     by_kind: dict[str, tuple[list[int], list[int]]] = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -102,7 +102,8 @@ class EpisodeTracker:
         if "kinds" not in state:  # a checkpoint from before the per-kind counts: agent-agent only
             state = {**state, "kinds": {"agent_agent": {n: state[n] for n in ("collisions", "inherited", "overlap")}}}
         self.reward, self.infeasible, self.starting = state["reward"], state["infeasible"], state["starting"]
-        self.steps = state.get("steps", torch.zeros_like(self.infeasible))  # absent before episode lengths
+        # absent before episode lengths: an episode in flight then ends with a negative (unknown) length
+        self.steps = state.get("steps", torch.full_like(self.infeasible, -2 ** 40))
         for kind, sums in state["kinds"].items():
             self.kinds[kind] = dict(sums)
 
@@ -197,7 +198,9 @@ def summarize(episodes: Episodes, prefix: str) -> dict[str, float]:
         f"{prefix}/infeasible_episodes": infeasible_episodes,
         f"{prefix}/infeasible_episode_fraction": infeasible_episodes / n,
         f"{prefix}/infeasible_steps": sum(episodes.infeasible_steps),
-        **({f"{prefix}/episode_steps_mean": sum(episodes.steps) / n} if len(episodes.steps) == n else {}),
+        # lengths are unknown (< 0) for the episodes of a run resumed from before they were recorded
+        **({f"{prefix}/episode_steps_mean": sum(episodes.steps) / n}
+           if len(episodes.steps) == n and min(episodes.steps) >= 0 else {}),
         **{f"{prefix}/collisions/{kind}/{name}": value for kind, (total, inherited) in episodes.by_kind.items()
            for name, value in (("total", sum(total)), ("new", sum(total) - sum(inherited)),
                                ("inherited", sum(inherited)))},

@@ -142,8 +142,7 @@ def check_counters(payload: dict, path: str | Path) -> None:
         bad += [f"train_rates.{k}={rates[k]!r}" for k in ("intervention", "slack")
                 if isinstance(rates.get(k), (int, float)) and rates[k] < 0]
     episodes = payload["episodes"]
-    bad += [f"episodes.{k} holds a negative count" for k in ("collisions", "collisions_inherited", "infeasible_steps",
-                                                           "steps")
+    bad += [f"episodes.{k} holds a negative count" for k in ("collisions", "collisions_inherited", "infeasible_steps")
             if isinstance(episodes.get(k), list) and any(isinstance(x, (int, float)) and x < 0 for x in episodes[k])]
     if bad:
         raise CheckpointError(f"{path} holds counts that cannot be ({', '.join(bad[:3])}: counts are integers >= 0, "
@@ -174,12 +173,11 @@ def non_finite(node, prefix: str) -> list[str]:
 def check_episodes(episodes: dict, path: str | Path) -> None:
     """The episode record: the fields of :class:`~safe_torchrl.metrics.Episodes`, one value per episode each."""
     lists = ("reward", "collisions", "collisions_inherited", "infeasible_steps")
-    fields = [episodes.get(name) for name in lists]
+    # Episode lengths came later: a checkpoint from before has none (the trainer fills them in as unknown, -1).
+    fields = [episodes.get(name) for name in lists] + ([episodes["steps"]] if "steps" in episodes else [])
     by_kind = episodes.get("by_kind", {})
-    # Episode lengths were recorded from a later version on: a run resumed from before has fewer.
-    steps = episodes.get("steps", [])
-    ok = set(episodes) <= {*lists, "steps", "by_kind"} and isinstance(steps, list) \
-        and isinstance(fields[0], list) and len(steps) <= len(fields[0]) and all(isinstance(f, list) for f in fields) \
+    ok = set(episodes) <= {*lists, "steps", "by_kind"} and all(isinstance(f, list) for f in fields) \
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for f in fields for x in f) \
         and isinstance(by_kind, dict) and all(isinstance(v, (list, tuple)) and len(v) == 2 for v in by_kind.values())
     lengths = {len(f) for f in fields} | {len(x) for v in by_kind.values() for x in v} if ok else set()
     if not ok or len(lengths) > 1 or non_finite(episodes, "episodes"):
@@ -252,6 +250,13 @@ def check_belongs(payload: dict, run_dir: str | Path) -> None:
         raise CheckpointError(f"{where} belongs to run {payload['run_id']}, but {run_dir}'s "
                               f"metrics.json is run {metrics_id}'s: the checkpoint was copied from another run's "
                               "directory; it was not resumed from")
+    recorded_iterations = metrics.get("iterations")
+    done = payload.get("iterations_done")
+    if isinstance(recorded_iterations, list) and isinstance(done, int) and len(recorded_iterations) > done:
+        raise CheckpointError(f"{where} is from iteration {done}, but {run_dir}/metrics.json records "
+                              f"{len(recorded_iterations)} iterations done (the run went on past its last checkpoint, "
+                              "e.g. with checkpoint_every=0): a resume would discard the later ones and overwrite "
+                              "the run's results; it was not resumed from (start a new run to train further)")
     recorded = metrics.get("config")
     if isinstance(recorded, dict):
         changed = changed_settings(flatten(with_defaults(recorded)), flatten(with_defaults(payload["config"])))

@@ -194,7 +194,10 @@ class Trainer:
         self.learner.load_state_dict(learner_state)
         self.snapshot.restore(payload["env"])
         self.tracker.load_state_dict(payload["tracker"])
-        self.all_episodes = Episodes(**payload["episodes"])
+        episodes = payload["episodes"]
+        if "steps" not in episodes:  # a checkpoint from before episode lengths: theirs are unknown
+            episodes = {**episodes, "steps": [-1] * len(episodes["reward"])}
+        self.all_episodes = Episodes(**episodes)
         self.train_rates = StepRates(**payload["train_rates"])
         self.history, self.faults = list(payload["history"]), dict(payload["faults"])
         self.faults_at_start = dict(self.faults)

@@ -49,7 +49,8 @@ def _copy(finished_run, tmp_path) -> Path:
                                     "rng numpy missing", "train rates str", "nan buffer row", "buffer length 1e9",
                                     "nan env state", "nan history", "negative faults", "config strategy none",
                                     "intervened beyond steps", "negative episode collisions", "buffer cursor",
-                                    "optimizer lr", "emptied adam state"])
+                                    "optimizer lr", "emptied adam state", "episode rewards str",
+                                    "episode lengths short"])
 def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_as_it_was(damage, finished_run,
                                                                                           tmp_path):
     from safe_torchrl.trainer import train
@@ -110,6 +111,10 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
         payload["optimizers"]["critic"]["param_groups"][0]["lr"] = 1e10
     elif damage == "emptied adam state":  # Adam's moments restarted from zero, silently
         payload["optimizers"]["actor"]["state"] = {}
+    elif damage == "episode rewards str":  # a traceback after training, and the finished run's results lost
+        payload["episodes"]["reward"] = [str(r) for r in payload["episodes"]["reward"]]
+    elif damage == "episode lengths short":  # accepted, and the episode length metric silently dropped
+        payload["episodes"]["steps"] = payload["episodes"]["steps"][:1]
     else:
         payload["history"] = payload["history"][:-1]
     torch.save(payload, path)
@@ -128,7 +133,8 @@ def test_resuming_from_a_bad_checkpoint_is_refused_and_leaves_the_finished_run_a
                 "config strategy none": "differs from the one", "intervened beyond steps": "> steps=",
                 "negative episode collisions": "episodes.collisions holds a negative count",
                 "buffer cursor": "cursor 1000000000", "optimizer lr": "optimizers.critic lr=10000000000.0",
-                "emptied adam state": "optimizers actor hold no per-parameter state"}[damage]
+                "emptied adam state": "optimizers actor hold no per-parameter state",
+                "episode rewards str": "episode record", "episode lengths short": "episode record"}[damage]
     with pytest.raises(CheckpointError, match=expected):
         train(_cfg("safety=soft", "episodes=16", cache=finished_run[1]), run, resume=True)
     assert _files(run) == before  # metrics.json, actor.pt, critic.pt: byte for byte
@@ -552,6 +558,24 @@ def test_a_refused_resume_creates_nothing(finished_run, tmp_path):
         assert out.returncode == 2, out.stderr[-500:]
         assert out.stderr.strip().count("\n") == 0 and "error: config: resume=" in out.stderr
     assert sorted(p.name for p in run.iterdir()) == before  # no new .hydra-resumed-* folder
+    # the resumed part's log and Hydra's record went to the other directory, the results to the run's
+    out = _refused(f"resume={run}", "episodes=16", f"hydra.run.dir={tmp_path / 'elsewhere'}", cwd=tmp_path,
+                   cache=finished_run[1])
+    assert out.returncode == 2 and "a resumed run continues in its own directory" in out.stderr, out.stderr[-500:]
+    assert sorted(p.name for p in run.iterdir()) == before and not (tmp_path / "elsewhere").exists()
+
+
+def test_a_checkpoint_older_than_the_runs_results_is_not_resumed(finished_run, tmp_path):
+    """A run resumed to completion with checkpoint_every=0 keeps its older checkpoint: resuming that
+    one again discarded the finished iterations and overwrote the run's results."""
+    from safe_torchrl.trainer import train
+
+    run = _copy(finished_run, tmp_path)
+    train(_cfg("safety=soft", "episodes=16", "checkpoint_every=0", cache=finished_run[1]), run, resume=True)
+    before = _files(run)
+    with pytest.raises(CheckpointError, match="is from iteration 2, but .*records 4 iterations done"):
+        train(_cfg("safety=soft", "episodes=24", cache=finished_run[1]), run, resume=True)
+    assert _files(run) == before
 
 
 def test_fewer_episodes_than_the_run_has_are_refused(finished_run, tmp_path):
@@ -595,6 +619,7 @@ def test_settings_that_would_hang_or_exhaust_memory_are_refused_at_start_up(over
     (["algo=mappo", "env.num_envs=100000000"], "env.num_envs=100000000 is invalid: the run would need"),
     (["env.max_steps=99999999999"], "env.max_steps=99999999999 is invalid: the run would need"),  # named num_envs
     (["env.spawn_half_width=1e-5"], "from env.spawn_half_width=1e-05"),  # blamed the untouched tolerance only
+    (["env.spawn_half_width=1e6"], "no longer resolve one step's motion"),  # "completed", the agents never moved
     (["safety.model.lr=1e10"], "safety.model.lr=10000000000.0 is invalid"),  # diverged after the data were collected
     (["algo=mappo", "algo.minibatch_size=1"], "algo.minibatch_size=1 is invalid"),  # every update skipped
     (["env.observe_k=2"], "env.observe_k=2 is invalid"),  # ignored by the paper's observation, yet recorded
