@@ -1,0 +1,5 @@
+- progress=False
+- threads=1
+- safety=paper_soft
+- experiment=paper_ed
+- seed=22
