@@ -117,9 +117,9 @@ class EpisodeTracker:
         before, after = self.contacts(batch), self.contacts(batch.get("next"))  # {kind: [E, T, P]}
         infeasible = safety_telemetry(batch)["infeasible"].long()
         done = batch.get(("next", "done")).reshape(batch.shape)
-        counted = torch.ones(batch.shape, dtype=torch.long) if mask is None else mask.to("cpu").long()
+        counted = torch.ones(batch.shape, dtype=torch.bool) if mask is None else mask.to("cpu")
         if mask is not None:
-            mask = mask.to("cpu")
+            mask = counted
             reward, infeasible, done = reward * mask, infeasible * mask, done & mask
             before = {k: v & mask[..., None] for k, v in before.items()}
             after = {k: v & mask[..., None] for k, v in after.items()}
@@ -134,11 +134,7 @@ class EpisodeTracker:
                 sums["overlap"] = overlap
                 sums["collisions"] += after[kind][:, t].sum(-1)
                 sums["inherited"] += overlap.sum(-1)
-            # A step outside the mask opens nothing: the env's next counted step (a reset) still does.
-            if mask is None:
-                self.starting[:] = False
-            else:
-                self.starting &= ~mask[:, t]
+            self.starting &= ~counted[:, t]  # a step outside the mask opens nothing: the next counted one does
             self.reward += reward[:, t]
             self.infeasible += infeasible[:, t]
             self.steps += counted[:, t]
